@@ -1,0 +1,274 @@
+"""Typed configuration for VT-WAM and its ablation variants.
+
+One dataclass, two presets (``tiny`` for CPU, ``paper`` for the paper's scale) and a JSON round
+trip. Every window length (future visual frames, tactile frames, action chunk) lives here, so
+the data pipeline and the model read the same numbers.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from typing import Any
+
+#: variant name -> (paper label, short description)
+VARIANTS: dict[str, str] = {
+    "vtwam": "M4: asymmetric MoT attention over the full tactile sequence + AVTAG",
+    "asym_tseq": "M3: asymmetric MoT attention over the full tactile sequence, no AVTAG",
+    "asym_t0": "M2: asymmetric MoT attention, action sees the first tactile frame only",
+    "sym": "M1: symmetric (full) attention between all modalities",
+    "fastwam": "M0: Fast-WAM, vision + action only, no tactile expert",
+    "dp_tactile": "action-only flow matching conditioned on current vision and touch",
+}
+
+VISUAL_TOKENIZERS = ("small", "wan")
+
+
+@dataclass
+class ExpertConfig:
+    """Width of one expert's residual stream and of its feed-forward layer."""
+
+    width: int
+    ffn_width: int
+
+    def validate(self, name: str) -> None:
+        for field_name in ("width", "ffn_width"):
+            value = getattr(self, field_name)
+            if not isinstance(value, int) or value <= 0:
+                raise ValueError(f"{name}.{field_name} must be a positive int, got {value!r}")
+
+
+@dataclass
+class VTWAMConfig:
+    """All hyper-parameters of a VT-WAM model.
+
+    Windows: the visual input holds ``1 + len(visual_offsets)`` frames (anchor at t, then
+    t + offset), the tactile input ``1 + len(tactile_offsets)`` frames (current at t, then future),
+    the action chunk ``action_horizon`` steps. Offsets are in control steps (30 Hz).
+    """
+
+    variant: str = "vtwam"
+    # windows
+    visual_offsets: tuple[int, ...] = (8, 16)
+    tactile_offsets: tuple[int, ...] = (4, 8, 12, 16)
+    action_horizon: int = 16
+    # raw observation / action shapes
+    image_size: int = 128
+    tactile_shape: tuple[int, int, int] = (6, 35, 20)
+    proprio_dim: int = 17
+    action_dim: int = 7
+    # visual tokenizer: "small" (trained here) or "wan" (diffusers AutoencoderKLWan, extra [wan])
+    visual_tokenizer: str = "small"
+    visual_latent_channels: int = 4
+    visual_vae_hidden: int = 32
+    visual_downsample: int = 8  # image_size / latent side
+    visual_patch: int = 4  # latent patch side -> one token
+    # tactile tokenizer
+    tactile_latent_channels: int = 4
+    tactile_vae_hidden: int = 32
+    tactile_patch: tuple[int, int] = (3, 3)  # patch over the (9, 5) latent grid, padded
+    # backbone
+    depth: int = 4
+    num_heads: int = 4
+    head_dim: int = 16
+    visual_expert: ExpertConfig = field(default_factory=lambda: ExpertConfig(128, 512))
+    tactile_expert: ExpertConfig = field(default_factory=lambda: ExpertConfig(64, 256))
+    action_expert: ExpertConfig = field(default_factory=lambda: ExpertConfig(64, 256))
+    context_width: int = 64
+    time_embed_dim: int = 64
+    # language
+    instruction_length: int = 16
+    instruction_vocab: int = 4096
+    default_instruction: str = "perform the contact-rich task"
+    # losses (paper: 1, 1, 1, 0.05)
+    lambda_visual: float = 1.0
+    lambda_tactile: float = 1.0
+    lambda_action: float = 1.0
+    lambda_avtag: float = 0.05
+    # inference
+    num_inference_steps: int = 10
+
+    # ----------------------------------------------------------------- presets
+    @classmethod
+    def tiny(cls, variant: str = "vtwam", **overrides: Any) -> VTWAMConfig:
+        """A model that trains on two CPU cores in minutes (~1.5 M backbone parameters)."""
+        config = cls(variant=variant, **overrides)
+        config.validate()
+        return config
+
+    @classmethod
+    def paper(cls, variant: str = "vtwam", **overrides: Any) -> VTWAMConfig:
+        """The paper's scale: a Wan2.2-TI2V-5B-shaped visual expert (width 3072, 30 layers,
+        24 heads of 128) and ~1B-parameter tactile and action DiTs (width 1536), on Wan2.2 VAE
+        latents (48 channels, 16x spatial compression, 2x2 patches)."""
+        values: dict[str, Any] = dict(
+            variant=variant,
+            visual_tokenizer="wan",
+            visual_latent_channels=48,
+            visual_downsample=16,
+            visual_patch=2,
+            tactile_latent_channels=16,
+            tactile_vae_hidden=128,
+            tactile_patch=(1, 1),
+            depth=30,
+            num_heads=24,
+            head_dim=128,
+            visual_expert=ExpertConfig(3072, 14336),
+            tactile_expert=ExpertConfig(1536, 6144),
+            action_expert=ExpertConfig(1536, 6144),
+            context_width=1024,
+            time_embed_dim=256,
+            instruction_length=32,
+            instruction_vocab=32768,
+        )
+        values.update(overrides)
+        config = cls(**values)
+        config.validate()
+        return config
+
+    # ------------------------------------------------------------ derived sizes
+    @property
+    def has_tactile(self) -> bool:
+        return self.variant != "fastwam"
+
+    @property
+    def predicts_future(self) -> bool:
+        """False for ``dp_tactile``: only the action chunk is denoised."""
+        return self.variant != "dp_tactile"
+
+    @property
+    def uses_avtag(self) -> bool:
+        return self.variant == "vtwam" and self.lambda_avtag > 0
+
+    @property
+    def attention_width(self) -> int:
+        return self.num_heads * self.head_dim
+
+    @property
+    def num_visual_frames(self) -> int:
+        return 1 + len(self.visual_offsets)
+
+    @property
+    def num_tactile_frames(self) -> int:
+        return 1 + len(self.tactile_offsets)
+
+    @property
+    def visual_latent_side(self) -> int:
+        return self.image_size // self.visual_downsample
+
+    @property
+    def visual_tokens_per_frame(self) -> int:
+        return (self.visual_latent_side // self.visual_patch) ** 2
+
+    @property
+    def tactile_latent_hw(self) -> tuple[int, int]:
+        """Latent grid of the tactile VAE: two stride-2 convolutions of (35, 20) give (9, 5)."""
+        height, width = self.tactile_shape[1:]
+        for _ in range(2):
+            height, width = (height + 1) // 2, (width + 1) // 2
+        return height, width
+
+    @property
+    def tactile_tokens_per_frame(self) -> int:
+        height, width = self.tactile_latent_hw
+        patch_h, patch_w = self.tactile_patch
+        return -(-height // patch_h) * -(-width // patch_w)
+
+    # --------------------------------------------------------------- validation
+    def validate(self) -> None:
+        """Raise ``ValueError`` naming the first inconsistent field."""
+        if self.variant not in VARIANTS:
+            raise ValueError(f"variant must be one of {sorted(VARIANTS)}, got {self.variant!r}")
+        if self.visual_tokenizer not in VISUAL_TOKENIZERS:
+            raise ValueError(
+                f"visual_tokenizer must be one of {VISUAL_TOKENIZERS}, got {self.visual_tokenizer!r}"
+            )
+        for name in ("visual_offsets", "tactile_offsets"):
+            offsets = tuple(getattr(self, name))
+            if not offsets or any(not isinstance(o, int) or o <= 0 for o in offsets):
+                raise ValueError(f"{name} must be a non-empty tuple of positive ints, got {offsets!r}")
+            if list(offsets) != sorted(set(offsets)):
+                raise ValueError(f"{name} must be strictly increasing, got {offsets!r}")
+        positive_ints = (
+            "action_horizon",
+            "image_size",
+            "proprio_dim",
+            "action_dim",
+            "visual_latent_channels",
+            "visual_vae_hidden",
+            "visual_downsample",
+            "visual_patch",
+            "tactile_latent_channels",
+            "tactile_vae_hidden",
+            "depth",
+            "num_heads",
+            "head_dim",
+            "context_width",
+            "time_embed_dim",
+            "instruction_length",
+            "instruction_vocab",
+            "num_inference_steps",
+        )
+        for name in positive_ints:
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
+                raise ValueError(f"{name} must be a positive int, got {value!r}")
+        if self.image_size % self.visual_downsample:
+            raise ValueError(
+                f"visual_downsample ({self.visual_downsample}) must divide image_size ({self.image_size})"
+            )
+        if self.visual_latent_side % self.visual_patch:
+            raise ValueError(
+                f"visual_patch ({self.visual_patch}) must divide the latent side ({self.visual_latent_side})"
+            )
+        if len(self.tactile_shape) != 3 or any(s <= 0 for s in self.tactile_shape):
+            raise ValueError(f"tactile_shape must be three positive ints, got {self.tactile_shape!r}")
+        if len(self.tactile_patch) != 2 or any(p <= 0 for p in self.tactile_patch):
+            raise ValueError(f"tactile_patch must be two positive ints, got {self.tactile_patch!r}")
+        if self.time_embed_dim % 2:
+            raise ValueError(f"time_embed_dim must be even, got {self.time_embed_dim}")
+        for name in ("lambda_visual", "lambda_tactile", "lambda_action", "lambda_avtag"):
+            value = getattr(self, name)
+            if not isinstance(value, int | float) or value < 0:
+                raise ValueError(f"{name} must be a non-negative number, got {value!r}")
+        for name in ("visual_expert", "tactile_expert", "action_expert"):
+            getattr(self, name).validate(name)
+        if not isinstance(self.default_instruction, str):
+            raise ValueError("default_instruction must be a string")
+
+    def __post_init__(self) -> None:
+        # JSON gives lists and dicts; normalise to the declared types before validating.
+        self.visual_offsets = tuple(self.visual_offsets)
+        self.tactile_offsets = tuple(self.tactile_offsets)
+        self.tactile_shape = tuple(self.tactile_shape)
+        self.tactile_patch = tuple(self.tactile_patch)
+        for name in ("visual_expert", "tactile_expert", "action_expert"):
+            value = getattr(self, name)
+            if isinstance(value, dict):
+                setattr(self, name, ExpertConfig(**value))
+        self.validate()
+
+    # ------------------------------------------------------------- serialisation
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> VTWAMConfig:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise ValueError(f"unknown VTWAMConfig fields: {unknown}")
+        return cls(**values)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+
+    @classmethod
+    def from_json(cls, text: str) -> VTWAMConfig:
+        return cls.from_dict(json.loads(text))
+
+    def differences(self, other: VTWAMConfig) -> dict[str, tuple[Any, Any]]:
+        """Fields whose values differ: ``{name: (self_value, other_value)}``."""
+        mine, theirs = self.to_dict(), other.to_dict()
+        return {k: (mine[k], theirs[k]) for k in mine if mine[k] != theirs[k]}
