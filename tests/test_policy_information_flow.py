@@ -1,0 +1,125 @@
+"""What reaches what: the mask's promises checked on the model's outputs, and the two
+inference modes agreeing."""
+
+import pytest
+import torch
+
+from vtwam_policy import VTWAM, VTWAMConfig
+
+
+def make_model(variant: str) -> VTWAM:
+    torch.manual_seed(0)
+    return VTWAM(VTWAMConfig.tiny(variant)).eval()
+
+
+def random_inputs(model: VTWAM, batch: int = 2, seed: int = 0):
+    """Latent tokens of every stream plus per-token times (0 on the clean conditioning frames)."""
+    generator = torch.Generator().manual_seed(seed)
+    layout = model.layout
+    dims = {"visual": model.visual_token_dim, "tactile": model.tactile_token_dim, "action": 7}
+    counts = {"visual": layout.n_visual, "tactile": layout.n_tactile, "action": layout.n_action}
+    clean = {"visual": layout.n_first_visual, "tactile": layout.n_first_tactile, "action": 0}
+    tokens, times = {}, {}
+    for name in model.backbone.modalities:
+        tokens[name] = torch.randn(batch, counts[name], dims[name], generator=generator)
+        times[name] = torch.full((batch, counts[name]), 0.6)
+        times[name][:, : clean[name]] = 0.0
+    context = model.encode_context(torch.randn(batch, 17, generator=generator))
+    return tokens, times, context
+
+
+def velocities_after(model, tokens, times, context, stream, start, stop=None):
+    """Velocities before and after replacing ``tokens[stream][:, start:stop]`` with new noise."""
+    with torch.no_grad():
+        before = model.predict_velocity(tokens, times, *context)
+        changed = {k: v.clone() for k, v in tokens.items()}
+        changed[stream][:, start:stop] = torch.randn_like(changed[stream][:, start:stop]) * 3
+        after = model.predict_velocity(changed, times, *context)
+    return before, after
+
+
+@pytest.mark.parametrize("variant", ["vtwam", "asym_t0", "fastwam"])
+def test_future_vision_does_not_reach_touch_or_action(variant):
+    model = make_model(variant)
+    tokens, times, context = random_inputs(model)
+    before, after = velocities_after(model, tokens, times, context, "visual", model.layout.n_first_visual)
+    assert torch.equal(before["action"], after["action"])
+    if model.config.has_tactile:
+        assert torch.equal(before["tactile"], after["tactile"])
+    anchor = model.layout.n_first_visual
+    assert torch.equal(before["visual"][:, :anchor], after["visual"][:, :anchor])
+    assert not torch.allclose(before["visual"][:, anchor:], after["visual"][:, anchor:])
+
+
+def test_touch_reaches_action():
+    model = make_model("vtwam")
+    tokens, times, context = random_inputs(model)
+    before, after = velocities_after(model, tokens, times, context, "tactile", model.layout.n_first_tactile)
+    assert (before["action"] - after["action"]).abs().max() > 1e-4
+    assert torch.equal(before["visual"], after["visual"])
+
+
+@pytest.mark.parametrize("variant", ["vtwam", "asym_t0", "sym"])
+def test_action_reaches_neither_vision_nor_touch(variant):
+    model = make_model(variant)
+    tokens, times, context = random_inputs(model)
+    before, after = velocities_after(model, tokens, times, context, "action", 0)
+    if variant == "sym":  # symmetric attention: actions do leak into the world model
+        assert not torch.allclose(before["tactile"], after["tactile"])
+        return
+    assert torch.equal(before["visual"], after["visual"])
+    assert torch.equal(before["tactile"], after["tactile"])
+
+
+def test_asym_t0_later_tactile_frames_do_not_reach_action():
+    model = make_model("asym_t0")
+    tokens, times, context = random_inputs(model)
+    first = model.layout.n_first_tactile
+    before, after = velocities_after(model, tokens, times, context, "tactile", first)
+    assert torch.equal(before["action"], after["action"])
+    assert not torch.allclose(before["tactile"][:, first:], after["tactile"][:, first:])
+    before, after = velocities_after(model, tokens, times, context, "tactile", 0, first)
+    assert (before["action"] - after["action"]).abs().max() > 1e-4
+
+
+def observation(model: VTWAM, batch: int = 2, seed: int = 1):
+    generator = torch.Generator().manual_seed(seed)
+    obs = model.dummy_observation(batch)
+    obs["wrist_rgb"] = torch.randint(0, 256, obs["wrist_rgb"].shape, generator=generator, dtype=torch.uint8)
+    obs["tactile"] = torch.rand(obs["tactile"].shape, generator=generator)
+    obs["proprio"] = torch.randn(obs["proprio"].shape, generator=generator)
+    return obs
+
+
+@pytest.mark.parametrize("variant", ["vtwam", "asym_t0", "fastwam", "dp_tactile"])
+def test_visual_cache_and_joint_modes_agree(variant):
+    model = make_model(variant)
+    obs = observation(model)
+    cached = model.predict_action_chunk(obs, mode="visual_cache", generator=torch.Generator().manual_seed(7))
+    joint = model.predict_action_chunk(obs, mode="joint", generator=torch.Generator().manual_seed(7))
+    torch.testing.assert_close(cached["action"], joint["action"], atol=1e-5, rtol=0)
+    torch.testing.assert_close(cached["p_t"], joint["p_t"], atol=1e-5, rtol=0)
+    if model.config.has_tactile and model.config.predicts_future:
+        torch.testing.assert_close(cached["tactile"], joint["tactile"], atol=1e-4, rtol=0)
+
+
+def test_prediction_shapes_and_ranges():
+    model = make_model("vtwam")
+    config = model.config
+    joint = model.predict_action_chunk(observation(model, batch=3), mode="joint", num_steps=2)
+    assert joint["action"].shape == (3, config.action_horizon, 7)
+    assert float(joint["action"].abs().max()) <= 1.0
+    assert joint["tactile"].shape == (3, len(config.tactile_offsets), 6, 35, 20)
+    assert joint["wrist_rgb"].shape == (3, len(config.visual_offsets), 128, 128, 3)
+    assert joint["wrist_rgb"].dtype == torch.uint8
+    torch.testing.assert_close(joint["p_v"] + joint["p_t"], torch.ones(3, config.action_horizon))
+    cached = model.predict_action_chunk(model.dummy_observation(1), num_steps=2)
+    assert "wrist_rgb" not in cached.keys()
+
+
+def test_sym_refuses_visual_cache_mode():
+    model = make_model("sym")
+    with pytest.raises(ValueError, match="joint"):
+        model.predict_action_chunk(model.dummy_observation(1), mode="visual_cache")
+    with pytest.raises(ValueError, match="mode"):
+        model.predict_action_chunk(model.dummy_observation(1), mode="fast")
