@@ -1,0 +1,48 @@
+"""vtwam_gym: the VT-WAM paper's contact-rich tasks as gymnasium environments on MuJoCo.
+
+``import vtwam_gym`` registers the task ids listed in :data:`TASKS` (``gymnasium.make("VTWAM/WipeVase-v0")``).
+No torch is imported here.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import gymnasium as gym  # noqa: E402
+
+TASK_ENTRY_POINTS: dict[str, str] = {
+    "VTWAM/WipeVase-v0": "vtwam_gym.tasks.wipe_vase:WipeVaseEnv",
+}
+TASKS: tuple[str, ...] = tuple(TASK_ENTRY_POINTS)
+MAX_EPISODE_STEPS: dict[str, int] = {"VTWAM/WipeVase-v0": 300}
+
+
+def _register() -> None:
+    for env_id, entry_point in TASK_ENTRY_POINTS.items():
+        if env_id not in gym.registry:
+            gym.register(id=env_id, entry_point=entry_point, max_episode_steps=MAX_EPISODE_STEPS[env_id])
+
+
+def make_expert(env: gym.Env, tactile_feedback: bool = True):
+    """The task's scripted expert for ``env`` (a callable ``expert(obs) -> action``).
+
+    With ``tactile_feedback=False`` it runs the same plan open loop on the nominal geometry.
+    """
+    return env.unwrapped.make_expert(tactile_feedback=tactile_feedback)
+
+
+def task_id(name: str) -> str:
+    """Full id for a short task name (``"WipeVase"`` → ``"VTWAM/WipeVase-v0"``); full ids pass through."""
+    if name in TASK_ENTRY_POINTS:
+        return name
+    full = f"VTWAM/{name}-v0"
+    if full not in TASK_ENTRY_POINTS:
+        raise ValueError(f"unknown task {name!r}; known: {', '.join(t.split('/')[1][:-3] for t in TASKS)}")
+    return full
+
+
+_register()
+
+__all__ = ["TASKS", "make_expert", "task_id"]

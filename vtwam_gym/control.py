@@ -1,0 +1,164 @@
+"""Cartesian delta-pose control: end-effector delta pose → joint position targets by damped least squares.
+
+The controller keeps a *commanded* TCP pose that each action moves by a bounded delta, and solves inverse
+kinematics for it on a private ``MjData`` (kinematics only, the simulation's state is never touched).  The
+arm's position servos then track the joint targets.  Because the commanded pose is integrated from the
+actions rather than reset to the measured pose, pushing a held tool into a surface builds contact force in
+proportion to the commanded penetration, like the impedance controllers real contact-rich setups use.
+
+Per-step limits (one 30 Hz control step, action component = ±1):
+
+* position: ``max_delta_pos`` = 5 mm per step (0.15 m/s) along each axis,
+* rotation: ``max_delta_rot`` = 0.05 rad per step (≈ 86°/s) as an axis-angle vector, each component,
+* the commanded position stays within ``max_lead`` = 25 mm of the measured TCP position, so the servo
+  target cannot wind up far inside an obstacle,
+* the commanded position is clipped to the workspace box ``workspace_low`` … ``workspace_high`` [m].
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+
+from vtwam_gym.robot import JOINT_NAMES
+
+
+@dataclass(frozen=True)
+class ControllerLimits:
+    """Per-control-step limits of the Cartesian controller (SI units)."""
+
+    max_delta_pos: float = 0.005
+    max_delta_rot: float = 0.05
+    max_lead: float = 0.025
+    workspace_low: tuple[float, float, float] = (0.15, -0.45, 0.005)
+    workspace_high: tuple[float, float, float] = (0.75, 0.45, 0.65)
+
+
+@dataclass
+class CartesianController:
+    """Damped-least-squares IK from a commanded TCP pose to arm joint targets.
+
+    Args:
+        model: the compiled model holding the arm (joints named ``joint1`` … ``joint7``, site ``tcp``).
+        site: name of the controlled site.
+        damping: DLS damping λ (the solve is ``J^T (J J^T + λ² I)^{-1} e``).
+        iterations: IK iterations per control step (warm-started from the previous solution).
+        nullspace_gain: pull toward ``rest_qpos`` in the Jacobian's null space (keeps the elbow posture).
+    """
+
+    model: mujoco.MjModel
+    site: str = "tcp"
+    damping: float = 0.02
+    iterations: int = 1
+    nullspace_gain: float = 0.05
+    limits: ControllerLimits = field(default_factory=ControllerLimits)
+
+    def __post_init__(self) -> None:
+        self._kin = mujoco.MjData(self.model)
+        self._site_id = self.model.site(self.site).id
+        self._qadr = np.array([self.model.joint(n).qposadr[0] for n in JOINT_NAMES])
+        self._dofadr = np.array([self.model.joint(n).dofadr[0] for n in JOINT_NAMES])
+        self._qlow = np.array([self.model.joint(n).range[0] for n in JOINT_NAMES])
+        self._qhigh = np.array([self.model.joint(n).range[1] for n in JOINT_NAMES])
+        self._jacp = np.zeros((3, self.model.nv))
+        self._jacr = np.zeros((3, self.model.nv))
+        self._damp_eye = self.damping**2 * np.eye(6)
+        self.rest_qpos = np.zeros(7)
+        self.q_target = np.zeros(7)
+        self.target_pos = np.zeros(3)
+        self.target_mat = np.eye(3)
+
+    # ------------------------------------------------------------------ state
+    def reset(self, arm_qpos: np.ndarray) -> None:
+        """Start from joint positions ``arm_qpos`` (7,) [rad]: commanded pose = their forward kinematics."""
+        self.q_target = np.asarray(arm_qpos, dtype=float).copy()
+        self.rest_qpos = self.q_target.copy()
+        self.target_pos, self.target_mat = self.forward(self.q_target)
+
+    def forward(self, arm_qpos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """TCP position (3,) [m] and rotation matrix (3, 3) for arm joint positions (7,) [rad]."""
+        self._kin.qpos[self._qadr] = arm_qpos
+        mujoco.mj_kinematics(self.model, self._kin)
+        mujoco.mj_comPos(self.model, self._kin)  # the Jacobians need cdof
+        return self._kin.site_xpos[self._site_id].copy(), self._kin.site_xmat[self._site_id].reshape(3, 3).copy()
+
+    # ---------------------------------------------------------------- control
+    def command(self, delta_pos: np.ndarray, delta_rot: np.ndarray, measured_pos: np.ndarray) -> np.ndarray:
+        """Move the commanded pose by a delta and return the joint targets (7,) [rad].
+
+        Args:
+            delta_pos: (3,) requested TCP translation [m] in the world frame, clipped per the limits.
+            delta_rot: (3,) requested rotation [rad] as a world-frame axis-angle vector, clipped.
+            measured_pos: (3,) current measured TCP position [m] (bounds how far the command may lead).
+        """
+        lim = self.limits
+        dp = np.clip(delta_pos, -lim.max_delta_pos, lim.max_delta_pos)
+        dr = np.clip(delta_rot, -lim.max_delta_rot, lim.max_delta_rot)
+        pos = self.target_pos + dp
+        lead = pos - measured_pos
+        lead_norm = np.linalg.norm(lead)
+        if lead_norm > lim.max_lead:
+            pos = measured_pos + lead * (lim.max_lead / lead_norm)
+        self.target_pos = np.clip(pos, lim.workspace_low, lim.workspace_high)
+        self.target_mat = _axis_angle_to_mat(dr) @ self.target_mat
+        self.q_target = self.solve_ik(self.target_pos, self.target_mat, self.q_target)
+        return self.q_target
+
+    def solve_ik(self, pos: np.ndarray, mat: np.ndarray, q_init: np.ndarray) -> np.ndarray:
+        """Damped-least-squares IK for TCP pose (``pos`` (3,) m, ``mat`` (3, 3)) from ``q_init`` (7,)."""
+        q = np.asarray(q_init, dtype=float).copy()
+        damp = self._damp_eye
+        for _ in range(self.iterations):
+            cur_pos, cur_mat = self.forward(q)
+            err = np.concatenate([pos - cur_pos, _rotation_error(mat, cur_mat)])
+            mujoco.mj_jacSite(self.model, self._kin, self._jacp, self._jacr, self._site_id)
+            jac = np.vstack([self._jacp[:, self._dofadr], self._jacr[:, self._dofadr]])
+            pinv = jac.T @ np.linalg.inv(jac @ jac.T + damp)
+            # Null-space posture term: the pull toward the rest posture, projected out of the task space.
+            posture = self.nullspace_gain * (self.rest_qpos - q)
+            dq = pinv @ (err - jac @ posture) + posture
+            q = np.clip(q + dq, self._qlow, self._qhigh)
+        return q
+
+
+def _axis_angle_to_mat(rotvec: np.ndarray) -> np.ndarray:
+    """Rotation matrix (3, 3) of an axis-angle vector (3,) [rad]."""
+    angle = float(np.linalg.norm(rotvec))
+    if angle < 1e-12:
+        return np.eye(3)
+    quat = np.zeros(4)
+    mujoco.mju_axisAngle2Quat(quat, rotvec / angle, angle)
+    mat = np.zeros(9)
+    mujoco.mju_quat2Mat(mat, quat)
+    return mat.reshape(3, 3)
+
+
+def _rotation_error(target: np.ndarray, current: np.ndarray) -> np.ndarray:
+    """World-frame axis-angle vector (3,) rotating ``current`` onto ``target`` (both (3, 3))."""
+    rel = target @ current.T
+    quat = np.zeros(4)
+    mujoco.mju_mat2Quat(quat, rel.reshape(-1))
+    if quat[0] < 0:
+        quat = -quat
+    vel = np.zeros(3)
+    mujoco.mju_quat2Vel(vel, quat, 1.0)
+    return vel
+
+
+def rotation_6d(mat: np.ndarray) -> np.ndarray:
+    """The continuous 6-D rotation representation (first two columns of ``mat`` (3, 3), column-major)."""
+    return np.concatenate([mat[:, 0], mat[:, 1]])
+
+
+def home_joint_positions(controller: CartesianController, tcp_pos, tcp_mat, q_guess=None) -> np.ndarray:
+    """Joint positions (7,) [rad] putting the TCP at ``tcp_pos`` (3,) with rotation ``tcp_mat`` (3, 3)."""
+    q = np.array([0.0, -0.4, 0.0, 0.9, 0.0, 1.3, 0.0]) if q_guess is None else np.asarray(q_guess, float)
+    saved = controller.iterations
+    controller.iterations = 200
+    try:
+        q = controller.solve_ik(np.asarray(tcp_pos, float), np.asarray(tcp_mat, float), q)
+    finally:
+        controller.iterations = saved
+    return q

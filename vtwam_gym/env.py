@@ -1,0 +1,425 @@
+"""The shared gymnasium environment: robot + task scene + two sim Xense sensors + wrist camera.
+
+Spaces (see ``shared/DESIGN.md``):
+
+* ``observation_space``: ``Dict(wrist_rgb=Box(0, 255, (128, 128, 3), uint8),
+  tactile=Box(-inf, inf, (6, 35, 20), float32), proprio=Box(-inf, inf, (17,), float32))``.
+  ``tactile`` channels are ``[left_dx, left_dy, left_dz, right_dx, right_dy, right_dz]`` in mm, each in its pad
+  frame.  ``proprio`` is ``[tcp_pos (3, m), tcp_rot6d (6), gripper_opening (1, m), arm_qpos (7, rad)]``
+  (:data:`PROPRIO_LAYOUT`).  ``camera=False`` drops ``wrist_rgb``.
+* ``action_space``: ``Box(-1, 1, (7,), float32)``: ``[dx, dy, dz]`` TCP translation (× 5 mm per step),
+  ``[rx, ry, rz]`` world-frame axis-angle rotation (× 0.05 rad per step), and the gripper command
+  ``g`` (target opening ``(1 − g)/2 × 85 mm``: −1 fully open, +1 fully closed, force-limited).
+
+Control runs at 30 Hz with ``n_substeps = 17`` physics steps of 1/510 s.  Sensors are evaluated only in
+the last substep of each control step (``mjDSBL_SENSOR`` in the others).
+
+A task subclasses :class:`VTWAMEnv` and fills in the scene, randomisation, progress, score, reward and
+expert hooks (the ``# --- task hooks`` section).
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any, ClassVar
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+import mujoco  # noqa: E402  (MUJOCO_GL must be set before the first import)
+
+from vtwam_gym.control import CartesianController, home_joint_positions, rotation_6d  # noqa: E402
+from vtwam_gym.disturbances import DisturbancePlan, DisturbanceSet, draw_plan  # noqa: E402
+from vtwam_gym.robot import (  # noqa: E402
+    FINGER_JOINT_NAMES,
+    IMAGE_SIZE,
+    JOINT_NAMES,
+    WRIST_CAMERA,
+    RobotConfig,
+    build_robot_spec,
+)
+from vtwam_gym.sensors.xense import XenseConfig, XenseSensor, in_contact  # noqa: E402
+from vtwam_gym.viz import compose_view  # noqa: E402
+
+CONTROL_HZ = 30
+N_SUBSTEPS = 17
+PROPRIO_LAYOUT: tuple[tuple[str, int], ...] = (
+    ("tcp_pos", 3),
+    ("tcp_rot6d", 6),
+    ("gripper_opening", 1),
+    ("arm_qpos", 7),
+)
+PROPRIO_DIM = sum(n for _, n in PROPRIO_LAYOUT)
+TACTILE_SHAPE = (6, 35, 20)
+ACTION_DIM = 7
+# The home orientation: approach axis pointing down, fingers closing along world y, the wrist camera on the
+# robot side of the gripper looking forward and down.
+DOWN = np.array([[-1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0]])
+_NOMINAL_ARM_GUESS = np.array([0.0, -0.3, 0.0, 1.0, 0.0, 1.3, 3.14159])
+
+
+class VTWAMEnv(gym.Env):
+    """Base class of the six tasks.  Subclasses set the class attributes and implement the task hooks."""
+
+    metadata: ClassVar[dict] = {"render_modes": ["rgb_array"], "render_fps": CONTROL_HZ}
+
+    task_name: ClassVar[str] = ""
+    instruction: ClassVar[str] = ""
+    max_episode_steps: ClassVar[int] = 300
+    surface_task: ClassVar[bool] = True
+    disturbances: ClassVar[DisturbanceSet] = DisturbanceSet()
+    tool_body: ClassVar[str] = "tool"
+    home_tcp_pos: ClassVar[tuple[float, float, float]] = (0.45, 0.0, 0.32)
+    home_jitter: ClassVar[float] = 0.01
+    view_camera: ClassVar[str] = "scene"
+
+    def __init__(
+        self,
+        render_mode: str | None = None,
+        camera: bool = True,
+        disturbance: bool = False,
+        sensor_config: XenseConfig | None = None,
+        robot_config: RobotConfig | None = None,
+        render_size: tuple[int, int] = (320, 320),
+        **options: Any,
+    ) -> None:
+        if options:
+            raise ValueError(f"{type(self).__name__}: unknown option(s) {sorted(options)}")
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}")
+        self.render_mode = render_mode
+        self.camera = bool(camera)
+        self.disturbance = bool(disturbance)
+        self.render_size = tuple(int(x) for x in render_size)
+        self.sensor_config = sensor_config or XenseConfig()
+
+        spec = build_robot_spec(robot_config)
+        self.build_scene(spec)
+        self.model: mujoco.MjModel = spec.compile()
+        self.data = mujoco.MjData(self.model)
+        self.n_substeps = N_SUBSTEPS
+        self.dt = self.model.opt.timestep * self.n_substeps
+        self._nominal = self._snapshot_model()
+
+        self.controller = CartesianController(self.model)
+        self._arm_qadr = np.array([self.model.joint(n).qposadr[0] for n in JOINT_NAMES])
+        self._arm_dofadr = np.array([self.model.joint(n).dofadr[0] for n in JOINT_NAMES])
+        self._finger_qadr = np.array([self.model.joint(n).qposadr[0] for n in FINGER_JOINT_NAMES])
+        self._finger_dofadr = np.array([self.model.joint(n).dofadr[0] for n in FINGER_JOINT_NAMES])
+        self._tcp = self.model.site("tcp").id
+        self._tool = self.model.body(self.tool_body).id
+        self._tool_qadr = self.model.jnt_qposadr[self.model.body_jntadr[self._tool]]
+        self._tool_dofadr = self.model.jnt_dofadr[self.model.body_jntadr[self._tool]]
+        self.controller.rest_qpos = _NOMINAL_ARM_GUESS.copy()
+        self._home_q = home_joint_positions(self.controller, self.home_tcp_pos, DOWN, _NOMINAL_ARM_GUESS)
+        self.sensors = (
+            XenseSensor(self.model, "left", self.sensor_config),
+            XenseSensor(self.model, "right", self.sensor_config),
+        )
+        self._renderer: mujoco.Renderer | None = None
+        self._view_renderer: mujoco.Renderer | None = None
+
+        obs_spaces = {
+            "tactile": spaces.Box(-np.inf, np.inf, TACTILE_SHAPE, np.float32),
+            "proprio": spaces.Box(-np.inf, np.inf, (PROPRIO_DIM,), np.float32),
+        }
+        if self.camera:
+            obs_spaces = {"wrist_rgb": spaces.Box(0, 255, (IMAGE_SIZE, IMAGE_SIZE, 3), np.uint8), **obs_spaces}
+        self.observation_space = spaces.Dict(obs_spaces)
+        self.action_space = spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32)
+
+        self.plan = DisturbancePlan()
+        self.step_count = 0
+        self.episode_count = 0
+        self._tactile = np.zeros(TACTILE_SHAPE, np.float32)
+        self._last_obs: dict[str, np.ndarray] | None = None
+        self._unstable = False
+
+    # ------------------------------------------------------------ task hooks
+    def build_scene(self, spec: mujoco.MjSpec) -> None:
+        """Add the task's objects, tool and ``scene`` camera to ``spec`` (before compilation)."""
+        raise NotImplementedError
+
+    def reset_task(self, rng: np.random.Generator) -> None:
+        """Randomise the scene for a new episode (model fields and mocap poses), reset progress."""
+        raise NotImplementedError
+
+    def tool_grasp_pose(self) -> tuple[np.ndarray, np.ndarray, float]:
+        """Tool pose relative to the TCP: position (3,) [m], quaternion (4,), and grasp width [m]."""
+        raise NotImplementedError
+
+    def update_progress(self) -> None:
+        """Update the task's progress (coverage, insertion depth) from the current contacts/state."""
+        raise NotImplementedError
+
+    def score(self) -> float:
+        """The paper's metric for the episode so far: {0, 0.5, 1} for surface tasks, {0, 1} for insertion."""
+        raise NotImplementedError
+
+    def reward(self) -> float:
+        """Dense reward of the last control step (documented per task)."""
+        raise NotImplementedError
+
+    def task_info(self) -> dict[str, Any]:
+        """Task-specific info entries (``coverage`` for surface tasks, ...)."""
+        return {}
+
+    def make_expert(self, tactile_feedback: bool = True):
+        """The task's scripted expert, a callable ``expert(obs) -> action``."""
+        raise NotImplementedError
+
+    def contact_force(self) -> float:
+        """Privileged: total normal force [N] between the tool and the task object (for plots and labels)."""
+        return 0.0
+
+    # ------------------------------------------------------------- gym API
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        options = dict(options or {})
+        disturbance = options.pop("disturbance", self.disturbance)
+        if options:
+            raise ValueError(f"{type(self).__name__}.reset: unknown option(s) {sorted(options)}")
+        rng = self.np_random
+        self._restore_model()
+        mujoco.mj_resetData(self.model, self.data)
+        self.step_count = 0
+        self.episode_count += 1
+        self._unstable = False
+
+        self.reset_task(rng)
+        self.plan = draw_plan(self.disturbances, rng) if disturbance else DisturbancePlan()
+        self._apply_episode_disturbances()
+        self._place_robot_and_tool(rng)
+        for sensor in self.sensors:
+            sensor.reset(rng)
+        if self.plan.sensor_noise_mm > 0:
+            self._set_sensor_noise(self.plan.sensor_noise_mm)
+        self._settle()
+        self._read_tactile()
+        self.update_progress()
+        obs = self._observation()
+        self._last_obs = obs
+        return obs, self._info()
+
+    def step(self, action):
+        action = self._validate_action(action)
+        if self._unstable:
+            raise RuntimeError("step() called after the episode ended with physics_unstable; call reset()")
+        self._apply_action(action)
+        self._apply_step_disturbances()
+        self._simulate()
+        self.step_count += 1
+        if self._unstable:
+            info = self._info()
+            return self._last_obs, 0.0, False, True, info
+        self._read_tactile()
+        self.update_progress()
+        obs = self._observation()
+        self._last_obs = obs
+        info = self._info()
+        reward = float(self.reward())
+        terminated = bool(info["is_success"] or info["tool_dropped"])
+        return obs, reward, terminated, False, info
+
+    def render(self):
+        if self.render_mode != "rgb_array":
+            return None
+        if self._view_renderer is None:
+            h, w = self.render_size
+            self.model.vis.global_.offwidth = max(w, IMAGE_SIZE)
+            self.model.vis.global_.offheight = max(h, IMAGE_SIZE)
+            self._view_renderer = mujoco.Renderer(self.model, h, w)
+        self._view_renderer.update_scene(self.data, camera=self.view_camera)
+        scene = self._view_renderer.render()
+        return compose_view(scene, self._tactile)
+
+    def close(self) -> None:
+        for name in ("_renderer", "_view_renderer"):
+            renderer = getattr(self, name, None)
+            if renderer is not None:
+                renderer.close()
+                setattr(self, name, None)
+
+    # --------------------------------------------------------------- helpers
+    def _validate_action(self, action) -> np.ndarray:
+        arr = np.asarray(action, dtype=np.float64)
+        if arr.shape != (ACTION_DIM,):
+            raise ValueError(f"action must have shape ({ACTION_DIM},), got {arr.shape}")
+        if not np.all(np.isfinite(arr)):
+            raise ValueError(f"action must be finite, got {arr.tolist()}")
+        return np.clip(arr, -1.0, 1.0)
+
+    def _apply_action(self, action: np.ndarray) -> None:
+        lim = self.controller.limits
+        tcp = self.data.site_xpos[self._tcp]
+        q_target = self.controller.command(action[:3] * lim.max_delta_pos, action[3:6] * lim.max_delta_rot, tcp)
+        self.data.ctrl[:7] = q_target
+        self.data.ctrl[7:9] = self.gripper_target(action[6])
+
+    def gripper_target(self, command: float) -> float:
+        """Per-finger joint target [m] of gripper command ``command`` ∈ [-1, 1] (+1 closed)."""
+        stroke = self.model.actuator_ctrlrange[7, 1] * 2
+        return float((1.0 - command) / 2.0 * stroke / 2.0)
+
+    def _simulate(self) -> None:
+        model, data = self.model, self.data
+        bad_before = data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number
+        model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
+        mujoco.mj_step(model, data, self.n_substeps - 1)
+        model.opt.disableflags &= ~int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
+        mujoco.mj_step(model, data)
+        bad_after = data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number
+        if bad_after > bad_before or not (np.isfinite(data.qpos).all() and np.isfinite(data.qvel).all()):
+            self._unstable = True
+
+    def _settle(self, seconds: float = 0.25) -> None:
+        """Let the grasp and the scene come to rest before the first observation."""
+        model, data = self.model, self.data
+        model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
+        mujoco.mj_step(model, data, max(1, int(seconds / model.opt.timestep)))
+        model.opt.disableflags &= ~int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
+        mujoco.mj_step(model, data)
+        self.controller.reset(data.qpos[self._arm_qadr])
+        self.controller.rest_qpos = self._home_q.copy()
+        self.controller.q_target = data.ctrl[:7].copy()
+        self.controller.target_pos, self.controller.target_mat = self.controller.forward(self.controller.q_target)
+
+    def _place_robot_and_tool(self, rng: np.random.Generator) -> None:
+        model, data = self.model, self.data
+        jitter = rng.uniform(-self.home_jitter, self.home_jitter, 3)
+        q = home_joint_positions(self.controller, np.asarray(self.home_tcp_pos) + jitter, DOWN, self._home_q)
+        data.qpos[self._arm_qadr] = q
+        data.ctrl[:7] = q
+        rel_pos, rel_quat, width = self.tool_grasp_pose()
+        data.qpos[self._finger_qadr] = width / 2
+        data.ctrl[7:9] = 0.0  # squeeze: the finger force limit sets the grip force
+        mujoco.mj_kinematics(model, data)
+        tcp_pos = data.site_xpos[self._tcp].copy()
+        tcp_mat = data.site_xmat[self._tcp].reshape(3, 3)
+        tcp_quat = np.zeros(4)
+        mujoco.mju_mat2Quat(tcp_quat, tcp_mat.reshape(-1))
+        tool_quat = np.zeros(4)
+        mujoco.mju_mulQuat(tool_quat, tcp_quat, rel_quat)
+        data.qpos[self._tool_qadr : self._tool_qadr + 3] = tcp_pos + tcp_mat @ rel_pos
+        data.qpos[self._tool_qadr + 3 : self._tool_qadr + 7] = tool_quat
+        mujoco.mj_forward(model, data)
+
+    def _read_tactile(self) -> None:
+        left, right = (sensor.read(self.data) for sensor in self.sensors)
+        self.readings = (left, right)
+        self._tactile = np.concatenate(
+            [left.deformation.transpose(2, 0, 1), right.deformation.transpose(2, 0, 1)]
+        ).astype(np.float32)
+
+    def _observation(self) -> dict[str, np.ndarray]:
+        obs = {"tactile": self._tactile.copy(), "proprio": self.proprio()}
+        if self.camera:
+            obs = {"wrist_rgb": self.render_wrist(), **obs}
+        return obs
+
+    def proprio(self) -> np.ndarray:
+        """Proprioception (17,) float32 in :data:`PROPRIO_LAYOUT` order."""
+        data = self.data
+        mat = data.site_xmat[self._tcp].reshape(3, 3)
+        opening = data.qpos[self._finger_qadr].sum()
+        return np.concatenate(
+            [data.site_xpos[self._tcp], rotation_6d(mat), [opening], data.qpos[self._arm_qadr]]
+        ).astype(np.float32)
+
+    def render_wrist(self) -> np.ndarray:
+        """The 128×128 wrist-camera image, uint8 (128, 128, 3)."""
+        if self._renderer is None:
+            self._renderer = mujoco.Renderer(self.model, IMAGE_SIZE, IMAGE_SIZE)
+        self._renderer.update_scene(self.data, camera=WRIST_CAMERA)
+        return self._renderer.render().copy()
+
+    def _info(self) -> dict[str, Any]:
+        score = float(self.score())
+        info = {
+            "score": score,
+            "is_success": score >= 1.0,
+            "contact": in_contact(self._tactile),
+            "disturbance": self.plan.as_info(),
+            "physics_unstable": self._unstable,
+            "tool_dropped": self.tool_dropped(),
+            "contact_force": float(self.contact_force()),
+            "step": self.step_count,
+        }
+        info.update(self.task_info())
+        return info
+
+    def tool_dropped(self) -> bool:
+        """Whether the tool has left the grasp (more than 4 cm from the TCP)."""
+        return bool(np.linalg.norm(self.data.xpos[self._tool] - self.data.site_xpos[self._tcp]) > 0.04 + self._tool_reach)
+
+    @property
+    def _tool_reach(self) -> float:
+        return float(np.linalg.norm(self.tool_grasp_pose()[0]))
+
+    # ----------------------------------------------------------- disturbances
+    def _snapshot_model(self) -> dict[str, np.ndarray]:
+        """Copies of the model fields that resets and disturbances change, to restore them each episode."""
+        m = self.model
+        return {
+            "geom_friction": m.geom_friction.copy(),
+            "geom_solref": m.geom_solref.copy(),
+            "geom_size": m.geom_size.copy(),
+            "geom_pos": m.geom_pos.copy(),
+            "geom_rgba": m.geom_rgba.copy(),
+            "body_pos": m.body_pos.copy(),
+            "body_quat": m.body_quat.copy(),
+        }
+
+    def _restore_model(self) -> None:
+        for name, value in self._nominal.items():
+            getattr(self.model, name)[:] = value
+        for sensor in self.sensors:
+            sensor.config = self.sensor_config
+
+    def _apply_episode_disturbances(self) -> None:
+        plan, spec = self.plan, self.disturbances
+        gids = [self.model.geom(name).id for name in spec.contact_geoms]
+        if plan.friction_scale != 1.0:
+            self.model.geom_friction[gids, 0] *= plan.friction_scale
+        if plan.softness_scale != 1.0:
+            self.model.geom_solref[gids, 0] *= plan.softness_scale
+        self._shift_origin = None
+        if plan.shift_body is not None:
+            mocap = self.model.body(plan.shift_body).mocapid[0]
+            if mocap < 0:
+                raise ValueError(f"disturbance shift body {plan.shift_body!r} is not a mocap body")
+            self._shift_mocap = mocap
+
+    def _set_sensor_noise(self, noise_mm: float) -> None:
+        noisy = self.sensor_config.with_imperfections(noise_std_mm=noise_mm, gain_std=0.05, bias_std_mm=0.2 * noise_mm)
+        for sensor in self.sensors:
+            sensor.config = noisy
+
+    def _apply_step_disturbances(self) -> None:
+        plan, data = self.plan, self.data
+        if plan.shift_body is not None:
+            if self._shift_origin is None:
+                self._shift_origin = data.mocap_pos[self._shift_mocap].copy()
+            frac = plan.shift_fraction(self.step_count)
+            data.mocap_pos[self._shift_mocap] = self._shift_origin + frac * np.asarray(plan.shift_offset)
+            if frac > 0:
+                plan.applied["shift_started"] = True
+        if plan.push_body is not None:
+            body = self.model.body(plan.push_body).id
+            active = plan.push_active(self.step_count)
+            data.xfrc_applied[body, :3] = plan.push_force if active else 0.0
+            if active:
+                plan.applied["push_started"] = True
+
+    # -------------------------------------------------------------- utilities
+    def privileged_state(self) -> dict[str, np.ndarray]:
+        """Simulator state a critic or an expert may use (not part of the observation)."""
+        data = self.data
+        return {
+            "tool_pos": data.xpos[self._tool].copy(),
+            "tool_quat": data.xquat[self._tool].copy(),
+            "tcp_pos": data.site_xpos[self._tcp].copy(),
+            "contact_force": np.array([self.contact_force()]),
+        }

@@ -1,0 +1,344 @@
+"""VTWAM/WipeVase-v0: wipe a band on the shoulder of a curved vase with a hand-held sponge.
+
+Scene: a vase (an ellipsoid body, semi-axes R, R, C) stands on a support plate (a mocap body, so it can
+move).  The target band is a latitude band of the vase's upper half facing the robot, split into
+``N_AZ × N_EL`` cells, each drawn as a dirt patch that disappears when wiped.  The sponge — a handle box
+plus a rounded foam head — starts held between the pads **by friction**.
+
+Hidden parameter: the support height varies by ±15 mm per episode (and the vase's size a little), which a
+128×128 wrist camera cannot resolve to the millimetre a gentle wipe needs; with ``disturbance=True`` the
+support plate also drops 10–30 mm at a random moment during the wipe (the paper's experiment), breaking
+contact.
+
+Score (the paper's metric): a cell is wiped when the sponge head touches the vase within
+``WIPE_RADIUS`` of the cell's centre with a normal force of at least ``MIN_WIPE_FORCE``.  Coverage = wiped
+fraction; score 1 if every cell is wiped, 0.5 if more than half, else 0.
+
+Dense reward per step: ``+1`` per newly wiped cell (normalised by the number of cells) ``+ 0.05`` when the
+sponge–vase normal force is inside the gentle band [1, 12] N ``− 0.01 × max(0, F − 12)`` for pressing too
+hard.
+
+Expert (:class:`WipeVaseExpert`): knows the vase's position and shape (visible), assumes the nominal support
+height, and regulates the contact force it measures with the sensors: the vertical load on the tool shows
+up as signed shear along the fingers, ``F ≈ −k_taxel · Σ dx`` over both pads (tared before contact).  It
+descends until it feels contact, follows a serpentine over the band with force regulation, and when contact
+is lost (the support dropped) it stops and searches downward until it touches again.  With
+``tactile_feedback=False`` it runs the same path open loop at the nominal height.
+"""
+
+from __future__ import annotations
+
+import math
+
+import mujoco
+import numpy as np
+
+from vtwam_gym.disturbances import DisturbanceSet, ShiftSpec
+from vtwam_gym.env import VTWAMEnv
+from vtwam_gym.scene import add_free_tool, add_geom, add_scene_camera, set_geom_size
+
+N_AZ, N_EL = 5, 2
+BAND_AZ = (math.radians(150.0), math.radians(210.0))  # facing the robot (−x)
+BAND_EL = (math.radians(45.0), math.radians(70.0))
+WIPE_RADIUS = 0.014
+MIN_WIPE_FORCE = 1.0
+GENTLE_FORCE = (1.0, 12.0)
+NOMINAL = {"radius": 0.07, "half_height": 0.055, "support_top": 0.13, "x": 0.50, "y": 0.0}
+HEAD_RADIUS = 0.016  # the sponge head is a foam ball [m]
+HEAD_OFFSET = 0.05  # head centre below the TCP along the approach axis [m]
+HANDLE_HALF = (0.012, 0.015, 0.028)  # handle half sizes: gripper x, grasp width / 2, along approach
+
+
+class WipeVaseEnv(VTWAMEnv):
+    task_name = "WipeVase"
+    instruction = "wipe the band on the vase with the sponge"
+    max_episode_steps = 300
+    surface_task = True
+    home_tcp_pos = (0.42, 0.0, 0.36)
+    disturbances = DisturbanceSet(
+        shift=ShiftSpec(body="support", direction=(0.0, 0.0, -1.0), magnitude=(0.010, 0.030),
+                        window=(55, 110), duration_steps=6),
+        p_shift=1.0,
+        contact_geoms=("vase", "sponge_head"),
+        friction_scale=(0.6, 1.4),
+        p_friction=0.5,
+        softness_scale=(1.0, 2.0),
+        p_softness=0.3,
+        sensor_noise_mm=(0.005, 0.02),
+        p_sensor=0.5,
+    )
+
+    # ----------------------------------------------------------------- scene
+    def build_scene(self, spec: mujoco.MjSpec) -> None:
+        support = spec.worldbody.add_body()
+        support.name = "support"
+        support.mocap = True
+        support.pos = [NOMINAL["x"], NOMINAL["y"], NOMINAL["support_top"]]
+        add_geom(support, "support_plate", type="box", size=[0.09, 0.09, 0.008], pos=[0, 0, -0.008],
+                 rgba=[0.45, 0.35, 0.28, 1])
+        add_geom(support, "support_post", type="cylinder", size=[0.02, 0.5], pos=[0, 0, -0.516],
+                 rgba=[0.3, 0.3, 0.32, 1], contype=0, conaffinity=0)
+        add_geom(support, "vase", type="ellipsoid",
+                 size=[NOMINAL["radius"], NOMINAL["radius"], NOMINAL["half_height"]],
+                 pos=[0, 0, NOMINAL["half_height"] * 0.97], rgba=[0.30, 0.52, 0.72, 1],
+                 friction=[0.4, 0.005, 0.0001], solref=[0.01, 1.0], condim=3)
+        for i in range(N_AZ * N_EL):
+            add_geom(support, f"dirt{i}", type="ellipsoid", size=[0.009, 0.009, 0.0015],
+                     rgba=[0.45, 0.30, 0.12, 1], contype=0, conaffinity=0, group=1)
+        tool = add_free_tool(spec)
+        add_geom(tool, "sponge_handle", type="box", size=list(HANDLE_HALF), mass=0.03,
+                 rgba=[0.9, 0.75, 0.2, 1], friction=[1.0, 0.01, 0.0005], condim=6)
+        add_geom(tool, "sponge_head", type="sphere", size=[HEAD_RADIUS], pos=[0, 0, HEAD_OFFSET],
+                 mass=0.01, rgba=[0.95, 0.85, 0.35, 1], friction=[0.4, 0.005, 0.0001], condim=3,
+                 solref=[0.012, 1.0], solimp=[0.7, 0.95, 0.004, 0.5, 2])
+        add_scene_camera(spec, pos=[0.78, -0.42, 0.46], target=[0.48, 0.0, 0.25])
+
+    def tool_grasp_pose(self):
+        return np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]), 2 * HANDLE_HALF[1]
+
+    # ---------------------------------------------------------------- reset
+    def reset_task(self, rng: np.random.Generator) -> None:
+        m = self.model
+        radius = NOMINAL["radius"] + rng.uniform(-0.004, 0.004)
+        half_height = NOMINAL["half_height"] + rng.uniform(-0.004, 0.004)
+        top = NOMINAL["support_top"] + rng.uniform(-0.015, 0.015)
+        x = NOMINAL["x"] + rng.uniform(-0.015, 0.015)
+        y = NOMINAL["y"] + rng.uniform(-0.015, 0.015)
+        self.vase_shape = (radius, half_height)
+        vase = m.geom("vase").id
+        set_geom_size(m, vase, [radius, radius, half_height])
+        m.geom_pos[vase] = [0.0, 0.0, half_height * 0.97]
+        support = m.body("support").mocapid[0]
+        self.data.mocap_pos[support] = [x, y, top]
+        self._support_mocap = support
+        self.cells_local = self._cell_centres(radius, half_height)
+        for i, p in enumerate(self.cells_local):
+            gid = m.geom(f"dirt{i}").id
+            normal = _ellipsoid_normal(p - m.geom_pos[vase], radius, half_height)
+            m.geom_pos[gid] = p + 0.0004 * normal
+            m.geom_quat[gid] = _quat_z_to(normal)
+        self._dirt = np.array([m.geom(f"dirt{i}").id for i in range(N_AZ * N_EL)])
+        self.wiped = np.zeros(N_AZ * N_EL, bool)
+        self._new_cells = 0
+        self._vase = vase
+        self._head = m.geom("sponge_head").id
+
+    def _cell_centres(self, radius: float, half_height: float) -> np.ndarray:
+        """Cell centres (N, 3) in the support frame, on the ellipsoid surface."""
+        az = np.linspace(*BAND_AZ, N_AZ)
+        el = np.linspace(*BAND_EL, N_EL)
+        centre_z = half_height * 0.97
+        pts = [
+            (radius * math.cos(e) * math.cos(a), radius * math.cos(e) * math.sin(a), centre_z + half_height * math.sin(e))
+            for e in el
+            for a in az
+        ]
+        return np.array(pts)
+
+    # ------------------------------------------------------------- progress
+    def _head_vase_contacts(self) -> list[tuple[np.ndarray, float]]:
+        """(world position, normal force [N]) of each sponge-head/vase contact."""
+        out = []
+        data = self.data
+        if data.ncon == 0:
+            return out
+        geoms = data.contact.geom
+        hits = np.flatnonzero(
+            ((geoms[:, 0] == self._head) & (geoms[:, 1] == self._vase))
+            | ((geoms[:, 1] == self._head) & (geoms[:, 0] == self._vase))
+        )
+        for c in hits:
+            adr = data.contact.efc_address[c]
+            if adr >= 0:
+                out.append((data.contact.pos[c].copy(), float(data.efc_force[adr])))
+        return out
+
+    def contact_force(self) -> float:
+        return sum(f for _, f in self._head_vase_contacts())
+
+    def update_progress(self) -> None:
+        before = int(self.wiped.sum())
+        support_pos = self.data.mocap_pos[self._support_mocap]
+        cells_world = self.cells_local + support_pos
+        for pos, force in self._head_vase_contacts():
+            if force >= MIN_WIPE_FORCE:
+                self.wiped |= np.linalg.norm(cells_world - pos, axis=1) < WIPE_RADIUS
+        self._new_cells = int(self.wiped.sum()) - before
+        self.model.geom_rgba[self._dirt[self.wiped], 3] = 0.0
+
+    @property
+    def coverage(self) -> float:
+        return float(self.wiped.mean())
+
+    def score(self) -> float:
+        return surface_score(self.coverage)
+
+    def reward(self) -> float:
+        force = self.contact_force()
+        gentle = GENTLE_FORCE[0] <= force <= GENTLE_FORCE[1]
+        return self._new_cells / len(self.wiped) + 0.05 * gentle - 0.01 * max(0.0, force - GENTLE_FORCE[1])
+
+    def task_info(self) -> dict:
+        return {"coverage": self.coverage}
+
+    def privileged_state(self) -> dict[str, np.ndarray]:
+        state = super().privileged_state()
+        state["support_pos"] = self.data.mocap_pos[self._support_mocap].copy()
+        state["vase_shape"] = np.array(self.vase_shape)
+        state["wiped"] = self.wiped.astype(np.float32)
+        return state
+
+    def make_expert(self, tactile_feedback: bool = True) -> WipeVaseExpert:
+        return WipeVaseExpert(self, tactile_feedback=tactile_feedback)
+
+
+def surface_score(coverage: float) -> float:
+    """The paper's surface-task metric: 1 if the whole target is done, 0.5 if more than half, else 0."""
+    if coverage >= 1.0 - 1e-9:
+        return 1.0
+    if coverage > 0.5:
+        return 0.5
+    return 0.0
+
+
+def _ellipsoid_normal(p: np.ndarray, radius: float, half_height: float) -> np.ndarray:
+    n = np.array([p[0] / radius**2, p[1] / radius**2, p[2] / half_height**2])
+    return n / np.linalg.norm(n)
+
+
+def _quat_z_to(direction: np.ndarray) -> np.ndarray:
+    """Quaternion rotating +z onto ``direction``."""
+    quat = np.zeros(4)
+    mujoco.mju_quatZ2Vec(quat, np.asarray(direction, float))
+    return quat
+
+
+class WipeVaseExpert:
+    """Tactile-reactive wiping expert for :class:`WipeVaseEnv` (see the module docstring).
+
+    The plan is one stroke per band row; for each stroke the expert moves above its start, descends until
+    it feels contact, wipes along it under force regulation, and lifts off.  Call it with each observation;
+    it notices a new episode from the environment's episode counter.
+    """
+
+    target_force = 3.0  # N, vertical load on the tool while wiping
+    contact_on = 0.8  # N, contact detected above this
+    contact_off = 0.3  # N, contact considered lost below this
+    force_gain = 0.0005  # m of height correction per N of force error, per step
+    open_loop_press = 0.004  # m the open-loop plan commands into the nominal surface
+    path_speed = 0.003  # m per step along a stroke
+    hover = 0.02  # m above the planned contact height when moving between strokes
+
+    def __init__(self, env: WipeVaseEnv, tactile_feedback: bool = True) -> None:
+        self.env = env.unwrapped
+        self.tactile_feedback = tactile_feedback
+        self._episode = -1
+
+    # ------------------------------------------------------------ planning
+    def _start_episode(self) -> None:
+        env = self.env
+        self._episode = env.episode_count
+        support = env.privileged_state()["support_pos"].copy()
+        support[2] = NOMINAL["support_top"]  # the support height is the hidden parameter
+        self.strokes = self._plan_strokes(support, *env.vase_shape)
+        self.stroke = 0
+        self.k = 0
+        self.offset = self.hover
+        self.phase = "transfer"
+        self.lost_steps = 0
+        self.tare: float | None = None
+        self.taxel_k = env.sensor_config.taxel_shear_stiffness
+
+    def _plan_strokes(self, support: np.ndarray, radius: float, half_height: float) -> list[np.ndarray]:
+        """One array (N, 3) of TCP positions per band row, at which the head just touches the vase."""
+        centre = support + np.array([0.0, 0.0, half_height * 0.97])
+        strokes = []
+        for row, el in enumerate(np.linspace(*BAND_EL, N_EL)):
+            az = np.linspace(BAND_AZ[0] - math.radians(12), BAND_AZ[1] + math.radians(12), 64)
+            az = az if row % 2 == 0 else az[::-1]
+            surface = centre + np.stack(
+                [radius * math.cos(el) * np.cos(az), radius * math.cos(el) * np.sin(az),
+                 np.full_like(az, half_height * math.sin(el))], axis=1)
+            normals = np.stack([_ellipsoid_normal(p - centre, radius, half_height) for p in surface])
+            tcp = surface + HEAD_RADIUS * normals + np.array([0.0, 0.0, HEAD_OFFSET])
+            strokes.append(_resample(tcp, self.path_speed))
+        return strokes
+
+    # ------------------------------------------------------------ feedback
+    def measured_force(self, tactile: np.ndarray) -> float:
+        """Vertical load on the tool [N] from the signed shear along both fingers (pad x points down)."""
+        return float(-(tactile[0].sum() + tactile[3].sum()) * self.taxel_k)
+
+    def __call__(self, obs) -> np.ndarray:
+        env = self.env
+        if self._episode != env.episode_count:
+            self._start_episode()
+        force_raw = self.measured_force(obs["tactile"])
+        if self.tare is None:
+            self.tare = force_raw  # the tool's weight, felt before any contact
+        force = force_raw - self.tare
+        target = self._step_plan(force, env.controller.target_pos)
+        # Commands are relative to the controller's commanded pose, so force regulation acts on it directly.
+        delta = (target - env.controller.target_pos) / env.controller.limits.max_delta_pos
+        return np.concatenate([np.clip(delta, -1, 1), _rotation_hold(env), [1.0]]).astype(np.float32)
+
+    def _step_plan(self, force: float, commanded: np.ndarray) -> np.ndarray:
+        """Advance the state machine by one step and return the TCP target (3,) [m]."""
+        if self.stroke >= len(self.strokes):
+            last = self.strokes[-1][-1]
+            return last + np.array([0.0, 0.0, 0.06])
+        stroke = self.strokes[self.stroke]
+        waypoint = stroke[min(self.k, len(stroke) - 1)]
+        if self.phase == "transfer":
+            hover = waypoint + np.array([0.0, 0.0, self.hover])
+            if np.linalg.norm(commanded[:2] - hover[:2]) > 0.003:
+                # Move sideways at the higher of the two heights, so the tool never sweeps into the vase.
+                return np.array([hover[0], hover[1], max(hover[2], commanded[2])])
+            self.offset = self.hover
+            self.phase = "descend"
+        if self.phase == "descend":
+            self.offset -= 0.002
+            touched = force > self.contact_on if self.tactile_feedback else self.offset <= -self.open_loop_press
+            if touched:
+                self.phase = "wipe"
+        elif self.phase == "wipe":
+            self._wipe_step(force)
+            if self.k >= len(stroke):
+                self.phase = "lift"
+        elif self.phase == "lift":
+            self.offset += 0.004
+            waypoint = stroke[-1]
+            if self.offset >= self.hover:
+                self.stroke += 1
+                self.k = 0
+                self.phase = "transfer"
+        return waypoint + np.array([0.0, 0.0, self.offset])
+
+    def _wipe_step(self, force: float) -> None:
+        if not self.tactile_feedback:
+            self.k += 1
+            return
+        self.lost_steps = self.lost_steps + 1 if force < self.contact_off else 0
+        if self.lost_steps >= 3:
+            # Contact lost (the support dropped): hold the stroke position and search downward.
+            self.offset -= 0.0025
+            return
+        self.offset -= float(np.clip(self.force_gain * (self.target_force - force), -0.002, 0.002))
+        self.k += 1
+
+
+def _resample(points: np.ndarray, spacing: float) -> np.ndarray:
+    """Resample a polyline (N, 3) at constant arc-length ``spacing`` [m]."""
+    seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    arc = np.concatenate([[0.0], np.cumsum(seg)])
+    samples = np.arange(0.0, arc[-1] + 1e-9, spacing)
+    return np.stack([np.interp(samples, arc, points[:, i]) for i in range(3)], axis=1)
+
+
+def _rotation_hold(env: VTWAMEnv) -> np.ndarray:
+    """Action components that keep the commanded orientation at the home orientation (pointing down)."""
+    from vtwam_gym.control import _rotation_error
+    from vtwam_gym.env import DOWN
+
+    err = _rotation_error(DOWN, env.controller.target_mat)
+    return np.clip(err / env.controller.limits.max_delta_rot, -1, 1)
