@@ -63,7 +63,7 @@ class VTWAMConfig:
     visual_latent_channels: int = 4
     visual_vae_hidden: int = 32
     visual_downsample: int = 8  # image_size / latent side
-    visual_patch: int = 4  # latent patch side -> one token
+    visual_patch: int = 2  # latent patch side -> one token (2: 64 tokens per 128 x 128 frame)
     # tactile tokenizer
     tactile_latent_channels: int = 4
     tactile_vae_hidden: int = 32

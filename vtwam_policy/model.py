@@ -31,7 +31,7 @@ from vtwam_policy.flow import (
     timestep_embedding,
     velocity_target,
 )
-from vtwam_policy.mot import AttentionProbe, MoTBackbone, build_attention_mask
+from vtwam_policy.mot import AttentionProbe, MoTBackbone, TimeEmbedding, build_attention_mask
 from vtwam_policy.tokenizers import (
     TactileVAE,
     VisualVAE,
@@ -47,6 +47,15 @@ CONFIG_FILE = "config.json"
 WEIGHTS_FILE = "model.safetensors"
 NORMALIZATION_KEYS = ("proprio", "action", "tactile")
 STD_FLOOR = 1e-2  # in each channel's own units: keeps near-constant channels from exploding
+
+
+@dataclass
+class PrefixCache:
+    """Keys/values of cached clean tokens, per layer (B, H, N_prefix, Dh), and their positions
+    in the full token order."""
+
+    key_values: list[tuple[torch.Tensor, torch.Tensor]]
+    columns: tuple[int, ...]
 
 
 @dataclass(frozen=True)
@@ -73,8 +82,8 @@ class _OutputHead(nn.Module):
         self.modulation = nn.Sequential(nn.SiLU(), nn.Linear(time_embed_dim, 2 * width))
         self.project = nn.Linear(width, out_dim)
 
-    def forward(self, x: torch.Tensor, time_embedding: torch.Tensor) -> torch.Tensor:
-        shift, scale = self.modulation(time_embedding).chunk(2, dim=-1)
+    def forward(self, x: torch.Tensor, time_embedding: TimeEmbedding) -> torch.Tensor:
+        shift, scale = time_embedding.apply(self.modulation).chunk(2, dim=-1)
         return self.project(self.norm(x) * (1 + scale) + shift)
 
 
@@ -171,6 +180,7 @@ class VTWAM(nn.Module):
         )
 
         layout = self.layout
+        self._index_cache: dict = {}
         self.register_buffer(
             "attention_mask",
             build_attention_mask(
@@ -324,97 +334,133 @@ class VTWAM(nn.Module):
         return context, valid
 
     # --------------------------------------------------------------------------- denoiser
-    def _embed(self, tokens: dict[str, torch.Tensor], times: dict[str, torch.Tensor]):
-        streams, time_embeddings = {}, {}
+    def _embed(
+        self,
+        tokens: dict[str, torch.Tensor],
+        times: dict[str, torch.Tensor],
+        starts: dict[str, int] | None = None,
+    ) -> tuple[dict[str, torch.Tensor], dict[str, TimeEmbedding]]:
+        """Token projections + positions per stream (a stream may start ``starts[m]`` tokens into
+        its modality), and time embeddings computed once per distinct flow time (see
+        :class:`~vtwam_policy.mot.TimeEmbedding`)."""
+        starts = starts or {}
+        streams = {}
         for name, value in tokens.items():
-            positions = self.position_embeddings[name][:, : value.shape[1]]
+            start = starts.get(name, 0)
+            positions = self.position_embeddings[name][:, start : start + value.shape[1]]
             streams[name] = self.input_projections[name](value) + positions
-            time_embeddings[name] = self.time_mlp(timestep_embedding(times[name], self.config.time_embed_dim))
-        return streams, time_embeddings
-
-    def _probe(self, query_names: list[str], prefix_length: int) -> AttentionProbe:
-        """AVTAG's index sets, read off the attention mask's first action row (all action rows
-        share it): visual and tactile key columns the action may attend to."""
-        layout = self.layout
-        action_row_full = layout.n_visual + layout.n_tactile
-        visible = self.attention_mask[action_row_full]
-        visual_columns = torch.nonzero(visible[: layout.n_visual]).flatten()
-        tactile_columns = (
-            torch.nonzero(visible[layout.n_visual : action_row_full]).flatten() + layout.n_visual
-        )
-        if "visual" not in query_names:  # visual-cache: keys = [anchor prefix; tactile; action]
-            shift = layout.n_visual - prefix_length
-            tactile_columns = tactile_columns - shift
-        sizes = {"visual": layout.n_visual, "tactile": layout.n_tactile}
-        action_start = sum(sizes[name] for name in query_names if name != "action")
-        action_rows = torch.arange(action_start, action_start + layout.n_action, device=visible.device)
-        return AttentionProbe(action_rows, visual_columns, tactile_columns)
-
-    def _query_mask(self, query_names: list[str], prefix_length: int) -> torch.Tensor:
-        """Rows/columns of the full mask for the given query streams (and an anchor prefix)."""
-        layout = self.layout
-        ranges = {
-            "visual": range(0, layout.n_visual),
-            "tactile": range(layout.n_visual, layout.n_visual + layout.n_tactile),
-            "action": range(layout.n_visual + layout.n_tactile, layout.total),
+        names = list(tokens)
+        flat = torch.cat([times[name].reshape(-1) for name in names])
+        distinct, inverse = torch.unique(flat, return_inverse=True)
+        table = self.time_mlp(timestep_embedding(distinct, self.config.time_embed_dim))
+        pieces = inverse.split([times[name].numel() for name in names])
+        embeddings = {
+            name: TimeEmbedding(table, piece.reshape(times[name].shape))
+            for name, piece in zip(names, pieces, strict=True)
         }
-        rows = [i for name in query_names for i in ranges[name]]
-        columns = list(range(prefix_length)) + rows
-        if prefix_length and any(c >= layout.n_first_visual for c in columns[:prefix_length]):
-            raise ValueError("the cached prefix can only hold first-frame visual tokens")
-        index = torch.tensor(rows, device=self.attention_mask.device)
-        return self.attention_mask[index][:, torch.tensor(columns, device=self.attention_mask.device)]
+        return streams, embeddings
+
+    def _full_indices(self, tokens: dict[str, torch.Tensor], starts: dict[str, int]) -> tuple[int, ...]:
+        """Positions of the given streams' tokens in the full ``[visual; tactile; action]`` order."""
+        layout = self.layout
+        base = {"visual": 0, "tactile": layout.n_visual, "action": layout.n_visual + layout.n_tactile}
+        indices: list[int] = []
+        for name in self.backbone.modalities:
+            if name in tokens:
+                first = base[name] + starts.get(name, 0)
+                indices += range(first, first + tokens[name].shape[1])
+        return tuple(indices)
+
+    def _mask_and_probe(
+        self, query_rows: tuple[int, ...], key_columns: tuple[int, ...]
+    ) -> tuple[torch.Tensor, AttentionProbe | None]:
+        """The attention mask restricted to the given query rows / key columns (full-order
+        indices), and AVTAG's index sets read off it: action query rows and the visual and
+        tactile key columns the action may attend to. Memoised: both depend on the layout only."""
+        cache_key = (query_rows, key_columns, self.attention_mask.device)
+        if cache_key not in self._index_cache:
+            device = self.attention_mask.device
+            rows = torch.tensor(query_rows, device=device)
+            mask = self.attention_mask[rows][:, torch.tensor(key_columns, device=device)]
+            layout = self.layout
+            first_action = layout.n_visual + layout.n_tactile
+            action_rows = [i for i, row in enumerate(query_rows) if row >= first_action]
+            probe = None
+            if action_rows:
+                visible = self.attention_mask[first_action]
+                visual = [k for k, c in enumerate(key_columns) if c < layout.n_visual and visible[c]]
+                tactile = [
+                    k for k, c in enumerate(key_columns) if layout.n_visual <= c < first_action and visible[c]
+                ]
+                probe = AttentionProbe(
+                    *(
+                        torch.tensor(x, dtype=torch.long, device=device)
+                        for x in (action_rows, visual, tactile)
+                    )
+                )
+            self._index_cache[cache_key] = (mask, probe)
+        return self._index_cache[cache_key]
 
     def predict_velocity(
         self,
         tokens: dict[str, torch.Tensor],
         times: dict[str, torch.Tensor],
-        context: torch.Tensor,
+        context: torch.Tensor | list,
         context_valid: torch.Tensor,
-        prefix_key_values: list[tuple[torch.Tensor, torch.Tensor]] | None = None,
-        prefix_length: int = 0,
+        prefix: PrefixCache | None = None,
+        starts: dict[str, int] | None = None,
         with_attention_stats: bool = False,
     ) -> dict[str, torch.Tensor]:
         """One pass of the denoiser.
 
-        tokens: modality -> latent tokens (B, N_m, D_m) in token space (clean conditioning tokens
-        included at their positions); times: modality -> per-token flow time (B, N_m);
-        prefix_key_values / prefix_length: cached keys/values of the first ``prefix_length`` visual
-        tokens, when ``tokens`` has no ``visual`` entry. Returns modality -> velocity (B, N_m, D_m),
-        plus ``p_v``, ``p_t`` (B, S_a) when ``with_attention_stats``.
+        tokens: modality -> latent tokens (B, N_m, D_m) in token space; by default a stream holds
+        its whole modality (clean conditioning tokens included), or it starts ``starts[m]`` tokens
+        in. times: modality -> per-token flow time (B, N_m). prefix: cached keys/values of clean
+        conditioning tokens (:meth:`encode_prefix`) that the streams then leave out. context:
+        :meth:`encode_context`'s output or ``self.backbone.context_key_values`` of it (to reuse it
+        across denoising steps). Returns modality -> velocity (B, N_m, D_m), plus ``p_v``, ``p_t``
+        (B, S_a) when ``with_attention_stats`` and actions are among the streams.
         """
+        starts = starts or {}
         query_names = [m for m in self.backbone.modalities if m in tokens]
-        streams, time_embeddings = self._embed(tokens, times)
-        mask = self._query_mask(query_names, prefix_length)
-        probe = (
-            self._probe(query_names, prefix_length) if with_attention_stats and "action" in tokens else None
-        )
+        query_rows = self._full_indices(tokens, starts)
+        prefix_columns = prefix.columns if prefix is not None else ()
+        mask, probe = self._mask_and_probe(query_rows, prefix_columns + query_rows)
+        streams, time_embeddings = self._embed(tokens, times, starts)
         output = self.backbone(
             streams,
             time_embeddings,
             context,
             context_valid,
             mask,
-            prefix_key_values=prefix_key_values,
-            probe=probe,
+            prefix_key_values=prefix.key_values if prefix is not None else None,
+            probe=probe if with_attention_stats else None,
         )
         velocities = {m: self.output_heads[m](output.tokens[m], time_embeddings[m]) for m in query_names}
-        if probe is not None:
+        if with_attention_stats and probe is not None:
             velocities["p_v"], velocities["p_t"] = output.p_visual, output.p_tactile
         return velocities
 
-    def encode_anchor_cache(
-        self, anchor_tokens: torch.Tensor, context: torch.Tensor, context_valid: torch.Tensor
-    ) -> list[tuple[torch.Tensor, torch.Tensor]]:
-        """Per-layer keys/values of the clean first-frame visual tokens (B, P_v, D_v).
+    def encode_prefix(
+        self, clean_tokens: dict[str, torch.Tensor], context: torch.Tensor | list, context_valid: torch.Tensor
+    ) -> PrefixCache:
+        """Per-layer keys/values of clean conditioning tokens at the start of their modality:
+        the visual anchor (B, P_v, D_v) and, if given, the current tactile frame (B, P_t, D_t).
 
-        Exact because the mask lets first-frame tokens attend only to the first frame."""
-        times = torch.zeros(anchor_tokens.shape[:2], device=anchor_tokens.device)
-        streams, time_embeddings = self._embed({"visual": anchor_tokens}, {"visual": times})
-        n = anchor_tokens.shape[1]
-        mask = self.attention_mask[:n, :n]
+        Exact because the mask lets these tokens attend only to the anchor and themselves, never
+        to the tokens being denoised; visual-cache inference computes them once per chunk."""
+        times = {
+            name: torch.zeros(value.shape[:2], device=value.device) for name, value in clean_tokens.items()
+        }
+        columns = self._full_indices(clean_tokens, {})
+        mask, _ = self._mask_and_probe(columns, columns)
+        outside = torch.ones(self.layout.total, dtype=torch.bool, device=mask.device)
+        outside[list(columns)] = False
+        if bool(self.attention_mask[list(columns)][:, outside].any()):
+            raise ValueError("the prefix tokens attend to tokens outside the prefix; they cannot be cached")
+        streams, time_embeddings = self._embed(clean_tokens, times)
         output = self.backbone(streams, time_embeddings, context, context_valid, mask, record_key_values=True)
-        return output.layer_key_values
+        return PrefixCache(output.layer_key_values, columns)
 
     # ------------------------------------------------------------------------------ training
     def _frame_validity(
@@ -567,9 +613,10 @@ class VTWAM(nn.Module):
         observation: TensorDict [B] with ``wrist_rgb`` (B, 128, 128, 3) uint8, ``tactile``
         (B, 6, 35, 20) mm (not for ``fastwam``), ``proprio`` (B, 17), optional
         ``instruction_tokens`` (B, L).
-        mode: ``visual_cache`` (anchor keys/values computed once; only tactile and action tokens
-        are denoised) or ``joint`` (future vision denoised too; not for... every variant supports
-        it). ``sym`` lets tactile/action attend to future vision, so it supports ``joint`` only.
+        mode: ``visual_cache`` (keys/values of the clean visual anchor and current tactile frame
+        computed once; only future tactile and action tokens are denoised) or ``joint`` (every
+        token passes through the model at every step and future vision is denoised too).
+        ``sym`` lets tactile/action attend to future vision, so it supports ``joint`` only.
         Noise is drawn tactile first, then action, then (joint mode) vision, so both modes see the
         same tactile/action noise from the same generator.
 
@@ -605,17 +652,21 @@ class VTWAM(nn.Module):
             shape = (batch, layout.n_visual - layout.n_first_visual, self.visual_token_dim)
             noisy["visual"] = torch.randn(shape, generator=generator, device=device)
 
-        query_names = [m for m in self.backbone.modalities if mode == "joint" or m != "visual"]
-        prefix = self.encode_anchor_cache(anchor, context, context_valid) if mode == "visual_cache" else None
-        prefix_length = layout.n_first_visual if prefix is not None else 0
+        context = self.backbone.context_key_values(context)  # constant over the denoising steps
+        if mode == "visual_cache":  # clean tokens: keys/values once, then only noisy streams
+            prefix = self.encode_prefix(clean, context, context_valid)
+            in_streams, starts = {}, {"tactile": layout.n_first_tactile}
+        else:
+            prefix, in_streams, starts = None, clean, {}
+        query_names = [m for m in self.backbone.modalities if m in noisy or m in in_streams]
         schedule = euler_times(steps)
         stats: dict[str, torch.Tensor] = {}
         for step, (t_now, t_next) in enumerate(zip(schedule[:-1], schedule[1:], strict=True)):
             tokens, times = {}, {}
             for name in query_names:
-                parts = [p for p in (clean.get(name), noisy.get(name)) if p is not None]
+                parts = [p for p in (in_streams.get(name), noisy.get(name)) if p is not None]
                 tokens[name] = torch.cat(parts, dim=1)
-                n_clean = clean[name].shape[1] if name in clean else 0
+                n_clean = in_streams[name].shape[1] if name in in_streams else 0
                 times[name] = torch.cat(
                     [
                         torch.zeros(batch, n_clean, device=device),
@@ -625,10 +676,10 @@ class VTWAM(nn.Module):
                 )
             last = step == steps - 1
             velocities = self.predict_velocity(
-                tokens, times, context, context_valid, prefix, prefix_length, with_attention_stats=last
+                tokens, times, context, context_valid, prefix, starts, with_attention_stats=last
             )
             for name in noisy:
-                n_clean = clean[name].shape[1] if name in clean else 0
+                n_clean = in_streams[name].shape[1] if name in in_streams else 0
                 noisy[name] = noisy[name] + (t_next - t_now) * velocities[name][:, n_clean:]
             if last:
                 stats = {"p_v": velocities["p_v"], "p_t": velocities["p_t"]}

@@ -124,7 +124,6 @@ class ExpertLayer(nn.Module):
         num_heads: int,
         head_dim: int,
         context_width: int,
-        time_embed_dim: int,
     ):
         super().__init__()
         attention_width = num_heads * head_dim
@@ -137,11 +136,12 @@ class ExpertLayer(nn.Module):
         self.cross_key_value = nn.Linear(context_width, 2 * attention_width)
         self.cross_out = nn.Linear(attention_width, width)
         self.ffn_norm = nn.LayerNorm(width, elementwise_affine=False, eps=1e-6)
-        self.ffn = nn.Sequential(
-            nn.Linear(width, ffn_width), nn.GELU(approximate="tanh"), nn.Linear(ffn_width, width)
-        )
-        # adaLN: shift/scale/gate for attention and for the FFN, from the per-token flow time.
-        self.modulation = nn.Sequential(nn.SiLU(), nn.Linear(time_embed_dim, 6 * width))
+        self.ffn = nn.Sequential(nn.Linear(width, ffn_width), nn.GELU(), nn.Linear(ffn_width, width))
+
+    def context_key_value(self, context: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Cross-attention keys/values of the context (B, L, context_width) -> 2 x (B, H, L, Dh)."""
+        key, value = self.cross_key_value(context).chunk(2, dim=-1)
+        return _heads(key, self.num_heads), _heads(value, self.num_heads)
 
     def project_qkv(self, x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor):
         """x: (B, N, width) -> q, k, v: (B, H, N, Dh)."""
@@ -156,16 +156,32 @@ class ExpertLayer(nn.Module):
         shift_ffn: torch.Tensor,
         scale_ffn: torch.Tensor,
         gate_ffn: torch.Tensor,
-        context: torch.Tensor,
+        context_key_value: tuple[torch.Tensor, torch.Tensor],
         context_mask: torch.Tensor,
     ) -> torch.Tensor:
         """Residual updates after the joint attention: attention output, cross-attention, FFN."""
         x = x + gate_attention * self.attention_out(attended)
         query = _heads(self.cross_query(self.cross_norm(x)), self.num_heads)
-        key, value = (_heads(part, self.num_heads) for part in self.cross_key_value(context).chunk(2, dim=-1))
+        key, value = context_key_value
         cross = F.scaled_dot_product_attention(query, key, value, attn_mask=context_mask)
         x = x + self.cross_out(_merge_heads(cross))
         return x + gate_ffn * self.ffn(_modulate(self.ffn_norm(x), shift_ffn, scale_ffn))
+
+
+@dataclass
+class TimeEmbedding:
+    """Per-token time embeddings stored once per distinct flow time.
+
+    All tokens of a stream share at most a few times (0 for clean conditioning, the sample's t
+    for the rest), so time-conditioned maps run on ``table`` (K, D) and are gathered to tokens
+    through ``index`` (B, N): the same values as a per-token map, at a fraction of the work."""
+
+    table: torch.Tensor
+    index: torch.Tensor
+
+    def apply(self, module: nn.Module) -> torch.Tensor:
+        """``module`` applied per token: (B, N, out) from (K, out)."""
+        return module(self.table)[self.index]
 
 
 @dataclass
@@ -188,7 +204,11 @@ class BackboneOutput:
 
 class MoTBackbone(nn.Module):
     """Stack of MoT layers. ``experts`` maps modality -> (width, ffn_width); present modalities
-    are always concatenated in the order visual, tactile, action."""
+    are always concatenated in the order visual, tactile, action.
+
+    Each expert's adaLN modulation for all layers comes from one linear map of the time
+    embedding (the same parameters as one map per layer, in one call: inference on a CPU is
+    bound by the number of small kernels, not by their size)."""
 
     def __init__(
         self,
@@ -205,21 +225,34 @@ class MoTBackbone(nn.Module):
             raise ValueError(f"unknown expert modalities: {sorted(unknown)}")
         self.modalities = [m for m in MODALITIES if m in experts]
         self.num_heads = num_heads
+        self.depth = depth
         self.layers = nn.ModuleList(
             nn.ModuleDict(
                 {
-                    name: ExpertLayer(width, ffn_width, num_heads, head_dim, context_width, time_embed_dim)
+                    name: ExpertLayer(width, ffn_width, num_heads, head_dim, context_width)
                     for name, (width, ffn_width) in experts.items()
                 }
             )
             for _ in range(depth)
         )
+        # adaLN: per layer shift/scale/gate for attention and for the FFN, from the flow time.
+        self.modulations = nn.ModuleDict(
+            {
+                name: nn.Sequential(nn.SiLU(), nn.Linear(time_embed_dim, depth * 6 * width))
+                for name, (width, _) in experts.items()
+            }
+        )
+
+    def context_key_values(self, context: torch.Tensor) -> list[dict[str, tuple[torch.Tensor, torch.Tensor]]]:
+        """Per layer and expert, the cross-attention keys/values of the context (B, L, width_c).
+        Constant while denoising one chunk, so inference computes them once."""
+        return [{name: layer[name].context_key_value(context) for name in layer} for layer in self.layers]
 
     def forward(
         self,
         streams: dict[str, torch.Tensor],
-        time_embeddings: dict[str, torch.Tensor],
-        context: torch.Tensor,
+        time_embeddings: dict[str, TimeEmbedding],
+        context: torch.Tensor | list[dict[str, tuple[torch.Tensor, torch.Tensor]]],
         context_valid: torch.Tensor,
         mask: torch.Tensor,
         prefix_key_values: list[tuple[torch.Tensor, torch.Tensor]] | None = None,
@@ -228,26 +261,30 @@ class MoTBackbone(nn.Module):
     ) -> BackboneOutput:
         """Run all layers.
 
-        streams: modality -> (B, N_m, width_m); time_embeddings: modality -> (B, N_m, time_dim);
-        context: (B, L, context_width) with context_valid (B, L) bool; mask: (N_q, N_prefix + N_q)
-        bool, True = may attend, rows in stream order, columns = [prefix keys; stream keys];
-        prefix_key_values: per layer (k, v), each (B, H, N_prefix, Dh), keys computed earlier and
-        reused (visual-cache inference); record_key_values: also return every layer's (k, v) of
-        the streams; probe: collect AVTAG's relative attention (p_v, p_t) per layer.
+        streams: modality -> (B, N_m, width_m); time_embeddings: modality -> per-token time embedding;
+        context: (B, L, context_width), or its :meth:`context_key_values`, with context_valid
+        (B, L) bool; mask: (N_q, N_prefix + N_q) bool, True = may attend, rows in stream order,
+        columns = [prefix keys; stream keys]; prefix_key_values: per layer (k, v), each
+        (B, H, N_prefix, Dh), keys computed earlier and reused (visual-cache inference);
+        record_key_values: also return every layer's (k, v) of the streams; probe: collect
+        AVTAG's relative attention (p_v, p_t) per layer.
         """
         names = [m for m in self.modalities if m in streams]
         sizes = [streams[m].shape[1] for m in names]
         context_mask = context_valid[:, None, None, :]
+        cross = self.context_key_values(context) if isinstance(context, torch.Tensor) else context
+        modulations = {
+            name: time_embeddings[name].apply(self.modulations[name]).chunk(6 * self.depth, dim=-1)
+            for name in names
+        }
         hidden = dict(streams)
         recorded: list[tuple[torch.Tensor, torch.Tensor]] = []
         relative: list[tuple[torch.Tensor, torch.Tensor]] = []
         for index, layer in enumerate(self.layers):
-            queries, keys, values, modulations = [], [], [], {}
+            queries, keys, values = [], [], []
             for name in names:
-                expert = layer[name]
-                modulations[name] = expert.modulation(time_embeddings[name]).chunk(6, dim=-1)
-                shift, scale = modulations[name][:2]
-                q, k, v = expert.project_qkv(hidden[name], shift, scale)
+                shift, scale = modulations[name][6 * index : 6 * index + 2]
+                q, k, v = layer[name].project_qkv(hidden[name], shift, scale)
                 queries.append(q)
                 keys.append(k)
                 values.append(v)
@@ -270,9 +307,18 @@ class MoTBackbone(nn.Module):
                 )
             attended = _merge_heads(F.scaled_dot_product_attention(query, key, value, attn_mask=mask))
             for name, piece in zip(names, attended.split(sizes, dim=1), strict=True):
-                _, _, gate_attention, shift_ffn, scale_ffn, gate_ffn = modulations[name]
+                gate_attention, shift_ffn, scale_ffn, gate_ffn = modulations[name][
+                    6 * index + 2 : 6 * index + 6
+                ]
                 hidden[name] = layer[name].finish(
-                    hidden[name], piece, gate_attention, shift_ffn, scale_ffn, gate_ffn, context, context_mask
+                    hidden[name],
+                    piece,
+                    gate_attention,
+                    shift_ffn,
+                    scale_ffn,
+                    gate_ffn,
+                    cross[index][name],
+                    context_mask,
                 )
         output = BackboneOutput(tokens=hidden, layer_key_values=recorded if record_key_values else None)
         if relative:
