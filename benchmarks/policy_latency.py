@@ -123,6 +123,7 @@ def main() -> None:
         "platform": platform.platform(),
         "processor": platform.processor() or platform.machine(),
         "cpu_cores": os.cpu_count(),
+        "load_average_1min_at_end": None,
         "torch_threads": torch.get_num_threads(),
         "torch": torch.__version__,
         "preset": "tiny",
@@ -131,6 +132,7 @@ def main() -> None:
         "latency_visual_cache": cache,
         "latency_joint": joint,
         "speedup_joint_over_visual_cache": speedup,
+        "speedup_from_min_latencies": joint["min_ms"] / cache["min_ms"],
         "targets": {
             "visual_cache_ms_max": LATENCY_TARGET_MS,
             "speedup_min": SPEEDUP_TARGET,
@@ -143,6 +145,8 @@ def main() -> None:
             "paper": parameter_counts(paper) | {"note": "visual_vae: Wan2.2 VAE, loaded separately"},
         },
     }
+    # Shared machines: the load says how much of the spread is other processes.
+    report["load_average_1min_at_end"] = os.getloadavg()[0]
     text = json.dumps(report, indent=2)
     print(text)
     if args.out:

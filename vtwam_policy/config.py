@@ -73,8 +73,10 @@ class VTWAMConfig:
     num_heads: int = 4
     head_dim: int = 16
     visual_expert: ExpertConfig = field(default_factory=lambda: ExpertConfig(128, 512))
-    tactile_expert: ExpertConfig = field(default_factory=lambda: ExpertConfig(64, 256))
-    action_expert: ExpertConfig = field(default_factory=lambda: ExpertConfig(64, 256))
+    # tiny: touch and action experts are slim (FFN 2x width) because they alone run at every
+    # denoising step of visual-cache control; the visual expert is wider, as Wan2.2-5B is.
+    tactile_expert: ExpertConfig = field(default_factory=lambda: ExpertConfig(64, 128))
+    action_expert: ExpertConfig = field(default_factory=lambda: ExpertConfig(64, 128))
     context_width: int = 64
     time_embed_dim: int = 64
     # language
