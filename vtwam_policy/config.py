@@ -69,7 +69,7 @@ class VTWAMConfig:
     tactile_vae_hidden: int = 32
     tactile_patch: tuple[int, int] = (3, 3)  # patch over the (9, 5) latent grid, padded
     # backbone
-    depth: int = 4
+    depth: int = 3
     num_heads: int = 4
     head_dim: int = 16
     visual_expert: ExpertConfig = field(default_factory=lambda: ExpertConfig(128, 512))
