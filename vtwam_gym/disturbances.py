@@ -96,6 +96,7 @@ class DisturbancePlan:
     softness_scale: float = 1.0
     sensor_noise_mm: float = 0.0
     applied: dict = field(default_factory=dict)
+    _info_cache: dict | None = field(default=None, repr=False, compare=False)
 
     @property
     def any(self) -> bool:
@@ -118,12 +119,13 @@ class DisturbancePlan:
 
     def as_info(self) -> dict:
         """The plan as a JSON-friendly dict, plus the events applied so far."""
-        info = {k: v for k, v in asdict(self).items() if k != "applied"}
-        info["shift_offset"] = [float(x) for x in self.shift_offset]
-        info["push_force"] = [float(x) for x in self.push_force]
-        info["active"] = self.any
-        info.update(self.applied)
-        return info
+        if self._info_cache is None:
+            info = {k: v for k, v in asdict(self).items() if k not in ("applied", "_info_cache")}
+            info["shift_offset"] = [float(x) for x in self.shift_offset]
+            info["push_force"] = [float(x) for x in self.push_force]
+            info["active"] = self.any
+            self._info_cache = info
+        return {**self._info_cache, **self.applied}
 
 
 def draw_plan(spec: DisturbanceSet, rng: np.random.Generator) -> DisturbancePlan:

@@ -79,8 +79,8 @@ class RobotConfig:
     taxel_pitch: float = 0.0008
     pad_thickness: float = 0.003
     pad_friction: tuple[float, float, float] = (1.2, 0.01, 0.0005)
-    pad_solref: tuple[float, float] = (0.008, 1.0)
-    pad_solimp: tuple[float, float, float, float, float] = (0.6, 0.97, 0.003, 0.5, 2.0)
+    pad_solref: tuple[float, float] = (0.004, 1.0)
+    pad_solimp: tuple[float, float, float, float, float] = (0.9, 0.97, 0.002, 0.5, 2.0)
     finger_length: float = 0.045
     timestep: float = 1.0 / 510.0
 
@@ -208,7 +208,7 @@ def robot_xml(cfg: RobotConfig | None = None) -> str:
           noslip_iterations="0"/>
   <visual>
     <global offwidth="{IMAGE_SIZE}" offheight="{IMAGE_SIZE}"/>
-    <quality shadowsize="0" offsamples="0"/>
+    <quality shadowsize="0" offsamples="0" numslices="12" numstacks="8"/>
     <map znear="0.01"/>
   </visual>
   <asset>

@@ -29,7 +29,7 @@ def _draw_line(img: np.ndarray, r0: float, c0: float, r1: float, c1: float, colo
     img[rows, cols] = color
 
 
-def tactile_panel(field: np.ndarray, cell_px: int = 6, dz_max_mm: float = 1.5,
+def tactile_panel(field: np.ndarray, cell_px: int = 6, dz_max_mm: float = 1.0,
                   shear_px_per_mm: float = 12.0, stride: int = 3) -> np.ndarray:
     """Render one pad's deformation field ``field`` (3, rows, cols) [mm] as an RGB image.
 

@@ -126,6 +126,16 @@ class ElastomerFilter:
         return self.basis_r @ (self.filter * spectrum) @ self.basis_c.T
 
 
+def _central_gradient(field: np.ndarray, spacing: float) -> np.ndarray:
+    """Gradient (rows, cols, 2) of ``field`` (rows, cols) by central differences, zero beyond the border
+    (the gel is clamped there)."""
+    padded = np.pad(field, 1)
+    grad = np.empty(field.shape + (2,))
+    grad[..., 0] = padded[2:, 1:-1] - padded[:-2, 1:-1]
+    grad[..., 1] = padded[1:-1, 2:] - padded[1:-1, :-2]
+    return grad / (2.0 * spacing)
+
+
 def _dirichlet_sine_basis(n: int) -> tuple[np.ndarray, np.ndarray]:
     """Orthonormal eigenvectors (n, n) and eigenvalues (n,) of the 1-D Dirichlet Laplacian −∂² (unit grid)."""
     k = np.arange(1, n + 1)
@@ -205,40 +215,41 @@ class XenseSensor:
     # ---------------------------------------------------------------- reading
     def pad_wrench(self, data: mujoco.MjData) -> np.ndarray:
         """Total force and moment (6,) [N, N·m] that touching objects exert on the pad, pad frame, about its centre."""
-        frame_pos = data.site_xpos[self.frame_site]
-        frame_mat = data.site_xmat[self.frame_site].reshape(3, 3)
-        force = np.zeros(3)
-        moment = np.zeros(3)
         if data.ncon == 0:
             return np.zeros(6)
         contacts = data.contact
         geom = contacts.geom
         on_pad = np.flatnonzero((geom[:, 0] == self.pad_geom) | (geom[:, 1] == self.pad_geom))
-        for c in on_pad:
-            local = self._contact_force(data, c)
-            if local is None:
-                continue
-            frame = contacts.frame[c].reshape(3, 3)  # rows: normal, tangent1, tangent2 (world)
-            world = frame.T @ local
-            # Contact normal points from geom1 to geom2; the force acts on geom2 along +normal.
-            if geom[c, 0] == self.pad_geom:
-                world = -world
-            force += world
-            moment += np.cross(contacts.pos[c] - frame_pos, world)
+        on_pad = on_pad[contacts.efc_address[on_pad] >= 0]  # skip excluded / inactive contacts
+        if on_pad.size == 0:
+            return np.zeros(6)
+        local = self._contact_frame_forces(data, on_pad)
+        frames = contacts.frame[on_pad].reshape(-1, 3, 3)  # rows: normal, tangent1, tangent2 (world)
+        world = np.einsum("nij,ni->nj", frames, local)
+        # The contact normal points from geom1 to geom2 and the force acts on geom2 along +normal.
+        world *= np.where(geom[on_pad, 0] == self.pad_geom, -1.0, 1.0)[:, None]
+        frame_pos = data.site_xpos[self.frame_site]
+        frame_mat = data.site_xmat[self.frame_site].reshape(3, 3)
+        force = world.sum(axis=0)
+        moment = np.cross(contacts.pos[on_pad] - frame_pos, world).sum(axis=0)
         return np.concatenate([frame_mat.T @ force, frame_mat.T @ moment])
 
-    def _contact_force(self, data: mujoco.MjData, c: int) -> np.ndarray | None:
-        contact = data.contact
-        if contact.efc_address[c] < 0:  # excluded or inactive contact
-            return None
+    def _contact_frame_forces(self, data: mujoco.MjData, contact_ids: np.ndarray) -> np.ndarray:
+        """Normal and two tangential forces (n, 3) [N] of the given contacts, in their contact frames."""
+        out = np.zeros((len(contact_ids), 3))
         if self._elliptic:
-            adr = contact.efc_address[c]
-            dim = contact.dim[c]
-            out = np.zeros(3)
-            out[: min(dim, 3)] = data.efc_force[adr : adr + min(dim, 3)]
+            # With elliptic cones efc_force holds the contact-frame forces directly: normal first.
+            adr = data.contact.efc_address[contact_ids]
+            dim = data.contact.dim[contact_ids]
+            out[:, 0] = data.efc_force[adr]
+            has_friction = dim >= 3
+            out[has_friction, 1] = data.efc_force[adr[has_friction] + 1]
+            out[has_friction, 2] = data.efc_force[adr[has_friction] + 2]
             return out
-        mujoco.mj_contactForce(self.model, data, c, self._force6)
-        return self._force6[:3].copy()
+        for row, c in enumerate(contact_ids):
+            mujoco.mj_contactForce(self.model, data, int(c), self._force6)
+            out[row] = self._force6[:3]
+        return out
 
     def raw_depth_mm(self, data: mujoco.MjData) -> np.ndarray:
         """MuJoCo's raw penetration depth (rows, cols) [mm], clipped at the gel thickness."""
@@ -254,8 +265,7 @@ class XenseSensor:
         if not depth.any():
             return XenseReading.zeros(cfg.rows, cfg.cols)
         dz = np.clip(self._filter(depth), 0.0, cfg.gel_thickness_mm)
-        grad_r, grad_c = np.gradient(dz, cfg.pitch_mm)
-        bulge = -cfg.poisson_ratio * cfg.gel_thickness_mm * np.stack([grad_r, grad_c], axis=-1)
+        bulge = -cfg.poisson_ratio * cfg.gel_thickness_mm * _central_gradient(dz, cfg.pitch_mm)
         weights = dz / dz.sum()
         normal_force = max(wrench[2], 0.0)
         force = np.concatenate(

@@ -46,7 +46,7 @@ GENTLE_FORCE = (1.0, 12.0)
 NOMINAL = {"radius": 0.07, "half_height": 0.055, "support_top": 0.13, "x": 0.50, "y": 0.0}
 HEAD_RADIUS = 0.016  # the sponge head is a foam ball [m]
 HEAD_OFFSET = 0.05  # head centre below the TCP along the approach axis [m]
-HANDLE_HALF = (0.012, 0.015, 0.028)  # handle half sizes: gripper x, grasp width / 2, along approach
+HANDLE_RADIUS, HANDLE_HALF_LENGTH = 0.012, 0.018  # round handle along the approach axis [m]
 
 
 class WipeVaseEnv(VTWAMEnv):
@@ -57,7 +57,7 @@ class WipeVaseEnv(VTWAMEnv):
     home_tcp_pos = (0.42, 0.0, 0.36)
     disturbances = DisturbanceSet(
         shift=ShiftSpec(body="support", direction=(0.0, 0.0, -1.0), magnitude=(0.010, 0.030),
-                        window=(55, 110), duration_steps=6),
+                        window=(45, 80), duration_steps=6),
         p_shift=1.0,
         contact_geoms=("vase", "sponge_head"),
         friction_scale=(0.6, 1.4),
@@ -82,11 +82,14 @@ class WipeVaseEnv(VTWAMEnv):
                  size=[NOMINAL["radius"], NOMINAL["radius"], NOMINAL["half_height"]],
                  pos=[0, 0, NOMINAL["half_height"] * 0.97], rgba=[0.30, 0.52, 0.72, 1],
                  friction=[0.4, 0.005, 0.0001], solref=[0.01, 1.0], condim=3)
-        for i in range(N_AZ * N_EL):
-            add_geom(support, f"dirt{i}", type="ellipsoid", size=[0.009, 0.009, 0.0015],
+        # Dirt patches start at their nominal cells: a geom built at its body's origin would be compiled as
+        # "same frame" and ignore the per-episode positions set in reset_task.
+        nominal_cells = self._cell_centres(NOMINAL["radius"], NOMINAL["half_height"])
+        for i, cell in enumerate(nominal_cells):
+            add_geom(support, f"dirt{i}", type="ellipsoid", size=[0.009, 0.009, 0.001], pos=list(cell),
                      rgba=[0.45, 0.30, 0.12, 1], contype=0, conaffinity=0, group=1)
         tool = add_free_tool(spec)
-        add_geom(tool, "sponge_handle", type="box", size=list(HANDLE_HALF), mass=0.03,
+        add_geom(tool, "sponge_handle", type="capsule", size=[HANDLE_RADIUS, HANDLE_HALF_LENGTH], mass=0.03,
                  rgba=[0.9, 0.75, 0.2, 1], friction=[1.0, 0.01, 0.0005], condim=6)
         add_geom(tool, "sponge_head", type="sphere", size=[HEAD_RADIUS], pos=[0, 0, HEAD_OFFSET],
                  mass=0.01, rgba=[0.95, 0.85, 0.35, 1], friction=[0.4, 0.005, 0.0001], condim=3,
@@ -94,7 +97,7 @@ class WipeVaseEnv(VTWAMEnv):
         add_scene_camera(spec, pos=[0.78, -0.42, 0.46], target=[0.48, 0.0, 0.25])
 
     def tool_grasp_pose(self):
-        return np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]), 2 * HANDLE_HALF[1]
+        return np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]), 2 * HANDLE_RADIUS
 
     # ---------------------------------------------------------------- reset
     def reset_task(self, rng: np.random.Generator) -> None:
@@ -115,7 +118,7 @@ class WipeVaseEnv(VTWAMEnv):
         for i, p in enumerate(self.cells_local):
             gid = m.geom(f"dirt{i}").id
             normal = _ellipsoid_normal(p - m.geom_pos[vase], radius, half_height)
-            m.geom_pos[gid] = p + 0.0004 * normal
+            m.geom_pos[gid] = p + 0.0006 * normal
             m.geom_quat[gid] = _quat_z_to(normal)
         self._dirt = np.array([m.geom(f"dirt{i}").id for i in range(N_AZ * N_EL)])
         self.wiped = np.zeros(N_AZ * N_EL, bool)
@@ -254,7 +257,7 @@ class WipeVaseExpert:
         centre = support + np.array([0.0, 0.0, half_height * 0.97])
         strokes = []
         for row, el in enumerate(np.linspace(*BAND_EL, N_EL)):
-            az = np.linspace(BAND_AZ[0] - math.radians(12), BAND_AZ[1] + math.radians(12), 64)
+            az = np.linspace(BAND_AZ[0] - math.radians(14), BAND_AZ[1] + math.radians(14), 64)
             az = az if row % 2 == 0 else az[::-1]
             surface = centre + np.stack(
                 [radius * math.cos(el) * np.cos(az), radius * math.cos(el) * np.sin(az),
@@ -277,12 +280,12 @@ class WipeVaseExpert:
         if self.tare is None:
             self.tare = force_raw  # the tool's weight, felt before any contact
         force = force_raw - self.tare
-        target = self._step_plan(force, env.controller.target_pos)
+        target = self._step_plan(force, env.controller.target_pos, obs["proprio"][:3].astype(float))
         # Commands are relative to the controller's commanded pose, so force regulation acts on it directly.
         delta = (target - env.controller.target_pos) / env.controller.limits.max_delta_pos
         return np.concatenate([np.clip(delta, -1, 1), _rotation_hold(env), [1.0]]).astype(np.float32)
 
-    def _step_plan(self, force: float, commanded: np.ndarray) -> np.ndarray:
+    def _step_plan(self, force: float, commanded: np.ndarray, measured: np.ndarray) -> np.ndarray:
         """Advance the state machine by one step and return the TCP target (3,) [m]."""
         if self.stroke >= len(self.strokes):
             last = self.strokes[-1][-1]
@@ -303,7 +306,8 @@ class WipeVaseExpert:
                 self.phase = "wipe"
         elif self.phase == "wipe":
             self._wipe_step(force)
-            if self.k >= len(stroke):
+            # Lift off only once the arm has caught up with the end of the stroke (it lags the command).
+            if self.k >= len(stroke) and np.linalg.norm((measured - commanded)[:2]) < 0.002:
                 self.phase = "lift"
         elif self.phase == "lift":
             self.offset += 0.004
@@ -316,7 +320,7 @@ class WipeVaseExpert:
 
     def _wipe_step(self, force: float) -> None:
         if not self.tactile_feedback:
-            self.k += 1
+            self.k = min(self.k + 1, len(self.strokes[self.stroke]))
             return
         self.lost_steps = self.lost_steps + 1 if force < self.contact_off else 0
         if self.lost_steps >= 3:
@@ -324,7 +328,7 @@ class WipeVaseExpert:
             self.offset -= 0.0025
             return
         self.offset -= float(np.clip(self.force_gain * (self.target_force - force), -0.002, 0.002))
-        self.k += 1
+        self.k = min(self.k + 1, len(self.strokes[self.stroke]))
 
 
 def _resample(points: np.ndarray, spacing: float) -> np.ndarray:
