@@ -57,6 +57,11 @@ ACTION_DIM = 7
 # The home orientation: approach axis pointing down, fingers closing along world y, the wrist camera on the
 # robot side of the gripper looking forward and down.
 DOWN = np.array([[-1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0]])
+_DIVERGENCE_WARNINGS = (
+    mujoco.mjtWarning.mjWARN_BADQPOS,
+    mujoco.mjtWarning.mjWARN_BADQVEL,
+    mujoco.mjtWarning.mjWARN_BADQACC,
+)
 _NOMINAL_ARM_GUESS = np.array([0.0, -0.3, 0.0, 1.0, 0.0, 1.3, 3.14159])
 
 
@@ -265,14 +270,18 @@ class VTWAMEnv(gym.Env):
 
     def _simulate(self) -> None:
         model, data = self.model, self.data
-        bad_before = data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number
+        bad_before = self._instability_warnings()
         model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
         mujoco.mj_step(model, data, self.n_substeps - 1)
         model.opt.disableflags &= ~int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
         mujoco.mj_step(model, data)
-        bad_after = data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number
-        if bad_after > bad_before or not (np.isfinite(data.qpos).all() and np.isfinite(data.qvel).all()):
+        if self._instability_warnings() > bad_before or not (np.isfinite(data.qpos).all() and np.isfinite(data.qvel).all()):
             self._unstable = True
+
+    def _instability_warnings(self) -> int:
+        """Count of MuJoCo's divergence warnings (it resets the state itself when one fires)."""
+        w = self.data.warning
+        return int(sum(w[k].number for k in _DIVERGENCE_WARNINGS))
 
     def _settle(self, seconds: float = 0.25) -> None:
         """Let the grasp and the scene come to rest before the first observation."""

@@ -1,0 +1,160 @@
+"""The environment contract of DESIGN.md, checked on every registered task (parametrised over TASKS)."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import vtwam_gym
+from vtwam_gym.env import PROPRIO_DIM, TACTILE_SHAPE
+
+TASKS = list(vtwam_gym.TASKS)
+
+
+@pytest.fixture(scope="module", params=TASKS)
+def env(request):
+    env = gym.make(request.param)
+    yield env
+    env.close()
+
+
+def test_registered_ids():
+    assert all(t.startswith("VTWAM/") and t.endswith("-v0") for t in TASKS)
+    assert vtwam_gym.task_id("WipeVase") == "VTWAM/WipeVase-v0"
+    with pytest.raises(ValueError, match="unknown task"):
+        vtwam_gym.task_id("NoSuchTask")
+
+
+def test_spaces_and_metadata(env):
+    u = env.unwrapped
+    assert u.metadata["render_fps"] == 30
+    assert abs(u.model.opt.timestep * u.n_substeps - 1 / 30) < 1e-9
+    space = env.observation_space
+    assert space["wrist_rgb"].shape == (128, 128, 3) and space["wrist_rgb"].dtype == np.uint8
+    assert space["tactile"].shape == TACTILE_SHAPE and space["tactile"].dtype == np.float32
+    assert space["proprio"].shape == (PROPRIO_DIM,)
+    assert env.action_space.shape == (7,)
+    assert np.all(env.action_space.low == -1) and np.all(env.action_space.high == 1)
+    assert u.model.camera("wrist").id >= 0
+    assert isinstance(u.instruction, str) and u.instruction
+
+
+def test_reset_step_info_keys(env):
+    obs, info = env.reset(seed=3)
+    assert env.observation_space.contains(obs)
+    obs, reward, terminated, truncated, info = env.step(np.zeros(7, np.float32))
+    assert env.observation_space.contains(obs)
+    assert isinstance(reward, float)
+    for key in ("score", "is_success", "contact", "disturbance", "physics_unstable"):
+        assert key in info
+    assert info["score"] in (0.0, 0.5, 1.0)
+    assert info["is_success"] == (info["score"] == 1.0)
+    if env.unwrapped.surface_task:
+        assert 0.0 <= info["coverage"] <= 1.0
+    else:
+        assert info["score"] in (0.0, 1.0)
+
+
+def test_same_seed_same_observations_with_disturbances(env):
+    env_id = env.spec.id
+    a = gym.make(env_id, disturbance=True)
+    b = gym.make(env_id, disturbance=True)
+    rng = np.random.default_rng(0)
+    actions = rng.uniform(-1, 1, (25, 7)).astype(np.float32)
+    oa, ia = a.reset(seed=11)
+    ob, ib = b.reset(seed=11)
+    assert ia["disturbance"] == ib["disturbance"]
+    for action in actions:
+        for key in oa:
+            np.testing.assert_array_equal(oa[key], ob[key])
+        oa, *_ = a.step(action)
+        ob, *_ = b.step(action)
+    a.close()
+    b.close()
+
+
+def test_different_seeds_differ(env):
+    o1, _ = env.reset(seed=1)
+    o2, _ = env.reset(seed=2)
+    assert not np.array_equal(o1["proprio"], o2["proprio"])
+
+
+@pytest.mark.parametrize("bad", [np.zeros(6), np.zeros((7, 1)), np.full(7, np.nan), np.array([0, 0, np.inf, 0, 0, 0, 0])])
+def test_bad_actions_raise_value_error(env, bad):
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="action"):
+        env.step(bad)
+
+
+def test_unknown_options_raise_value_error(env):
+    with pytest.raises(ValueError, match="unknown option"):
+        gym.make(env.spec.id, no_such_option=1)
+    with pytest.raises(ValueError, match="unknown option"):
+        env.reset(seed=0, options={"colour": "red"})
+
+
+def test_camera_off_drops_wrist_rgb(env):
+    fast = gym.make(env.spec.id, camera=False)
+    obs, _ = fast.reset(seed=0)
+    assert "wrist_rgb" not in obs and set(obs) == {"tactile", "proprio"}
+    fast.close()
+
+
+def test_render_rgb_array_shows_scene_and_tactile(env):
+    viewer = gym.make(env.spec.id, render_mode="rgb_array")
+    viewer.reset(seed=0)
+    frame = viewer.render()
+    assert frame.dtype == np.uint8 and frame.ndim == 3
+    assert frame.shape[1] > frame.shape[0]  # the tactile panels sit beside the scene view
+    assert frame.std() > 5
+    viewer.close()
+
+
+def test_unstable_physics_truncates_without_nan(env):
+    obs, _ = env.reset(seed=0)
+    u = env.unwrapped
+    u.data.qvel[:] = 1e12  # provoke a blow-up
+    obs2, reward, terminated, truncated, info = env.step(np.zeros(7, np.float32))
+    assert truncated and info["physics_unstable"]
+    for value in obs2.values():
+        assert np.all(np.isfinite(value))
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step(np.zeros(7, np.float32))
+    env.reset(seed=0)
+
+
+def test_tool_is_held_by_friction_not_welded(env):
+    u = env.unwrapped
+    assert u.model.body_jntnum[u._tool] == 1  # a free joint
+    assert u.model.neq == 0 or not any(
+        u.model.body(u.model.eq_obj1id[i]).id == u._tool for i in range(u.model.neq)
+    )
+    obs, _ = env.reset(seed=0)
+    assert obs["tactile"][2].max() > 0.05 and obs["tactile"][5].max() > 0.05  # both pads feel the grasp
+
+
+def test_held_tool_survives_shaking(env):
+    env.reset(seed=0)
+    u = env.unwrapped
+    start = u.data.xpos[u._tool] - u.data.site_xpos[u._tcp]
+    for k in range(40):
+        action = np.zeros(7, np.float32)
+        action[k % 3] = 1.0 if (k // 3) % 2 == 0 else -1.0  # ±5 mm jerks on each axis
+        action[6] = 1.0
+        _, _, terminated, truncated, info = env.step(action)
+        assert not info["tool_dropped"]
+    end = u.data.xpos[u._tool] - u.data.site_xpos[u._tcp]
+    assert np.linalg.norm(end - start) < 0.005
+
+
+def test_gymnasium_env_checker(env):
+    from gymnasium.utils.env_checker import check_env
+
+    check_env(env.unwrapped, skip_render_check=True)
+
+
+def test_sb3_env_checker(env):
+    from stable_baselines3.common.env_checker import check_env
+
+    check_env(env.unwrapped, warn=True)
