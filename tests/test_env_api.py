@@ -80,7 +80,10 @@ def test_different_seeds_differ(env):
     assert not np.array_equal(o1["proprio"], o2["proprio"])
 
 
-@pytest.mark.parametrize("bad", [np.zeros(6), np.zeros((7, 1)), np.full(7, np.nan), np.array([0, 0, np.inf, 0, 0, 0, 0])])
+BAD_ACTIONS = [np.zeros(6), np.zeros((7, 1)), np.full(7, np.nan), np.array([0, 0, np.inf, 0, 0, 0, 0])]
+
+
+@pytest.mark.parametrize("bad", BAD_ACTIONS)
 def test_bad_actions_raise_value_error(env, bad):
     env.reset(seed=0)
     with pytest.raises(ValueError, match="action"):

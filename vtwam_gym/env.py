@@ -275,7 +275,8 @@ class VTWAMEnv(gym.Env):
         mujoco.mj_step(model, data, self.n_substeps - 1)
         model.opt.disableflags &= ~int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
         mujoco.mj_step(model, data)
-        if self._instability_warnings() > bad_before or not (np.isfinite(data.qpos).all() and np.isfinite(data.qvel).all()):
+        finite = np.isfinite(data.qpos).all() and np.isfinite(data.qvel).all()
+        if self._instability_warnings() > bad_before or not finite:
             self._unstable = True
 
     def _instability_warnings(self) -> int:
@@ -361,7 +362,8 @@ class VTWAMEnv(gym.Env):
 
     def tool_dropped(self) -> bool:
         """Whether the tool has left the grasp (more than 4 cm from the TCP)."""
-        return bool(np.linalg.norm(self.data.xpos[self._tool] - self.data.site_xpos[self._tcp]) > 0.04 + self._tool_reach)
+        distance = np.linalg.norm(self.data.xpos[self._tool] - self.data.site_xpos[self._tcp])
+        return bool(distance > 0.04 + self._tool_reach)
 
     @property
     def _tool_reach(self) -> float:
@@ -432,3 +434,12 @@ class VTWAMEnv(gym.Env):
             "tcp_pos": data.site_xpos[self._tcp].copy(),
             "contact_force": np.array([self.contact_force()]),
         }
+
+
+def surface_score(coverage: float) -> float:
+    """The paper's surface-task metric: 1 if the whole target is done, 0.5 if more than half, else 0."""
+    if coverage >= 1.0 - 1e-9:
+        return 1.0
+    if coverage > 0.5:
+        return 0.5
+    return 0.0

@@ -258,16 +258,15 @@ def robot_xml(cfg: RobotConfig | None = None) -> str:
 </mujoco>"""
 
 
-# Position-servo gains per joint (N·m/rad, N·m·s/rad): stiff enough that a 1 cm Cartesian step settles to
-# well under 1 mm, soft enough that pressing a held tool builds force gradually (impedance-like behaviour).
+# Position-servo stiffness per joint [N·m/rad], critically damped (dampratio 1): stiff enough that a 1 cm
+# Cartesian step settles to well under 1 mm, soft enough that pressing a held tool builds force gradually.
 ARM_KP: tuple[float, ...] = (3000.0, 3000.0, 2500.0, 2500.0, 1500.0, 1200.0, 800.0)
-ARM_KV: tuple[float, ...] = (150.0, 150.0, 120.0, 120.0, 60.0, 40.0, 25.0)
 ARM_TORQUE_LIMIT: tuple[float, ...] = (50.0, 50.0, 32.0, 32.0, 32.0, 20.0, 20.0)
 
 
 def _arm_actuators_xml() -> str:
     rows = []
-    for name, kp, kv, tau in zip(JOINT_NAMES, ARM_KP, ARM_KV, ARM_TORQUE_LIMIT, strict=True):
+    for name, kp, tau in zip(JOINT_NAMES, ARM_KP, ARM_TORQUE_LIMIT, strict=True):
         rows.append(
             f'<position name="{name}_act" joint="{name}" kp="{kp}" dampratio="1" '
             f'forcerange="-{tau} {tau}"/>'

@@ -34,7 +34,8 @@ import mujoco
 import numpy as np
 
 from vtwam_gym.disturbances import DisturbanceSet, ShiftSpec
-from vtwam_gym.env import VTWAMEnv
+from vtwam_gym.env import DOWN, VTWAMEnv, surface_score
+from vtwam_gym.experts import action_toward, axial_load, resample_path
 from vtwam_gym.scene import add_free_tool, add_geom, add_scene_camera, set_geom_size
 
 N_AZ, N_EL = 5, 2
@@ -132,7 +133,8 @@ class WipeVaseEnv(VTWAMEnv):
         el = np.linspace(*BAND_EL, N_EL)
         centre_z = half_height * 0.97
         pts = [
-            (radius * math.cos(e) * math.cos(a), radius * math.cos(e) * math.sin(a), centre_z + half_height * math.sin(e))
+            (radius * math.cos(e) * math.cos(a), radius * math.cos(e) * math.sin(a),
+             centre_z + half_height * math.sin(e))
             for e in el
             for a in az
         ]
@@ -195,15 +197,6 @@ class WipeVaseEnv(VTWAMEnv):
         return WipeVaseExpert(self, tactile_feedback=tactile_feedback)
 
 
-def surface_score(coverage: float) -> float:
-    """The paper's surface-task metric: 1 if the whole target is done, 0.5 if more than half, else 0."""
-    if coverage >= 1.0 - 1e-9:
-        return 1.0
-    if coverage > 0.5:
-        return 0.5
-    return 0.0
-
-
 def _ellipsoid_normal(p: np.ndarray, radius: float, half_height: float) -> np.ndarray:
     n = np.array([p[0] / radius**2, p[1] / radius**2, p[2] / half_height**2])
     return n / np.linalg.norm(n)
@@ -264,13 +257,13 @@ class WipeVaseExpert:
                  np.full_like(az, half_height * math.sin(el))], axis=1)
             normals = np.stack([_ellipsoid_normal(p - centre, radius, half_height) for p in surface])
             tcp = surface + HEAD_RADIUS * normals + np.array([0.0, 0.0, HEAD_OFFSET])
-            strokes.append(_resample(tcp, self.path_speed))
+            strokes.append(resample_path(tcp, self.path_speed))
         return strokes
 
     # ------------------------------------------------------------ feedback
     def measured_force(self, tactile: np.ndarray) -> float:
         """Vertical load on the tool [N] from the signed shear along both fingers (pad x points down)."""
-        return float(-(tactile[0].sum() + tactile[3].sum()) * self.taxel_k)
+        return axial_load(tactile, self.taxel_k)
 
     def __call__(self, obs) -> np.ndarray:
         env = self.env
@@ -281,9 +274,7 @@ class WipeVaseExpert:
             self.tare = force_raw  # the tool's weight, felt before any contact
         force = force_raw - self.tare
         target = self._step_plan(force, env.controller.target_pos, obs["proprio"][:3].astype(float))
-        # Commands are relative to the controller's commanded pose, so force regulation acts on it directly.
-        delta = (target - env.controller.target_pos) / env.controller.limits.max_delta_pos
-        return np.concatenate([np.clip(delta, -1, 1), _rotation_hold(env), [1.0]]).astype(np.float32)
+        return action_toward(env, target, DOWN)
 
     def _step_plan(self, force: float, commanded: np.ndarray, measured: np.ndarray) -> np.ndarray:
         """Advance the state machine by one step and return the TCP target (3,) [m]."""
@@ -329,20 +320,3 @@ class WipeVaseExpert:
             return
         self.offset -= float(np.clip(self.force_gain * (self.target_force - force), -0.002, 0.002))
         self.k = min(self.k + 1, len(self.strokes[self.stroke]))
-
-
-def _resample(points: np.ndarray, spacing: float) -> np.ndarray:
-    """Resample a polyline (N, 3) at constant arc-length ``spacing`` [m]."""
-    seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
-    arc = np.concatenate([[0.0], np.cumsum(seg)])
-    samples = np.arange(0.0, arc[-1] + 1e-9, spacing)
-    return np.stack([np.interp(samples, arc, points[:, i]) for i in range(3)], axis=1)
-
-
-def _rotation_hold(env: VTWAMEnv) -> np.ndarray:
-    """Action components that keep the commanded orientation at the home orientation (pointing down)."""
-    from vtwam_gym.control import _rotation_error
-    from vtwam_gym.env import DOWN
-
-    err = _rotation_error(DOWN, env.controller.target_mat)
-    return np.clip(err / env.controller.limits.max_delta_rot, -1, 1)
