@@ -65,6 +65,17 @@ _DIVERGENCE_WARNINGS = (
 _NOMINAL_ARM_GUESS = np.array([0.0, -0.3, 0.0, 1.0, 0.0, 1.3, 3.14159])
 
 
+class UnknownOptionError(ValueError, TypeError):
+    """An unknown ``make`` option.  A ValueError as DESIGN.md asks; also a TypeError worded like Python's own
+    "unexpected keyword argument", which is what wrappers such as torchrl's ``GymEnv`` probe for when they try
+    optional arguments (``frameskip``) and fall back."""
+
+    @classmethod
+    def for_options(cls, env_name: str, names: list[str]) -> UnknownOptionError:
+        detail = ", ".join(f"unexpected keyword argument '{n}'" for n in names)
+        return cls(f"{env_name}: unknown option(s) {names} ({detail})")
+
+
 class VTWAMEnv(gym.Env):
     """Base class of the six tasks.  Subclasses set the class attributes and implement the task hooks."""
 
@@ -91,7 +102,7 @@ class VTWAMEnv(gym.Env):
         **options: Any,
     ) -> None:
         if options:
-            raise ValueError(f"{type(self).__name__}: unknown option(s) {sorted(options)}")
+            raise UnknownOptionError.for_options(type(self).__name__, sorted(options))
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}")
         self.render_mode = render_mode

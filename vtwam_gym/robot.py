@@ -67,8 +67,9 @@ class RobotConfig:
     """Geometry and contact parameters of the gripper and its pads (SI units: m, kg, N, s).
 
     The pad's active area is ``taxel_rows × taxel_cols`` taxels at ``taxel_pitch`` (35 × 20 at 0.8 mm gives
-    28 × 16 mm, the Xense sensor's format).  ``pad_solref`` / ``pad_solimp`` make the gel soft: about 1 mm of
-    indentation at 10–20 N, like a 2 mm silicone gel.
+    28 × 16 mm, the Xense sensor's format).  ``pad_solref`` / ``pad_solimp`` make the gel soft: a 24 mm round
+    handle squeezed with 10 / 40 N indents it by about 0.6 / 1.0 mm, a 12 mm ball pressed with 1 / 4 / 16 N by
+    about 0.15 / 0.3 / 0.5 mm (``tests/test_xense.py`` asserts the shape of this response).
     """
 
     gripper_stroke: float = 0.085
@@ -80,7 +81,7 @@ class RobotConfig:
     pad_thickness: float = 0.003
     pad_friction: tuple[float, float, float] = (1.2, 0.01, 0.0005)
     pad_solref: tuple[float, float] = (0.004, 1.0)
-    pad_solimp: tuple[float, float, float, float, float] = (0.9, 0.97, 0.002, 0.5, 2.0)
+    pad_solimp: tuple[float, float, float, float, float] = (0.6, 0.95, 0.001, 0.5, 2.0)
     finger_length: float = 0.045
     timestep: float = 1.0 / 510.0
 

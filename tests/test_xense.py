@@ -1,0 +1,162 @@
+"""Physics of the sim Xense sensor, each test asserting numbers on a pad rig with known loads."""
+
+from __future__ import annotations
+
+from collections import deque
+
+import numpy as np
+import pytest
+from pad_rig import Rig
+
+from vtwam_gym.robot import RobotConfig
+from vtwam_gym.sensors.xense import ElastomerFilter, XenseConfig
+
+SPHERE = '<geom type="sphere" size="0.006" mass="0.05" friction="FRICTION"/>'
+PITCH_MM = XenseConfig().pitch_mm
+
+
+def _components(mask: np.ndarray) -> int:
+    """Number of 4-connected components of a boolean grid."""
+    seen = np.zeros_like(mask)
+    count = 0
+    for start in zip(*np.nonzero(mask), strict=True):
+        if seen[start]:
+            continue
+        count += 1
+        queue = deque([start])
+        seen[start] = True
+        while queue:
+            r, c = queue.popleft()
+            for nr, nc in ((r + 1, c), (r - 1, c), (r, c + 1), (r, c - 1)):
+                if 0 <= nr < mask.shape[0] and 0 <= nc < mask.shape[1] and mask[nr, nc] and not seen[nr, nc]:
+                    seen[nr, nc] = True
+                    queue.append((nr, nc))
+    return count
+
+
+def test_no_contact_reads_exactly_zero():
+    rig = Rig(SPHERE, start=(0.0, 0.0, 0.0))  # sphere 14 mm above the pad
+    rig.settle([0, 0, 0], 0.1)
+    reading = rig.left.read(rig.data)
+    assert rig.data.ncon == 0
+    assert not reading.deformation.any() and not reading.force.any() and not reading.resultant.any()
+
+
+def test_pressed_sphere_gives_one_compact_centred_patch_growing_with_force():
+    rig = Rig(SPHERE, start=(0.0031, -0.0021, -0.0135))  # off-centre, off the taxel grid
+    peaks, areas = [], []
+    for force in (1.0, 2.0, 4.0, 8.0, 16.0):
+        rig.settle([0, 0, -force])
+        dz = rig.left.measure(rig.data).deformation[..., 2]
+        patch = dz > 0.05
+        assert _components(patch) == 1
+        centroid = (rig.left.taxel_xy_mm * dz[..., None]).sum(axis=(0, 1)) / dz.sum()
+        # The left pad's frame has y = −world y (it faces up, rotated 180° about x).
+        contact_mm = np.array([rig.data.qpos[0], -rig.data.qpos[1]]) * 1e3
+        assert np.linalg.norm(centroid - contact_mm) < PITCH_MM
+        peaks.append(dz.max())
+        areas.append(int(patch.sum()))
+    assert np.all(np.diff(peaks) > 0), peaks
+    assert np.all(np.diff(areas) > 0), areas
+    assert areas[-1] < 0.5 * dz.size  # still a compact patch, not the whole pad
+
+
+@pytest.mark.parametrize("direction", [1.0, -1.0])
+def test_drag_under_static_friction_gives_signed_shear(direction):
+    rig = Rig(SPHERE, start=(0.0, 0.0, -0.0135))
+    rig.settle([0, 0, -6.0])
+    rig.settle([direction * 1.0, 0, -6.0])  # 1 N tangential, well below mu * Fn = 6 N
+    reading = rig.left.measure(rig.data)
+    dz = reading.deformation[..., 2]
+    in_patch = dz > 0.2
+    shear_x = reading.deformation[..., 0][in_patch]
+    assert np.sign(shear_x.sum()) == direction
+    assert (np.sign(shear_x) == direction).mean() > 0.9
+    assert reading.resultant[0] == pytest.approx(direction * 1.0, rel=0.05)
+
+
+def test_stick_below_friction_limit_and_slip_above():
+    normal = 5.0
+    mu = RobotConfig().pad_friction[0]  # the pad has contact priority: its friction coefficient applies
+    rig = Rig(SPHERE, start=(0.0, 0.0, -0.0135))
+    rig.settle([0, 0, -normal])
+    rig.settle([0.5 * mu * normal, 0, -normal])  # half the friction limit
+    first = rig.left.measure(rig.data).deformation[..., 0].sum()
+    x_first = rig.data.qpos[0]
+    rig.settle([0.5 * mu * normal, 0, -normal], 0.4)
+    second = rig.left.measure(rig.data).deformation[..., 0].sum()
+    assert second == pytest.approx(first, rel=0.02)  # the shear holds
+    creep_speed = abs(rig.data.qpos[0] - x_first) / 0.4
+
+    rig.settle([1.5 * mu * normal, 0, -normal], 0.005)  # above the limit: slips
+    x_slip = rig.data.qpos[0]
+    sliding = rig.left.measure(rig.data).resultant
+    rig.settle([1.5 * mu * normal, 0, -normal], 0.02)
+    slip_speed = (rig.data.qpos[0] - x_slip) / 0.02
+    assert slip_speed > 0.1  # slides at tens of centimetres per second (the slide joint's damping limits it)
+    # Sticks: MuJoCo's soft friction lets a held load creep slowly, orders of magnitude below the slip.
+    assert creep_speed < 0.02 * slip_speed
+    # While sliding the shear sits on the friction cone: Ft = mu * Fn (Fn bounces as the ball chatters).
+    assert sliding[0] == pytest.approx(mu * sliding[2], rel=0.05)
+
+
+def test_symmetric_squeeze_gives_mirror_consistent_fields():
+    rig = Rig('<geom type="sphere" size="0.0205" mass="0.05" friction="FRICTION"/>', two_pads=True,
+              start=(0.0024, 0.0017, 0.0))
+    rig.settle([0, 0, 0], 0.3)
+    left = rig.left.measure(rig.data).deformation
+    right = rig.right.measure(rig.data).deformation
+    assert left[..., 2].max() > 0.1
+    # The sensors are the same device rotated 180° about the finger axis: columns and dy flip.
+    mirrored = right[:, ::-1].copy()
+    mirrored[..., 1] *= -1
+    np.testing.assert_allclose(mirrored, left, atol=0.02 * left[..., 2].max())
+    assert left[..., 2].sum() == pytest.approx(right[..., 2].sum(), rel=0.02)
+
+
+@pytest.mark.parametrize("force", [2.0, 8.0])
+def test_resultant_normal_force_matches_mujoco_contacts(force):
+    rig = Rig(SPHERE, start=(0.001, 0.0, -0.0135))
+    rig.settle([0, 0, -force])
+    reading = rig.left.measure(rig.data)
+    assert reading.resultant[2] == pytest.approx(rig.normal_contact_force(), rel=0.10)
+    assert reading.resultant[2] == pytest.approx(force, rel=0.05)  # statics: the pad carries the push
+    assert reading.force[..., 2].sum() == pytest.approx(reading.resultant[2], rel=1e-6)
+
+
+def test_imperfections_are_seeded_and_latency_delays_one_frame():
+    config = XenseConfig(noise_std_mm=0.02, gain_std=0.1, bias_std_mm=0.01, dead_taxel_fraction=0.05,
+                         latency_frames=1)
+    rig = Rig(SPHERE, start=(0.0, 0.0, -0.0135), config=config)
+    rig.left.reset(np.random.default_rng(5))
+    rig.settle([0, 0, -2.0])
+    first = rig.left.read(rig.data)  # latency buffer holds only this frame
+    rig.settle([0, 0, -8.0])
+    delayed = rig.left.read(rig.data)  # still reports the 2 N frame (plus fresh noise)
+    assert abs(delayed.resultant[2] - 2.0) < 0.1
+    again = Rig(SPHERE, start=(0.0, 0.0, -0.0135), config=config)
+    again.left.reset(np.random.default_rng(5))
+    again.settle([0, 0, -2.0])
+    np.testing.assert_array_equal(again.left.read(again.data).deformation, first.deformation)
+    dead = first.deformation[..., 2] == 0
+    assert 0.02 < dead.mean() < 0.9
+
+
+def test_elastomer_filter_is_a_clamped_smoothing():
+    filt = ElastomerFilter(35, 20, spread_taxels=1.0)
+    point = np.zeros((35, 20))
+    point[17, 10] = 1.0
+    out = filt(point)
+    assert out[17, 10] < 1.0 and out[17, 10] == out.max()
+    assert out[16, 10] > 0 and out[17, 11] > 0  # spread to neighbours
+    np.testing.assert_allclose(out[16, 10], out[18, 10], rtol=1e-6)  # symmetric
+    flat = filt(np.ones((35, 20)))
+    assert flat[17, 10] == pytest.approx(1.0, abs=0.01)  # unit gain far from the clamped border
+    assert flat[0, 10] < 0.8  # clamped at the frame
+
+
+def test_invalid_config_is_refused():
+    with pytest.raises(ValueError, match="pitch_mm"):
+        XenseConfig(pitch_mm=0)
+    with pytest.raises(ValueError, match="dead_taxel_fraction"):
+        XenseConfig(dead_taxel_fraction=1.5)
