@@ -14,9 +14,10 @@ import gymnasium as gym  # noqa: E402
 
 TASK_ENTRY_POINTS: dict[str, str] = {
     "VTWAM/WipeVase-v0": "vtwam_gym.tasks.wipe_vase:WipeVaseEnv",
+    "VTWAM/WipeBoard-v0": "vtwam_gym.tasks.wipe_board:WipeBoardEnv",
 }
 TASKS: tuple[str, ...] = tuple(TASK_ENTRY_POINTS)
-MAX_EPISODE_STEPS: dict[str, int] = {"VTWAM/WipeVase-v0": 300}
+MAX_EPISODE_STEPS: dict[str, int] = {"VTWAM/WipeVase-v0": 300, "VTWAM/WipeBoard-v0": 360}
 
 
 def _register() -> None:
