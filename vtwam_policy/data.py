@@ -1,0 +1,770 @@
+"""Demonstration datasets: expert rollouts on disk and VT-WAM training windows.
+
+Storage (one folder per dataset, ``FORMAT_VERSION`` 1)::
+
+    <out>/
+      dataset.json            metadata: format version, env id, instruction, collection settings, the
+                              contact-label rule, one record per kept episode, the discarded failures
+      stats.json              normalisation statistics (proprio (17,), action (7,), tactile (6,)),
+                              computed once when the collection completes
+      episodes/ep_000017/     one episode (env seed 17): a tensordict memmap folder
+        episode.json          seed, length, score, disturbance plan, and size + CRC32 of every data file
+        data/                 ``TensorDict.memmap`` output: meta.json + one ``<key>.memmap`` per key
+
+An episode of ``T`` actions holds ``T + 1`` rows (batch size ``[T + 1]``): row ``t`` is the observation
+``o_t`` and the action ``a_t`` the expert took from it; the last row is the final observation, with a
+zero action and ``action_is_pad = True``.  Keys: ``wrist_rgb`` uint8 (128, 128, 3), ``tactile`` float32
+(6, 35, 20) mm, ``proprio`` float32 (17,), ``action`` float32 (7,) in [-1, 1], ``action_is_pad`` bool,
+``contact`` bool (the AVTAG label of the frame, :func:`contact_labels`), ``contact_force`` float32 N
+(privileged, for analysis only, never a model input) and ``score`` float32 (the task metric so far).
+
+Why per-episode tensordict memmap folders rather than one torchrl ``LazyMemmapStorage``: an episode is
+the unit of atomic commit (written under a temporary name, then renamed), so an interrupted collection
+resumes by keeping every complete folder and deleting half-written ones, without a preallocated maximum
+size and without a shared cursor that several worker processes would have to agree on.  Reading stays
+a memmap gather (batched per episode, never a Python loop per window).
+
+Windows (:class:`DemoDataset`): every action step ``t`` of every episode starts one window.  Frame
+``t + o`` past the final observation, or action ``t + k`` past the last action, repeats the last valid
+row and is flagged in the ``*_is_pad`` masks.  The window shape comes from a :class:`VTWAMConfig`
+(``visual_offsets``, ``tactile_offsets``, ``action_horizon``) and the batch follows the data contract of
+``VTWAM.loss`` (see ``docs/policy.md``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import multiprocessing
+import os
+import shutil
+import time
+import zlib
+from collections.abc import Callable, Mapping
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+
+from vtwam_policy.config import VTWAMConfig
+from vtwam_policy.model import compute_normalization
+from vtwam_policy.tokenizers import tokenize_instruction
+
+FORMAT_VERSION = 1
+METADATA_FILE = "dataset.json"
+STATS_FILE = "stats.json"
+EPISODES_DIR = "episodes"
+EPISODE_RECORD = "episode.json"
+EPISODE_DATA = "data"
+TEMP_PREFIX = ".tmp-"
+
+#: AVTAG contact label: the tangential load the held tool puts on the pads changes by more than this
+#: from the episode's first (pre-contact) frame [N].  Measured on WipeVase expert rollouts (6 seeds, 906
+#: steps, half with disturbances and sensor noise): free-space motion changes the load by at most
+#: 0.27 N (accelerations, grasp settling), and every step with a privileged sponge-vase force above
+#: 0.5 N changes it by more than 0.5 N.
+CONTACT_LOAD_THRESHOLD_N = 0.5
+
+#: per-row shape and dtype of every stored key
+EPISODE_KEYS: dict[str, tuple[tuple[int, ...], torch.dtype]] = {
+    "wrist_rgb": ((128, 128, 3), torch.uint8),
+    "tactile": ((6, 35, 20), torch.float32),
+    "proprio": ((17,), torch.float32),
+    "action": ((7,), torch.float32),
+    "action_is_pad": ((), torch.bool),
+    "contact": ((), torch.bool),
+    "contact_force": ((), torch.float32),
+    "score": ((), torch.float32),
+}
+
+
+class DatasetError(ValueError):
+    """A dataset file is missing, truncated, corrupted or of another format version."""
+
+
+# ------------------------------------------------------------------------------ contact labels
+
+
+def contact_labels(
+    tactile: np.ndarray | torch.Tensor,
+    taxel_shear_stiffness: float,
+    threshold_n: float = CONTACT_LOAD_THRESHOLD_N,
+) -> np.ndarray:
+    """AVTAG contact labels of an episode's tactile frames: bool (T,).
+
+    ``tactile`` (T, 6, 35, 20) mm, frame 0 taken before any contact with the world (every task starts
+    with the tool held in free space).  A held tool always indents the pads (the grasp), so the
+    indentation itself says nothing about touching the world; what a touch changes is the load the tool
+    transmits to the pads.  The label of frame ``t`` is ``‖L_t − L_0‖ > threshold_n`` with ``L`` the
+    pads' tangential load [N] (:func:`vtwam_gym.experts.shear_load`, signed shear times the per-taxel
+    shear stiffness [N/mm]).  Differencing against frame 0 removes the tool's weight and any per-episode
+    sensor bias.  A load purely along the gripper's closing axis (normal to both pads) is not seen; none
+    of the six tasks pushes the tool that way.
+    """
+    from vtwam_gym.experts import shear_load
+
+    frames = tactile.numpy() if isinstance(tactile, torch.Tensor) else np.asarray(tactile)
+    if frames.ndim != 4 or frames.shape[1] != 6:
+        raise ValueError(f"tactile must have shape (T, 6, rows, cols), got {frames.shape}")
+    if len(frames) == 0:
+        return np.zeros(0, dtype=bool)
+    loads = np.stack([shear_load(frame, taxel_shear_stiffness) for frame in frames])
+    return np.linalg.norm(loads - loads[0], axis=1) > threshold_n
+
+
+# ------------------------------------------------------------------------------ file helpers
+
+
+def _atomic_write_json(path: Path, payload: Any) -> None:
+    """Write ``payload`` as JSON into a temporary file beside ``path``, then rename it over ``path``."""
+    temporary = path.with_name(f"{TEMP_PREFIX}{path.name}.{os.getpid()}")
+    temporary.write_text(json.dumps(payload, indent=1, sort_keys=True))
+    os.replace(temporary, path)
+
+
+def _read_json(path: Path, what: str) -> dict:
+    if not path.is_file():
+        raise DatasetError(f"{what} file {path} is missing")
+    try:
+        payload = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as error:
+        raise DatasetError(f"{what} file {path} is corrupted (not valid JSON: {error})") from error
+    if not isinstance(payload, dict):
+        raise DatasetError(f"{what} file {path} is corrupted (expected a JSON object)")
+    return payload
+
+
+def _crc32_file(path: Path, chunk_bytes: int = 1 << 24) -> int:
+    crc = 0
+    with open(path, "rb") as handle:
+        while chunk := handle.read(chunk_bytes):
+            crc = zlib.crc32(chunk, crc)
+    return crc
+
+
+def _dtype_size(dtype: torch.dtype) -> int:
+    return torch.empty((), dtype=dtype).element_size()
+
+
+def _row_words(frames: torch.Tensor) -> torch.Tensor:
+    """A (N, ...) tensor as a (N, words) view in the widest integer type that divides a row's bytes."""
+    flat = frames.as_subclass(torch.Tensor).reshape(frames.shape[0], -1).view(torch.uint8)
+    for word in (torch.int64, torch.int32, torch.int16):
+        if flat.shape[1] % _dtype_size(word) == 0:
+            return flat.view(word)
+    return flat
+
+
+def disk_usage_bytes(path: str | os.PathLike) -> int:
+    """Bytes that the files under ``path`` occupy on disk (allocated blocks, like ``du``)."""
+    total = 0
+    for root, _, files in os.walk(path):
+        for name in files:
+            total += os.stat(os.path.join(root, name)).st_blocks * 512
+    return total
+
+
+# ------------------------------------------------------------------------------ episode files
+
+
+def _write_episode(episodes_dir: Path, record: dict, steps: TensorDict) -> Path:
+    """Write one episode under a temporary folder, checksum it, then rename it into place."""
+    final = episodes_dir / _episode_dirname(record["seed"])
+    temporary = episodes_dir / f"{TEMP_PREFIX}{final.name}.{os.getpid()}"
+    if temporary.exists():
+        shutil.rmtree(temporary)
+    temporary.mkdir(parents=True)
+    steps.memmap(temporary / EPISODE_DATA, num_threads=0)
+    files = {}
+    for key in steps.keys():
+        data_file = temporary / EPISODE_DATA / f"{key}.memmap"
+        files[key] = {
+            "shape": list(steps[key].shape),
+            "dtype": str(steps[key].dtype).removeprefix("torch."),
+            "bytes": data_file.stat().st_size,
+            "crc32": _crc32_file(data_file),
+        }
+    _atomic_write_json(temporary / EPISODE_RECORD, {**record, "format_version": FORMAT_VERSION, "files": files})
+    os.rename(temporary, final)
+    return final
+
+
+def _episode_dirname(seed: int) -> str:
+    return f"ep_{seed:06d}"
+
+
+def _validate_episode(directory: Path, verify_checksums: bool) -> dict:
+    """Read and check one episode folder; returns its record.  Raises :class:`DatasetError`."""
+    if not directory.is_dir():
+        raise DatasetError(f"episode folder {directory} is missing")
+    record_path = directory / EPISODE_RECORD
+    record = _read_json(record_path, "episode record")
+    if record.get("format_version") != FORMAT_VERSION:
+        raise DatasetError(
+            f"episode record {record_path} has format_version {record.get('format_version')!r}, "
+            f"this library reads {FORMAT_VERSION}"
+        )
+    try:
+        length, files = int(record["length"]), record["files"]
+    except (KeyError, TypeError, ValueError) as error:
+        raise DatasetError(f"episode record {record_path} is corrupted (missing field {error})") from error
+    missing_keys = sorted(set(EPISODE_KEYS) - set(files))
+    if missing_keys:
+        raise DatasetError(f"episode record {record_path} lists no file for {missing_keys}")
+    if not (directory / EPISODE_DATA / "meta.json").is_file():
+        raise DatasetError(f"episode data index {directory / EPISODE_DATA / 'meta.json'} is missing")
+    for key, (row_shape, dtype) in EPISODE_KEYS.items():
+        path = directory / EPISODE_DATA / f"{key}.memmap"
+        expected_shape = [length + 1, *row_shape]
+        if files[key].get("shape") != expected_shape:
+            raise DatasetError(f"{path}: recorded shape {files[key].get('shape')} != expected {expected_shape}")
+        expected_bytes = math.prod(expected_shape) * _dtype_size(dtype)
+        if not path.is_file():
+            raise DatasetError(f"episode data file {path} is missing")
+        size = path.stat().st_size
+        if size != expected_bytes:
+            raise DatasetError(
+                f"episode data file {path} is truncated or padded: {size} bytes, expected {expected_bytes}"
+            )
+        if verify_checksums and _crc32_file(path) != files[key].get("crc32"):
+            raise DatasetError(f"episode data file {path} is corrupted (CRC32 mismatch)")
+    return record
+
+
+def _load_episode_data(directory: Path) -> TensorDict:
+    try:
+        return TensorDict.load_memmap(directory / EPISODE_DATA)
+    except Exception as error:  # tensordict raises several types for a damaged index
+        raise DatasetError(f"episode data in {directory / EPISODE_DATA} cannot be read: {error}") from error
+
+
+# ------------------------------------------------------------------------------ collection
+
+
+def is_disturbed_attempt(attempt: int, disturbed_fraction: float) -> bool:
+    """Whether attempt ``attempt`` (0, 1, …) runs with disturbances: ``floor(n · fraction + 1/2)`` of any
+    first ``n`` attempts, spread evenly (fraction 0.3 disturbs attempts 1, 4, 8, 11, 14, 18, …)."""
+
+    def share(n: int) -> int:
+        return math.floor(n * disturbed_fraction + 0.5 + 1e-9)
+
+    return share(attempt + 1) > share(attempt)
+
+
+_WORKER_ENV: dict[str, Any] = {}
+
+
+def _worker_env(env_id: str):
+    """The worker process's environment and expert, created once per process (its own GL context)."""
+    if _WORKER_ENV.get("env_id") != env_id:
+        os.environ.setdefault("MUJOCO_GL", "egl")
+        import gymnasium as gym
+
+        import vtwam_gym
+
+        env = gym.make(env_id, camera=True)
+        _WORKER_ENV.update(env_id=env_id, env=env, expert=vtwam_gym.make_expert(env, tactile_feedback=True))
+    return _WORKER_ENV["env"], _WORKER_ENV["expert"]
+
+
+def run_expert_episode(env_id: str, seed: int, disturbed: bool) -> tuple[dict, TensorDict]:
+    """Roll out the task's expert for one episode.
+
+    Returns ``(record, steps)``: the record (seed, length T, final score, success, disturbance plan) and
+    the episode TensorDict of batch size [T + 1] described in the module docstring.
+    """
+    env, expert = _worker_env(env_id)
+    obs, info = env.reset(seed=seed, options={"disturbance": disturbed})
+    rows: dict[str, list] = {"wrist_rgb": [], "tactile": [], "proprio": [], "action": []}
+    contact_force, score = [info["contact_force"]], [info["score"]]
+    while True:
+        action = np.asarray(expert(obs), dtype=np.float32)
+        for key in ("wrist_rgb", "tactile", "proprio"):
+            rows[key].append(obs[key])
+        rows["action"].append(action)
+        obs, _, terminated, truncated, info = env.step(action)
+        contact_force.append(info["contact_force"])
+        score.append(info["score"])
+        if terminated or truncated:
+            break
+    for key in ("wrist_rgb", "tactile", "proprio"):
+        rows[key].append(obs[key])
+    rows["action"].append(np.zeros_like(rows["action"][0]))
+    length = len(rows["action"]) - 1
+    tactile = np.stack(rows["tactile"])
+    stiffness = env.unwrapped.sensor_config.taxel_shear_stiffness
+    action_is_pad = np.zeros(length + 1, dtype=bool)
+    action_is_pad[-1] = True
+    steps = TensorDict(
+        {
+            "wrist_rgb": torch.from_numpy(np.stack(rows["wrist_rgb"])),
+            "tactile": torch.from_numpy(tactile),
+            "proprio": torch.from_numpy(np.stack(rows["proprio"]).astype(np.float32)),
+            "action": torch.from_numpy(np.clip(np.stack(rows["action"]), -1.0, 1.0)),
+            "action_is_pad": torch.from_numpy(action_is_pad),
+            "contact": torch.from_numpy(contact_labels(tactile, stiffness)),
+            "contact_force": torch.tensor(contact_force, dtype=torch.float32),
+            "score": torch.tensor(score, dtype=torch.float32),
+        },
+        batch_size=[length + 1],
+    )
+    record = {
+        "seed": int(seed),
+        "length": length,
+        "score": float(info["score"]),
+        "is_success": bool(info["is_success"]),
+        "disturbed": bool(disturbed),
+        "disturbance": info["disturbance"],
+        "tool_dropped": bool(info.get("tool_dropped", False)),
+        "physics_unstable": bool(info.get("physics_unstable", False)),
+        "truncated": bool(truncated),
+        "contact_steps": int(steps["contact"][:length].sum()),
+    }
+    return record, steps
+
+
+def _collect_attempt(env_id: str, episodes_dir: str, seed: int, disturbed: bool, keep_failed: bool) -> dict:
+    """Worker job: one expert episode, written to disk if it is kept; returns its record."""
+    start = time.perf_counter()
+    record, steps = run_expert_episode(env_id, seed, disturbed)
+    record["kept"] = bool(record["is_success"] or keep_failed)
+    if record["kept"]:
+        _write_episode(Path(episodes_dir), record, steps)
+    record["wall_s"] = time.perf_counter() - start
+    return record
+
+
+class _InProcessExecutor:
+    """``workers=1``: run jobs in this process (no process start-up cost, same code path)."""
+
+    def submit(self, fn, *args) -> Future:
+        future: Future = Future()
+        try:
+            future.set_result(fn(*args))
+        except BaseException as error:  # handed to the caller through result(), as a pool would
+            future.set_exception(error)
+        return future
+
+    def shutdown(self, wait: bool = True, cancel_futures: bool = False) -> None:
+        pass
+
+
+def _settings(env_id: str, episodes: int, disturbed_fraction: float, keep_failed: bool, seed: int) -> dict:
+    return {
+        "env_id": env_id,
+        "episodes_requested": episodes,
+        "disturbed_fraction": disturbed_fraction,
+        "keep_failed": keep_failed,
+        "base_seed": seed,
+    }
+
+
+def _check_resumable(out: Path, settings: dict) -> dict | None:
+    """The previous metadata of ``out`` if it is a collection with the same settings, else None."""
+    path = out / METADATA_FILE
+    if not path.exists():
+        return None
+    previous = _read_json(path, "dataset metadata")
+    if previous.get("format_version") != FORMAT_VERSION:
+        raise DatasetError(f"{path} has format_version {previous.get('format_version')!r}; cannot resume into it")
+    old = previous.get("collection", {})
+    changed = {k: (old.get(k), v) for k, v in settings.items() if k != "episodes_requested" and old.get(k) != v}
+    if changed:
+        raise ValueError(f"{out} holds a collection with other settings {changed} (old, new); use another --out")
+    return previous
+
+
+def _scan_episodes(episodes_dir: Path) -> dict[int, dict]:
+    """Complete episode folders by seed; half-written (temporary) folders are deleted."""
+    complete = {}
+    for entry in sorted(episodes_dir.iterdir()):
+        if entry.name.startswith(TEMP_PREFIX):
+            shutil.rmtree(entry, ignore_errors=True)
+        elif entry.is_dir() and entry.name.startswith("ep_"):
+            record = _validate_episode(entry, verify_checksums=False)
+            complete[int(record["seed"])] = record
+    return complete
+
+
+def _write_metadata(out: Path, settings: dict, kept: dict[int, dict], failed: dict[int, dict], **extra) -> dict:
+    import vtwam_gym
+    from vtwam_gym.sensors.xense import XenseConfig
+
+    env_id = settings["env_id"]
+    episodes = [
+        {k: v for k, v in record.items() if k not in ("files", "format_version", "wall_s")}
+        | {"dir": f"{EPISODES_DIR}/{_episode_dirname(seed)}"}
+        for seed, record in sorted(kept.items())
+    ]
+    metadata = {
+        "format_version": FORMAT_VERSION,
+        "env_id": env_id,
+        "task": env_id.split("/")[-1].removesuffix("-v0"),
+        "instruction": _instruction(env_id),
+        "control_hz": 30,
+        "collection": settings,
+        "expert": {"tactile_feedback": True},
+        "contact_label": {
+            "rule": "norm(shear_load(tactile_t) - shear_load(tactile_0)) > threshold_n",
+            "threshold_n": CONTACT_LOAD_THRESHOLD_N,
+            "taxel_shear_stiffness_n_per_mm": XenseConfig().taxel_shear_stiffness,
+        },
+        "keys": {
+            k: {"row_shape": list(s), "dtype": str(d).removeprefix("torch.")} for k, (s, d) in EPISODE_KEYS.items()
+        },
+        "num_episodes": len(episodes),
+        "num_steps": int(sum(r["length"] for r in episodes)),
+        "episodes": episodes,
+        "failed_discarded": [failed[s] for s in sorted(failed)],
+        "vtwam_gym_tasks": list(vtwam_gym.TASKS),
+        **extra,
+    }
+    _atomic_write_json(out / METADATA_FILE, metadata)
+    return metadata
+
+
+def _instruction(env_id: str) -> str:
+    """The task's language instruction (a class attribute of its env), without building a scene."""
+    import importlib
+
+    import gymnasium as gym
+
+    import vtwam_gym  # noqa: F401  (registers the ids)
+
+    entry_point = gym.spec(env_id).entry_point
+    if callable(entry_point):
+        return entry_point.instruction
+    module, name = entry_point.split(":")
+    return getattr(importlib.import_module(module), name).instruction
+
+
+def collect_demonstrations(
+    task: str,
+    episodes: int,
+    out: str | os.PathLike,
+    disturbed_fraction: float = 0.3,
+    workers: int = 2,
+    keep_failed: bool = False,
+    seed: int = 0,
+    max_attempts: int | None = None,
+    progress: Callable[[int, int, int], None] | None = None,
+) -> dict:
+    """Collect ``episodes`` kept expert demonstrations of ``task`` into the dataset folder ``out``.
+
+    Attempt ``j`` runs env seed ``seed + j``, with disturbances on when :func:`is_disturbed_attempt`
+    says so (a share ``disturbed_fraction`` of the attempts).  An attempt that does not succeed
+    (``info["is_success"]`` false at its end) is discarded unless ``keep_failed``; new attempts are
+    drawn until ``episodes`` are kept or ``max_attempts`` (default ``3 · episodes + 10``) have run.
+    ``workers`` processes each own one environment (``workers=1`` runs in this process).
+    Rerun on the same ``out`` after an interruption, it keeps every complete episode, deletes
+    half-written ones and skips seeds already tried.  ``progress(kept, failed, episodes)`` is called
+    once at the start and after every attempt.  When done it writes ``stats.json`` and the final
+    ``dataset.json`` and returns a summary dict (counts, wall time, size on disk).
+    """
+    import vtwam_gym
+
+    if not isinstance(episodes, int) or episodes <= 0:
+        raise ValueError(f"episodes must be a positive int, got {episodes!r}")
+    if not 0.0 <= disturbed_fraction <= 1.0:
+        raise ValueError(f"disturbed_fraction must be in [0, 1], got {disturbed_fraction!r}")
+    if not isinstance(workers, int) or workers <= 0:
+        raise ValueError(f"workers must be a positive int, got {workers!r}")
+    max_attempts = 3 * episodes + 10 if max_attempts is None else max_attempts
+    env_id = vtwam_gym.task_id(task)
+    out = Path(out)
+    settings = _settings(env_id, episodes, disturbed_fraction, keep_failed, seed)
+    previous = _check_resumable(out, settings)
+    episodes_dir = out / EPISODES_DIR
+    episodes_dir.mkdir(parents=True, exist_ok=True)
+    kept = _scan_episodes(episodes_dir)
+    failed = {int(r["seed"]): r for r in (previous or {}).get("failed_discarded", [])}
+    resumed = {"kept": len(kept), "failed": len(failed)}
+    start = time.perf_counter()
+    if progress:
+        progress(len(kept), len(failed), episodes)
+
+    tried = set(kept) | set(failed)
+    pending = (j for j in range(max_attempts) if seed + j not in tried)
+    executor = (
+        _InProcessExecutor()
+        if workers == 1
+        else ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"))
+    )
+    in_flight: set[Future] = set()
+    try:
+        while True:
+            while len(kept) + len(in_flight) < episodes and (attempt := next(pending, None)) is not None:
+                disturbed = is_disturbed_attempt(attempt, disturbed_fraction)
+                args = (env_id, str(episodes_dir), seed + attempt, disturbed, keep_failed)
+                in_flight.add(executor.submit(_collect_attempt, *args))
+            if not in_flight:
+                break
+            done, in_flight = wait(in_flight, return_when=FIRST_COMPLETED)
+            for future in done:
+                record = future.result()
+                (kept if record["kept"] else failed)[record["seed"]] = record
+            _write_metadata(out, settings, kept, failed, complete=False)
+            if progress:
+                progress(len(kept), len(failed), episodes)
+    finally:
+        executor.shutdown(wait=True, cancel_futures=True)
+
+    stats = compute_dataset_stats([_load_episode_data(episodes_dir / _episode_dirname(s)) for s in sorted(kept)])
+    _atomic_write_json(out / STATS_FILE, {"format_version": FORMAT_VERSION, "stats": _stats_to_json(stats)})
+    wall = time.perf_counter() - start
+    metadata = _write_metadata(out, settings, kept, failed, complete=True)
+    return {
+        "env_id": env_id,
+        "out": str(out),
+        "episodes_requested": episodes,
+        "kept": len(kept),
+        "failed_discarded": len(failed),
+        "disturbed_kept": sum(r["disturbed"] for r in kept.values()),
+        "resumed_from": resumed,
+        "num_steps": metadata["num_steps"],
+        "mean_score_kept": float(np.mean([r["score"] for r in kept.values()])) if kept else float("nan"),
+        "wall_s": wall,
+        "size_on_disk_bytes": disk_usage_bytes(out),
+        "shortfall": max(0, episodes - len(kept)),
+    }
+
+
+# ------------------------------------------------------------------------------ statistics
+
+
+def compute_dataset_stats(episodes: list[TensorDict]) -> dict[str, dict[str, torch.Tensor]]:
+    """Normalisation statistics over every stored frame (proprio, tactile) and every real action."""
+
+    def rows(steps: TensorDict) -> TensorDict:
+        real = ~steps["action_is_pad"]
+        return TensorDict(
+            {"proprio": steps["proprio"], "action": steps["action"][real], "tactile": steps["tactile"]},
+            batch_size=[],
+        )
+
+    return compute_normalization(rows(steps) for steps in episodes)
+
+
+def _stats_to_json(stats: Mapping[str, Mapping[str, torch.Tensor]]) -> dict:
+    return {key: {part: value.tolist() for part, value in entry.items()} for key, entry in stats.items()}
+
+
+_STATS_SHAPES = {"proprio": (17,), "action": (7,), "tactile": (6,)}
+
+
+def _stats_from_json(path: Path) -> dict[str, dict[str, torch.Tensor]]:
+    payload = _read_json(path, "normalisation statistics")
+    if payload.get("format_version") != FORMAT_VERSION:
+        raise DatasetError(f"{path} has format_version {payload.get('format_version')!r}, expected {FORMAT_VERSION}")
+    stats = {}
+    try:
+        for key, shape in _STATS_SHAPES.items():
+            stats[key] = {}
+            for part in ("mean", "std"):
+                value = torch.tensor(payload["stats"][key][part], dtype=torch.float32)
+                if tuple(value.shape) != shape or not bool(torch.isfinite(value).all()):
+                    raise DatasetError(f"{path}: stats[{key!r}][{part!r}] must be finite with shape {shape}")
+                stats[key][part] = value
+            if not bool((stats[key]["std"] > 0).all()):
+                raise DatasetError(f"{path}: stats[{key!r}]['std'] must be positive")
+    except (KeyError, TypeError, ValueError) as error:
+        if isinstance(error, DatasetError):
+            raise
+        raise DatasetError(f"{path} is corrupted ({type(error).__name__}: {error})") from error
+    return stats
+
+
+# ------------------------------------------------------------------------------ the dataset
+
+
+class DemoDataset:
+    """A collected demonstration folder, read as VT-WAM training windows.
+
+    Args:
+        path: the dataset folder written by :func:`collect_demonstrations`.
+        config: window shape (``visual_offsets``, ``tactile_offsets``, ``action_horizon``) and the
+            instruction tokenizer's length/vocabulary; default ``VTWAMConfig.tiny()``.
+        verify_checksums: check every data file's CRC32 on load (reads the whole dataset once).
+
+    Loading refuses, with a :class:`DatasetError` naming the file, a missing or corrupted metadata,
+    record or statistics file, a missing, truncated or corrupted data file, a format-version mismatch,
+    an unfinished collection and non-finite or out-of-range proprio / action / tactile values.
+    """
+
+    def __init__(
+        self, path: str | os.PathLike, config: VTWAMConfig | None = None, verify_checksums: bool = True
+    ) -> None:
+        self.path = Path(path)
+        self.config = config or VTWAMConfig.tiny()
+        self.metadata = self._read_metadata()
+        self.episode_records: list[dict] = [
+            _validate_episode(self.path / entry["dir"], verify_checksums) for entry in self.metadata["episodes"]
+        ]
+        self._episodes = [self._open_episode(i) for i in range(self.num_episodes)]
+        self.stats = _stats_from_json(self.path / STATS_FILE)
+        self._build_index()
+        self.instruction_tokens = tokenize_instruction(
+            self.metadata["instruction"], self.config.instruction_length, self.config.instruction_vocab
+        )
+
+    # ------------------------------------------------------------------ loading
+    def _read_metadata(self) -> dict:
+        path = self.path / METADATA_FILE
+        if not self.path.is_dir():
+            raise DatasetError(f"dataset folder {self.path} is missing")
+        metadata = _read_json(path, "dataset metadata")
+        if metadata.get("format_version") != FORMAT_VERSION:
+            raise DatasetError(
+                f"dataset metadata {path} has format_version {metadata.get('format_version')!r}, "
+                f"this library reads {FORMAT_VERSION}"
+            )
+        for key in ("env_id", "instruction", "episodes", "complete"):
+            if key not in metadata:
+                raise DatasetError(f"dataset metadata {path} is corrupted (no {key!r})")
+        if not metadata["complete"]:
+            raise DatasetError(f"dataset metadata {path}: the collection did not finish; rerun collect to resume it")
+        if not metadata["episodes"]:
+            raise DatasetError(f"dataset metadata {path} lists no episodes")
+        return metadata
+
+    def _open_episode(self, index: int) -> TensorDict:
+        directory = self.path / self.metadata["episodes"][index]["dir"]
+        steps = _load_episode_data(directory)
+        length = self.episode_records[index]["length"]
+        for key, (row_shape, dtype) in EPISODE_KEYS.items():
+            if (
+                key not in steps.keys()
+                or steps[key].dtype != dtype
+                or tuple(steps[key].shape) != (length + 1, *row_shape)
+            ):
+                raise DatasetError(f"episode data in {directory / EPISODE_DATA} has a wrong entry for {key!r}")
+        for key in ("proprio", "action", "tactile", "contact_force"):
+            if not bool(torch.isfinite(steps[key]).all()):
+                raise DatasetError(f"{directory / EPISODE_DATA / (key + '.memmap')} holds NaN or inf")
+        if not bool((steps["action"].abs() <= 1.0).all()):
+            raise DatasetError(f"{directory / EPISODE_DATA / 'action.memmap'} holds actions outside [-1, 1]")
+        return steps
+
+    def _build_index(self) -> None:
+        """Flat window index and in-memory copies of the small per-step arrays."""
+        lengths = torch.tensor([r["length"] for r in self.episode_records], dtype=torch.long)
+        self.episode_lengths = lengths  # actions per episode, T_e
+        self._frame_start = torch.cumsum(torch.cat([torch.zeros(1, dtype=torch.long), lengths[:-1] + 1]), 0)
+        self._window_episode = torch.repeat_interleave(torch.arange(len(lengths)), lengths)
+        self._window_step = torch.cat([torch.arange(int(n)) for n in lengths])
+        # proprio, action and contact are small: keep them in memory, concatenated over episodes.
+        self._small = {
+            key: torch.cat([steps[key].as_subclass(torch.Tensor) for steps in self._episodes])
+            for key in ("proprio", "action", "contact")
+        }
+        self._row_views = {
+            key: [_row_words(steps[key]) for steps in self._episodes] for key in ("wrist_rgb", "tactile")
+        }
+        self._visual_offsets = torch.tensor((0, *self.config.visual_offsets))
+        self._tactile_offsets = torch.tensor((0, *self.config.tactile_offsets))
+        self._action_offsets = torch.arange(self.config.action_horizon)
+
+    # ------------------------------------------------------------------ access
+    @property
+    def num_episodes(self) -> int:
+        return len(self.episode_records)
+
+    @property
+    def num_windows(self) -> int:
+        """Number of training windows: one per stored action step."""
+        return len(self._window_episode)
+
+    def episode(self, index: int) -> TensorDict:
+        """Episode ``index`` as a memory-mapped TensorDict of batch size [T + 1] (module docstring)."""
+        if not -self.num_episodes <= index < self.num_episodes:
+            raise IndexError(f"episode index {index} out of range for {self.num_episodes} episodes")
+        return self._episodes[index]
+
+    def window_index(self) -> torch.Tensor:
+        """LongTensor (num_windows, 2): ``(episode, start step t)`` of every window id, in id order."""
+        return torch.stack([self._window_episode, self._window_step], dim=1)
+
+    def epoch_indices(self, epoch: int, seed: int = 0, rank: int = 0, world_size: int = 1) -> torch.Tensor:
+        """This rank's window ids for one epoch: one permutation of all ids from ``(seed, epoch)``, shared
+        by every rank, split into ``world_size`` interleaved shares of equal length (the last
+        ``num_windows % world_size`` ids are dropped) so that DDP ranks step together."""
+        if not 0 <= rank < world_size:
+            raise ValueError(f"rank must be in [0, world_size={world_size}), got {rank}")
+        generator = torch.Generator().manual_seed(int(seed) * 1_000_003 + int(epoch))
+        permutation = torch.randperm(self.num_windows, generator=generator)
+        usable = self.num_windows - self.num_windows % world_size
+        return permutation[rank:usable:world_size]
+
+    def sample(self, batch_size: int, generator: torch.Generator | None = None) -> TensorDict:
+        """``batch_size`` windows drawn uniformly (with replacement) over all windows."""
+        if batch_size <= 0:
+            raise ValueError(f"batch_size must be positive, got {batch_size}")
+        # The draws are i.i.d., so their order carries nothing: sorted ids gather without a reorder copy.
+        return self.windows(torch.randint(self.num_windows, (batch_size,), generator=generator).sort().values)
+
+    def windows(self, window_ids: torch.Tensor) -> TensorDict:
+        """Training windows for the given window ids (B,), in the data contract of ``VTWAM.loss``:
+        ``wrist_rgb`` uint8 (B, 1+F, 128, 128, 3), ``tactile`` float32 (B, 1+Tf, 6, 35, 20) mm,
+        ``proprio`` (B, 17), ``action`` (B, S_a, 7), the ``*_is_pad`` masks, ``contact`` (B, S_a) and
+        ``instruction_tokens`` (B, L)."""
+        window_ids = torch.as_tensor(window_ids, dtype=torch.long)
+        if window_ids.ndim != 1 or (
+            window_ids.numel() and not (0 <= window_ids.min() and window_ids.max() < self.num_windows)
+        ):
+            raise ValueError(f"window ids must be a 1-D tensor in [0, {self.num_windows})")
+        if window_ids.numel() > 1 and not bool((window_ids[1:] >= window_ids[:-1]).all()):
+            # Gather in id order (one contiguous read per episode), then restore the caller's order.
+            sorted_ids, order = window_ids.sort()
+            return self.windows(sorted_ids)[torch.argsort(order)]
+        episodes, steps = self._window_episode[window_ids], self._window_step[window_ids]
+        lengths = self.episode_lengths[episodes][:, None]
+        frame_start = self._frame_start[episodes][:, None]
+        # Frames run to the final observation (row T); actions to the last real action (row T - 1).
+        visual_rows = steps[:, None] + self._visual_offsets
+        tactile_rows = steps[:, None] + self._tactile_offsets
+        action_rows = steps[:, None] + self._action_offsets
+        action_is_pad = action_rows >= lengths
+        action_index = frame_start + torch.minimum(action_rows, lengths - 1)
+        batch_size = len(window_ids)
+        return TensorDict(
+            {
+                "wrist_rgb": self._gather("wrist_rgb", episodes, torch.minimum(visual_rows, lengths)),
+                "tactile": self._gather("tactile", episodes, torch.minimum(tactile_rows, lengths)),
+                "proprio": self._small["proprio"][frame_start[:, 0] + steps],
+                "action": self._small["action"][action_index],
+                "action_is_pad": action_is_pad,
+                "wrist_rgb_is_pad": visual_rows > lengths,
+                "tactile_is_pad": tactile_rows > lengths,
+                "contact": self._small["contact"][action_index] & ~action_is_pad,
+                "instruction_tokens": self.instruction_tokens.expand(batch_size, -1).clone(),
+            },
+            batch_size=[batch_size],
+        )
+
+    def _gather(self, key: str, episodes: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+        """Rows (B, K) of episode-local frame indices -> (B, K, *frame) from the per-episode memmaps.
+
+        ``episodes`` (B,) must be sorted, so that each episode's windows fill one contiguous slice of the
+        output: one ``index_select`` per distinct episode straight into place, on rows viewed as wide
+        words (a 128×128×3 uint8 frame is 6144 int64 words, ~8× faster to gather than 49152 bytes)."""
+        batch, frames = rows.shape
+        row_shape, dtype = EPISODE_KEYS[key]
+        views = self._row_views[key]
+        output = torch.empty((batch * frames, views[0].shape[1]), dtype=views[0].dtype)
+        distinct, counts = torch.unique_consecutive(episodes, return_counts=True)
+        flat_rows = rows.reshape(-1)
+        start = 0
+        for episode, count in zip(distinct.tolist(), counts.tolist(), strict=True):
+            stop = start + count * frames
+            torch.index_select(views[episode], 0, flat_rows[start:stop], out=output[start:stop])
+            start = stop
+        return output.view(dtype).reshape(batch, frames, *row_shape)
+
+    def __repr__(self) -> str:
+        return (
+            f"DemoDataset({str(self.path)!r}, env_id={self.metadata['env_id']!r}, episodes={self.num_episodes}, "
+            f"windows={self.num_windows})"
+        )
