@@ -15,9 +15,11 @@ import gymnasium as gym  # noqa: E402
 TASK_ENTRY_POINTS: dict[str, str] = {
     "VTWAM/WipeVase-v0": "vtwam_gym.tasks.wipe_vase:WipeVaseEnv",
     "VTWAM/WipeBoard-v0": "vtwam_gym.tasks.wipe_board:WipeBoardEnv",
+    "VTWAM/PeelCucumber-v0": "vtwam_gym.tasks.peel_cucumber:PeelCucumberEnv",
+    "VTWAM/SwipeCard-v0": "vtwam_gym.tasks.swipe_card:SwipeCardEnv",
 }
 TASKS: tuple[str, ...] = tuple(TASK_ENTRY_POINTS)
-MAX_EPISODE_STEPS: dict[str, int] = {"VTWAM/WipeVase-v0": 300, "VTWAM/WipeBoard-v0": 360}
+MAX_EPISODE_STEPS: dict[str, int] = {"VTWAM/WipeVase-v0": 300, "VTWAM/WipeBoard-v0": 360, "VTWAM/PeelCucumber-v0": 300, "VTWAM/SwipeCard-v0": 300}
 
 
 def _register() -> None:
