@@ -24,6 +24,7 @@ def env():
 
 def _wipe_with(env: WipeBoardEnv, monkeypatch, contacts: list) -> None:
     """Run the env's progress update as if the eraser touched the board at ``contacts`` [(pos, force)]."""
+    contacts = [(pos, force, 0.001) for pos, force in contacts]
     monkeypatch.setattr(env, "_felt_board_contacts", lambda: contacts)
     env.update_progress()
     monkeypatch.undo()

@@ -19,7 +19,12 @@ TASK_ENTRY_POINTS: dict[str, str] = {
     "VTWAM/SwipeCard-v0": "vtwam_gym.tasks.swipe_card:SwipeCardEnv",
 }
 TASKS: tuple[str, ...] = tuple(TASK_ENTRY_POINTS)
-MAX_EPISODE_STEPS: dict[str, int] = {"VTWAM/WipeVase-v0": 300, "VTWAM/WipeBoard-v0": 360, "VTWAM/PeelCucumber-v0": 300, "VTWAM/SwipeCard-v0": 300}
+MAX_EPISODE_STEPS: dict[str, int] = {
+    "VTWAM/WipeVase-v0": 300,
+    "VTWAM/WipeBoard-v0": 360,
+    "VTWAM/PeelCucumber-v0": 300,
+    "VTWAM/SwipeCard-v0": 300,
+}
 
 
 def _register() -> None:

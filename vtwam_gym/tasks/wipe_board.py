@@ -67,7 +67,8 @@ def cell_centres() -> np.ndarray:
 
 
 def pair_contacts(model: mujoco.MjModel, data: mujoco.MjData, geom_a: int, geom_b: int) -> list:
-    """(world position (3,), normal force [N]) of each active contact between geoms ``geom_a`` and ``geom_b``."""
+    """``(world position (3,) [m], normal force [N], penetration [m])`` of each active contact between geoms
+    ``geom_a`` and ``geom_b``; the penetration is ``−dist``, the overlap that MuJoCo's soft contact allows."""
     if data.ncon == 0:
         return []
     geoms = data.contact.geom
@@ -78,7 +79,7 @@ def pair_contacts(model: mujoco.MjModel, data: mujoco.MjData, geom_a: int, geom_
     for c in hits:
         adr = data.contact.efc_address[c]
         if adr >= 0:  # with elliptic cones the first efc row of a contact is its normal force
-            out.append((data.contact.pos[c].copy(), float(data.efc_force[adr])))
+            out.append((data.contact.pos[c].copy(), float(data.efc_force[adr]), float(-data.contact.dist[c])))
     return out
 
 
@@ -192,15 +193,15 @@ class WipeBoardEnv(VTWAMEnv):
         return pair_contacts(self.model, self.data, self._felt, self._board)
 
     def contact_force(self) -> float:
-        return sum(f for _, f in self._felt_board_contacts())
+        return sum(c[1] for c in self._felt_board_contacts())
 
     def update_progress(self) -> None:
         before = int(self.wiped.sum())
         contacts = self._felt_board_contacts()
-        force = sum(f for _, f in contacts)
+        force = sum(c[1] for c in contacts)
         if contacts and WIPE_FORCE_BAND[0] <= force <= WIPE_FORCE_BAND[1]:
             cells = self.cells_world()
-            for pos, _ in contacts:
+            for pos, *_ in contacts:
                 self.wiped |= np.linalg.norm(cells - pos, axis=1) < WIPE_RADIUS
         self._new_cells = int(self.wiped.sum()) - before
         self.model.geom_rgba[self._ink[self.wiped], 3] = 0.0
