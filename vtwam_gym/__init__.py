@@ -17,6 +17,7 @@ TASK_ENTRY_POINTS: dict[str, str] = {
     "VTWAM/WipeBoard-v0": "vtwam_gym.tasks.wipe_board:WipeBoardEnv",
     "VTWAM/PeelCucumber-v0": "vtwam_gym.tasks.peel_cucumber:PeelCucumberEnv",
     "VTWAM/SwipeCard-v0": "vtwam_gym.tasks.swipe_card:SwipeCardEnv",
+    "VTWAM/InsertPlug-v0": "vtwam_gym.tasks.insert_plug:InsertPlugEnv",
 }
 TASKS: tuple[str, ...] = tuple(TASK_ENTRY_POINTS)
 MAX_EPISODE_STEPS: dict[str, int] = {
@@ -24,6 +25,7 @@ MAX_EPISODE_STEPS: dict[str, int] = {
     "VTWAM/WipeBoard-v0": 360,
     "VTWAM/PeelCucumber-v0": 300,
     "VTWAM/SwipeCard-v0": 300,
+    "VTWAM/InsertPlug-v0": 300,
 }
 
 

@@ -3,9 +3,12 @@ orientation, turning a TCP target into an action, and constant-speed paths."""
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from vtwam_gym.control import _rotation_error
+from vtwam_gym.env import DOWN
 
 
 def shear_load(tactile: np.ndarray, taxel_shear_stiffness: float) -> np.ndarray:
@@ -49,3 +52,232 @@ def resample_path(points: np.ndarray, spacing: float) -> np.ndarray:
     arc = np.concatenate([[0.0], np.cumsum(seg)])
     samples = np.arange(0.0, arc[-1] + 1e-9, spacing)
     return np.stack([np.interp(samples, arc, points[:, i]) for i in range(points.shape[1])], axis=1)
+
+
+# ----------------------------------------------------------------------------- peg-in-hole insertion
+def lateral_load_world(env, tactile: np.ndarray) -> np.ndarray:
+    """Horizontal load (2,) [N] that the surroundings put on the held tool, world ``(x, y)``, as the pads feel it.
+
+    Only the pads' shared y axis carries signed shear (the closing direction shows up as a normal-force
+    imbalance instead), so this is the load along the left pad's y axis, projected on the horizontal plane.
+    """
+    load_y = shear_load(tactile, env.sensor_config.taxel_shear_stiffness)[1]
+    pad_y = env.data.site_xmat[env.sensors[0].frame_site].reshape(3, 3)[:, 1]
+    return load_y * pad_y[:2]
+
+
+def raster_path(half_size: float, pitch: float, spacing: float, phase: float = 0.0) -> np.ndarray:
+    """Zig-zag search path (N, 2) [m] over the square ``±half_size``, relative to its centre.
+
+    Lines run along world y, ``pitch`` apart in x, and the x step to the next line is spread over the whole
+    line (slow x motion: in the home posture the arm tracks y motion with far less height error than x
+    motion, and the search must keep a light, steady press).  ``phase`` ∈ [0, 1) shifts the lines by that
+    fraction of a pitch, so a second pass covers the first one's gaps.  Samples are ``spacing`` apart.
+    """
+    n_lines = int(np.ceil(2 * half_size / pitch)) + 1
+    xs = -half_size + (np.arange(n_lines + 1) + phase) * pitch
+    corners = [np.array([xs[0], -half_size])]
+    for i in range(n_lines):
+        y_end = half_size if i % 2 == 0 else -half_size
+        corners.append(np.array([xs[i + 1], y_end]))
+    corners = np.stack(corners)
+    return resample_path(np.column_stack([corners, np.zeros(len(corners))]), spacing)[:, :2]
+
+
+@dataclass(frozen=True)
+class InsertionGeometry:
+    """What an insertion expert knows about its tool and hole (SI units).
+
+    Attributes:
+        depth: hole depth [m]; the tool is pushed this far below the hole's mouth.
+        search_half_size: the raster search covers the square ± this around the planned hole [m].
+        search_pitch: line spacing of the raster [m]; at most about twice the clearance, so no hole is missed.
+        hover: height of the tool tip above the hole's mouth before the descent [m].
+    """
+
+    depth: float
+    search_half_size: float
+    search_pitch: float
+    hover: float = 0.015
+
+
+class InsertionExpert:
+    """Search-by-touch peg-in-hole expert shared by the insertion tasks.
+
+    Privileged state it uses: ``hole_planned_pos`` (3,) — the *planned* centre of the hole's mouth [m], not the
+    true one — and ``tool_tip`` (3,) — the tool tip [m], read once per episode to know the tool's in-hand
+    offset.  Everything else is touch: the axial load on the pads (:func:`axial_load`, tared before contact)
+    and the lateral shear (:func:`lateral_load_world`), plus the measured TCP height (proprio).
+
+    Phases: ``approach`` (tip above the planned hole) → ``descend`` (slowly, until the axial load shows
+    contact with the face) → ``search`` (raster under a light force-regulated press; the face height is
+    learnt from the contact) → ``probe`` (the load vanished while the TCP sank: stop and feel downward — deeper
+    than ``drop_height`` below the face means the tool is in the hole, a load coming back means it was not) →
+    ``insert`` (force-regulated push with lateral compliance to the felt shear; a jam — a high axial load or a
+    large lateral shear short of full depth — goes to ``backoff``: lift, re-centre where the arm is, push
+    again; a tool that comes back out of the hole returns to the search, centred where it was).  Open loop
+    (``tactile_feedback=False``): approach, then push straight down at the planned position to the planned
+    depth.
+    """
+
+    press_force = 2.0  # N, axial load held while searching on the face
+    insert_force = 4.0  # N, axial load regulated while pushing in
+    contact_on = 0.8  # N, contact with the face detected above this
+    contact_off = 0.4  # N, the load counts as vanished below this
+    force_gain = 0.0001  # m of height correction per N of force error, per step
+    descend_speed = 0.002  # m per step, far above the face
+    approach_speed = 0.0003  # m per step, within 3 mm of the planned face
+    search_speed = 0.0008  # m per step along the raster
+    sink_height = 0.0003  # m below the face at which a vanished load starts a probe
+    drop_height = 0.0015  # m below the face that means "in the hole"
+    insert_speed = 0.0008  # m per step while pushing in
+    jam_force = 9.0  # N, axial load that means a jam while short of full depth
+    jam_shear = 3.0  # N, lateral load that means a tilt jam
+    comply_gain = 0.0001  # m per N of lateral load, per step
+    open_loop_press = 0.002  # m the open-loop plan commands below the planned full depth
+
+    def __init__(self, env, geometry: InsertionGeometry, tactile_feedback: bool = True) -> None:
+        self.env = env.unwrapped
+        self.geometry = geometry
+        self.tactile_feedback = tactile_feedback
+        self._episode = -1
+
+    # ------------------------------------------------------------ planning
+    def _start_episode(self) -> None:
+        env = self.env
+        state = env.privileged_state()
+        self._episode = env.episode_count
+        self.hole = state["hole_planned_pos"].copy()
+        self.tip_offset = state["tool_tip"] - state["tcp_pos"]  # in-hand offset of the tip from the TCP
+        self.taxel_k = env.sensor_config.taxel_shear_stiffness
+        self.tare: float | None = None
+        self.phase = "approach"
+        # Move sideways at the start height first, then down to the hover height: the arm's height tracking
+        # error while moving fast sideways is over a centimetre.
+        self.hover_z = self.hole[2] + self.geometry.hover
+        self.tip_z = max(float(state["tool_tip"][2]), self.hover_z)  # commanded tip height [m]
+        self.face_z: float | None = None  # TCP height [m] at which the tip rests on the face (learnt by touch)
+        self._new_search(self.hole[:2], passes=0)
+        # Closed loop, the descent ends at the start of the raster; open loop, at the planned hole.
+        self.xy = (self.path[0] if self.tactile_feedback else self.hole[:2]).copy()
+        self.backoff_steps = 0
+        self.jam_steps = 0
+
+    def _new_search(self, centre: np.ndarray, passes: int) -> None:
+        g = self.geometry
+        self.passes = passes
+        self.search_centre = np.asarray(centre, float)[:2].copy()
+        self.path = self.search_centre[None, :] + raster_path(g.search_half_size, g.search_pitch, self.search_speed,
+                                                               phase=0.5 * (passes % 2))
+        self.k = 0
+
+    # ------------------------------------------------------------ feedback
+    def __call__(self, obs) -> np.ndarray:
+        env = self.env
+        if self._episode != env.episode_count:
+            self._start_episode()
+        tactile = obs["tactile"]
+        raw = axial_load(tactile, self.taxel_k)
+        if self.tare is None:
+            self.tare = raw  # the tool's weight, felt before any contact
+        force = raw - self.tare
+        measured_tcp = obs["proprio"][:3].astype(float)
+        if self.tactile_feedback:
+            self._step_closed_loop(force, lateral_load_world(env, tactile), measured_tcp)
+        else:
+            self._step_open_loop(measured_tcp)
+        target_tip = np.array([self.xy[0], self.xy[1], self.tip_z])
+        return action_toward(env, target_tip - self.tip_offset, DOWN)
+
+    def _arrived(self, measured_tcp: np.ndarray, tol: float = 0.0015) -> bool:
+        target = np.array([self.xy[0], self.xy[1], self.tip_z]) - self.tip_offset
+        return bool(np.linalg.norm(self.env.controller.target_pos - target) < 1e-4
+                    and np.linalg.norm(measured_tcp - target) < tol)
+
+    def _approach_step(self, measured_tcp: np.ndarray) -> bool:
+        """One step of the approach (sideways at the start height, then down to hover); True once done."""
+        if not self._arrived(measured_tcp, tol=0.003 if self.tip_z > self.hover_z else 0.0015):
+            return False
+        if self.tip_z > self.hover_z:
+            self.tip_z = self.hover_z
+            return False
+        return True
+
+    def _step_open_loop(self, measured_tcp: np.ndarray) -> None:
+        if self.phase == "approach":
+            if self._approach_step(measured_tcp):
+                self.phase = "push"
+        elif self.phase == "push":
+            bottom = self.hole[2] - self.geometry.depth - self.open_loop_press
+            self.tip_z = max(bottom, self.tip_z - self.approach_speed)
+
+    def _step_closed_loop(self, force: float, lateral: np.ndarray, measured_tcp: np.ndarray) -> None:
+        tip_z = measured_tcp[2] + self.tip_offset[2]
+        if self.phase == "approach":
+            if self._approach_step(measured_tcp):
+                self.phase = "descend"
+        elif self.phase == "descend":
+            near = self.tip_z < self.hole[2] + 0.003
+            self.tip_z -= self.approach_speed if near else self.descend_speed
+            if force > self.contact_on:
+                self.face_z = measured_tcp[2]
+                self.tip_z = tip_z  # take back the lead the command has on the arm
+                self.phase = "search"
+            elif tip_z < self.hole[2] - self.drop_height:  # went straight into the hole
+                self._enter_insert(measured_tcp)
+        elif self.phase == "search":
+            self._search_step(force, measured_tcp)
+        elif self.phase == "probe":
+            self.tip_z -= self.approach_speed
+            if measured_tcp[2] < self.face_z - self.drop_height:
+                self._enter_insert(measured_tcp)
+            elif force > self.press_force:
+                self.phase = "search"  # the face again: it was not the hole
+        elif self.phase == "insert":
+            self._insert_step(force, lateral, measured_tcp, tip_z)
+        elif self.phase == "backoff":
+            self.tip_z += 0.0008
+            self.backoff_steps -= 1
+            if self.backoff_steps <= 0:
+                self.xy = measured_tcp[:2] + self.tip_offset[:2]
+                self.phase = "insert"
+
+    def _search_step(self, force: float, measured_tcp: np.ndarray) -> None:
+        self.tip_z -= float(np.clip(self.force_gain * (self.press_force - force), -0.0005, 0.0005))
+        if 0.5 * self.press_force < force < 2.0 * self.press_force:
+            self.face_z += 0.2 * (measured_tcp[2] - self.face_z)  # track the face height under a light press
+        if force < self.contact_off and measured_tcp[2] < self.face_z - self.sink_height:
+            # The load vanished while the TCP sank: maybe over the hole.  Stop where the arm is and feel down.
+            self.xy = measured_tcp[:2] + self.tip_offset[:2]
+            self.phase = "probe"
+            return
+        self.k += 1
+        if self.k >= len(self.path):
+            self._new_search(self.search_centre, self.passes + 1)  # next pass, lines shifted half a pitch
+        self.xy = self.path[self.k]
+
+    def _enter_insert(self, measured_tcp: np.ndarray) -> None:
+        # Hold the place where the tool dropped in (the command leads the arm along the raster).
+        self.xy = measured_tcp[:2] + self.tip_offset[:2]
+        self.tip_z = min(self.tip_z, measured_tcp[2] + self.tip_offset[2])
+        self.jam_steps = 0
+        self.phase = "insert"
+
+    def _insert_step(self, force: float, lateral: np.ndarray, measured_tcp: np.ndarray, tip_z: float) -> None:
+        if measured_tcp[2] > self.face_z + 0.0005:
+            # The tool came back out of the hole (a push or a moving fixture): search again around here.
+            self._new_search(measured_tcp[:2] + self.tip_offset[:2], self.passes)
+            self.tip_z = tip_z
+            self.phase = "descend"
+            return
+        if force > self.insert_force:
+            self.tip_z += min(0.0005, self.force_gain * (force - self.insert_force))
+        else:
+            self.tip_z -= self.insert_speed
+        self.xy = self.xy + np.clip(self.comply_gain * lateral, -0.0002, 0.0002)
+        jammed = force > self.jam_force or np.linalg.norm(lateral) > self.jam_shear
+        self.jam_steps = self.jam_steps + 1 if jammed else 0
+        if self.jam_steps >= 4:
+            self.phase = "backoff"
+            self.backoff_steps = 3
+            self.jam_steps = 0
