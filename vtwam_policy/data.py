@@ -254,20 +254,14 @@ def is_disturbed_attempt(attempt: int, disturbed_fraction: float) -> bool:
     return share(attempt + 1) > share(attempt)
 
 
-_WORKER_ENV: dict[str, Any] = {}
+def _make_env(env_id: str):
+    """A new environment with the wrist camera (its GL context belongs to the calling process)."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    import gymnasium as gym
 
+    import vtwam_gym  # noqa: F401  (registers the ids)
 
-def _worker_env(env_id: str):
-    """The worker process's environment and expert, created once per process (its own GL context)."""
-    if _WORKER_ENV.get("env_id") != env_id:
-        os.environ.setdefault("MUJOCO_GL", "egl")
-        import gymnasium as gym
-
-        import vtwam_gym
-
-        env = gym.make(env_id, camera=True)
-        _WORKER_ENV.update(env_id=env_id, env=env, expert=vtwam_gym.make_expert(env, tactile_feedback=True))
-    return _WORKER_ENV["env"], _WORKER_ENV["expert"]
+    return gym.make(env_id, camera=True)
 
 
 def run_expert_episode(env_id: str, seed: int, disturbed: bool) -> tuple[dict, TensorDict]:
@@ -276,7 +270,19 @@ def run_expert_episode(env_id: str, seed: int, disturbed: bool) -> tuple[dict, T
     Returns ``(record, steps)``: the record (seed, length T, final score, success, disturbance plan) and
     the episode TensorDict of batch size [T + 1] described in the module docstring.
     """
-    env, expert = _worker_env(env_id)
+    import vtwam_gym
+
+    # A new env per episode (~0.3 s): an episode is then a function of its seed alone, whichever worker
+    # runs it and whatever ran before.  (Reusing one env is not: its first reset differs from later resets
+    # with the same seed, because the IK posture prior starts elsewhere; see vtwam_gym/env.py.)
+    env = _make_env(env_id)
+    try:
+        return _rollout(env, vtwam_gym.make_expert(env, tactile_feedback=True), seed, disturbed)
+    finally:
+        env.close()
+
+
+def _rollout(env, expert, seed: int, disturbed: bool) -> tuple[dict, TensorDict]:
     obs, info = env.reset(seed=seed, options={"disturbance": disturbed})
     rows: dict[str, list] = {"wrist_rgb": [], "tactile": [], "proprio": [], "action": []}
     contact_force, score = [info["contact_force"]], [info["score"]]
@@ -494,9 +500,16 @@ def collect_demonstrations(
         else ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"))
     )
     in_flight: set[Future] = set()
+    # Two queued jobs per worker keep the processes busy; in-process, one job at a time so that every
+    # attempt is committed and reported before the next one starts.
+    max_in_flight = 1 if workers == 1 else 2 * workers
     try:
         while True:
-            while len(kept) + len(in_flight) < episodes and (attempt := next(pending, None)) is not None:
+            while (
+                len(kept) + len(in_flight) < episodes
+                and len(in_flight) < max_in_flight
+                and (attempt := next(pending, None)) is not None
+            ):
                 disturbed = is_disturbed_attempt(attempt, disturbed_fraction)
                 args = (env_id, str(episodes_dir), seed + attempt, disturbed, keep_failed)
                 in_flight.add(executor.submit(_collect_attempt, *args))
