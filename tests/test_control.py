@@ -85,3 +85,18 @@ def test_published_xarm7_parameters():
 def test_axis_angle_round_trip():
     rotvec = np.array([0.1, -0.2, 0.3])
     np.testing.assert_allclose(_rotation_error(_axis_angle_to_mat(rotvec), np.eye(3)), rotvec, atol=1e-9)
+
+
+def test_arm_links_never_collide_with_each_other(env):
+    """Overlapping link capsules must not fight the servos (a self-collision once cost kilonewtons)."""
+    env.reset(seed=0)
+    u = env.unwrapped
+    arm_bodies = {u.model.body(f"link{i}").id for i in range(1, 8)} | {u.model.body("base").id,
+                                                                       u.model.body("gripper").id}
+    rng = np.random.default_rng(0)
+    for _ in range(40):
+        action = np.concatenate([rng.uniform(-1, 1, 6), [1.0]]).astype(np.float32)
+        env.step(action)
+        for c in range(u.data.ncon):
+            b1, b2 = (u.model.geom_bodyid[g] for g in u.data.contact.geom[c])
+            assert not (b1 in arm_bodies and b2 in arm_bodies)

@@ -219,8 +219,10 @@ def robot_xml(cfg: RobotConfig | None = None) -> str:
     <material name="table" texture="grid" texrepeat="8 8"/>
   </asset>
   <default>
+    <!-- Arm links: contype 2 / conaffinity 1, so links never collide with each other (their capsules overlap
+         at the joints, and MuJoCo only filters parent-child pairs) but do collide with the scene (type 1). -->
     <default class="link">
-      <geom type="capsule" rgba="0.85 0.85 0.88 1" contype="1" conaffinity="1" condim="3"/>
+      <geom type="capsule" rgba="0.85 0.85 0.88 1" contype="2" conaffinity="1" condim="3"/>
     </default>
     <default class="finger">
       <geom rgba="0.25 0.25 0.28 1" condim="3"/>

@@ -95,7 +95,7 @@ class WipeVaseEnv(VTWAMEnv):
         add_geom(tool, "sponge_head", type="sphere", size=[HEAD_RADIUS], pos=[0, 0, HEAD_OFFSET],
                  mass=0.01, rgba=[0.95, 0.85, 0.35, 1], friction=[0.4, 0.005, 0.0001], condim=3,
                  solref=[0.012, 1.0], solimp=[0.7, 0.95, 0.004, 0.5, 2])
-        add_scene_camera(spec, pos=[0.78, -0.42, 0.46], target=[0.48, 0.0, 0.25])
+        add_scene_camera(spec, pos=[0.72, -0.33, 0.42], target=[0.48, 0.0, 0.24])
 
     def tool_grasp_pose(self):
         return np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]), 2 * HANDLE_RADIUS
@@ -220,10 +220,11 @@ class WipeVaseExpert:
     target_force = 3.0  # N, vertical load on the tool while wiping
     contact_on = 0.8  # N, contact detected above this
     contact_off = 0.3  # N, contact considered lost below this
-    force_gain = 0.0005  # m of height correction per N of force error, per step
+    force_gain = 0.0003  # m of height correction per N of force error, per step
     open_loop_press = 0.004  # m the open-loop plan commands into the nominal surface
     path_speed = 0.003  # m per step along a stroke
     hover = 0.02  # m above the planned contact height when moving between strokes
+    max_press_lead = 0.0015  # m the command may lead the arm into the surface at the moment of touch
 
     def __init__(self, env: WipeVaseEnv, tactile_feedback: bool = True) -> None:
         self.env = env.unwrapped
@@ -291,12 +292,18 @@ class WipeVaseExpert:
             self.offset = self.hover
             self.phase = "descend"
         if self.phase == "descend":
-            self.offset -= 0.002
-            touched = force > self.contact_on if self.tactile_feedback else self.offset <= -self.open_loop_press
-            if touched:
+            # Fast while clearly above the planned contact height, slow near and below it: the arm lags the
+            # command, and a slow approach keeps the impact force of the first touch low.
+            self.offset -= self.descent_speed(self.offset)
+            if not self.tactile_feedback:
+                if self.offset <= -self.open_loop_press:
+                    self.phase = "wipe"
+            elif force > self.contact_on:
+                # Touch: cap the command's lead over the lagging arm, so the first contact stays gentle.
+                self.offset = max(self.offset, measured[2] - waypoint[2] - self.max_press_lead)
                 self.phase = "wipe"
         elif self.phase == "wipe":
-            self._wipe_step(force)
+            self._wipe_step(force, measured[2] - waypoint[2])
             # Lift off only once the arm has caught up with the end of the stroke (it lags the command).
             if self.k >= len(stroke) and np.linalg.norm((measured - commanded)[:2]) < 0.002:
                 self.phase = "lift"
@@ -309,14 +316,24 @@ class WipeVaseExpert:
                 self.phase = "transfer"
         return waypoint + np.array([0.0, 0.0, self.offset])
 
-    def _wipe_step(self, force: float) -> None:
+    @staticmethod
+    def descent_speed(offset: float) -> float:
+        """Downward search speed [m per step] at ``offset`` [m] above the planned contact height."""
+        return 0.002 if offset > 0.006 else 0.0012
+
+    def _wipe_step(self, force: float, measured_offset: float) -> None:
         if not self.tactile_feedback:
             self.k = min(self.k + 1, len(self.strokes[self.stroke]))
             return
-        self.lost_steps = self.lost_steps + 1 if force < self.contact_off else 0
-        if self.lost_steps >= 3:
-            # Contact lost (the support dropped): hold the stroke position and search downward.
-            self.offset -= 0.0025
-            return
-        self.offset -= float(np.clip(self.force_gain * (self.target_force - force), -0.002, 0.002))
+        if force < self.contact_off:
+            self.lost_steps += 1
+            if self.lost_steps >= 3:
+                # Contact lost (the support dropped): hold the stroke position and search downward.
+                self.offset -= self.descent_speed(self.offset)
+                return
+        else:
+            if self.lost_steps >= 3:  # found the surface again: as at the first touch, cap the lead
+                self.offset = max(self.offset, measured_offset - self.max_press_lead)
+            self.lost_steps = 0
+        self.offset -= float(np.clip(self.force_gain * (self.target_force - force), -0.001, 0.001))
         self.k = min(self.k + 1, len(self.strokes[self.stroke]))
