@@ -11,7 +11,6 @@ import pytest
 from vtwam_gym.env import DOWN
 from vtwam_gym.experts import action_toward
 from vtwam_gym.tasks.swipe_card import (
-    ARM_BODIES,
     CARD_BOTTOM,
     CARD_HEIGHT,
     CARD_WIDTH,
@@ -99,14 +98,6 @@ def test_hidden_reader_pose_changes_between_seeds(env):
     assert np.all(np.ptp(hidden, axis=0) > 0.5 * limits)  # each parameter spreads over its range
     assert np.ptp(np.array(poses)[:, 1]) > 0.002  # the slot moves by millimetres across the slot
     assert np.ptp(np.array(poses)[:, 2]) > 0.002  # and in height
-
-
-def test_arm_links_do_not_touch_each_other(env):
-    env.reset(seed=0)
-    bodies = {env.model.body(n).id for n in ARM_BODIES}
-    for c in env.data.contact[: env.data.ncon]:
-        pair = {env.model.geom_bodyid[g] for g in c.geom}
-        assert not pair <= bodies
 
 
 def test_card_pressing_a_wall_rolls_in_the_grip(env):

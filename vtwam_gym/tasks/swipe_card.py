@@ -37,9 +37,6 @@ nominal pose: down onto the nominal floor, straight along the nominal slot.
 Disturbances (``disturbance=True``, :mod:`vtwam_gym.disturbances`): the reader shifts mid-episode (0–2 mm
 down and 0.5–1.5 mm in x and y), a 2–5 N horizontal push on the card for five steps, friction (×0.6–1.6)
 and contact-softness changes of the card and the reader, and tactile noise.
-
-The arm's non-adjacent links are excluded from colliding with each other in this scene (see
-:func:`_exclude_arm_self_contacts`): their capsules overlap and otherwise stall the arm along x.
 """
 
 from __future__ import annotations
@@ -95,7 +92,6 @@ class SwipeCardEnv(VTWAMEnv):
 
     # ----------------------------------------------------------------- scene
     def build_scene(self, spec: mujoco.MjSpec) -> None:
-        _exclude_arm_self_contacts(spec)
         reader = spec.worldbody.add_body()
         reader.name = "reader"
         reader.mocap = True
@@ -404,20 +400,3 @@ class SwipeCardExpert:
         if travelled > 0.01:
             limit = math.tan(HIDDEN["yaw"] + math.radians(1.0))
             self.slope = float(np.clip((self.lateral - self.entry[1]) / travelled, -limit, limit))
-
-ARM_BODIES = tuple(f"link{i}" for i in range(1, 8)) + ("gripper",)
-
-
-def _exclude_arm_self_contacts(spec: mujoco.MjSpec) -> None:
-    """Exclude contacts between non-adjacent arm links.
-
-    The robot's link capsules overlap near the joints (link2/link4 and link4/link6 interpenetrate by
-    4–8 cm in the poses this task uses), and MuJoCo answers with kN-scale contact forces that saturate
-    joint 4's torque and make the arm lag the command by centimetres when it moves along x.  The real arm
-    has no such contacts (its links are shaped around each other), so they are switched off here.
-    """
-    for i, first in enumerate(ARM_BODIES):
-        for second in ARM_BODIES[i + 2:]:
-            exclude = spec.add_exclude()
-            exclude.bodyname1 = first
-            exclude.bodyname2 = second
