@@ -92,9 +92,11 @@ def test_episode_holds_steps_in_physical_units(dataset):
     assert episode["action_is_pad"].tolist() == [False] * length + [True]
     assert float(episode["action"].abs().max()) <= 1.0 and bool((episode["action"][-1] == 0).all())
     assert float(episode["score"][-1]) > 0  # the expert wiped part of the band at least
-    # The TCP moves at most 5 mm per step (the action scale), and the images change along the way.
+    # proprio in metres: the TCP stays in the arm's workspace and moves on the scale of the 5 mm/axis action
+    # limit per step (the arm lags and catches up, so allow 2 cm), and the images change along the way.
     step = episode["proprio"][1:, :3] - episode["proprio"][:-1, :3]
-    assert float(step.norm(dim=1).max()) < 0.0087  # 5 mm per axis, three axes
+    assert float(step.norm(dim=1).max()) < 0.02 and float(step.norm(dim=1).mean()) > 1e-4
+    assert 0.0 < float(episode["proprio"][:, 2].min()) and float(episode["proprio"][:, :3].abs().max()) < 1.0
     assert not torch.equal(episode["wrist_rgb"][0], episode["wrist_rgb"][-1])
 
 

@@ -149,11 +149,11 @@ def _dtype_size(dtype: torch.dtype) -> int:
     return torch.empty((), dtype=dtype).element_size()
 
 
-def _row_words(frames: torch.Tensor) -> torch.Tensor:
-    """A (N, ...) tensor as a (N, words) view in the widest integer type that divides a row's bytes."""
-    flat = frames.as_subclass(torch.Tensor).reshape(frames.shape[0], -1).view(torch.uint8)
-    for word in (torch.int64, torch.int32, torch.int16):
-        if flat.shape[1] % _dtype_size(word) == 0:
+def _row_words(frames: torch.Tensor) -> np.ndarray:
+    """A (N, ...) tensor as a (N, words) numpy view in the widest integer type that divides a row's bytes."""
+    flat = frames.as_subclass(torch.Tensor).reshape(frames.shape[0], -1).view(torch.uint8).numpy()
+    for word in (np.int64, np.int32, np.int16):
+        if flat.shape[1] % np.dtype(word).itemsize == 0:
             return flat.view(word)
     return flat
 
@@ -715,8 +715,7 @@ class DemoDataset:
         """``batch_size`` windows drawn uniformly (with replacement) over all windows."""
         if batch_size <= 0:
             raise ValueError(f"batch_size must be positive, got {batch_size}")
-        # The draws are i.i.d., so their order carries nothing: sorted ids gather without a reorder copy.
-        return self.windows(torch.randint(self.num_windows, (batch_size,), generator=generator).sort().values)
+        return self.windows(torch.randint(self.num_windows, (batch_size,), generator=generator))
 
     def windows(self, window_ids: torch.Tensor) -> TensorDict:
         """Training windows for the given window ids (B,), in the data contract of ``VTWAM.loss``:
@@ -728,10 +727,6 @@ class DemoDataset:
             window_ids.numel() and not (0 <= window_ids.min() and window_ids.max() < self.num_windows)
         ):
             raise ValueError(f"window ids must be a 1-D tensor in [0, {self.num_windows})")
-        if window_ids.numel() > 1 and not bool((window_ids[1:] >= window_ids[:-1]).all()):
-            # Gather in id order (one contiguous read per episode), then restore the caller's order.
-            sorted_ids, order = window_ids.sort()
-            return self.windows(sorted_ids)[torch.argsort(order)]
         episodes, steps = self._window_episode[window_ids], self._window_step[window_ids]
         lengths = self.episode_lengths[episodes][:, None]
         frame_start = self._frame_start[episodes][:, None]
@@ -760,21 +755,20 @@ class DemoDataset:
     def _gather(self, key: str, episodes: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
         """Rows (B, K) of episode-local frame indices -> (B, K, *frame) from the per-episode memmaps.
 
-        ``episodes`` (B,) must be sorted, so that each episode's windows fill one contiguous slice of the
-        output: one ``index_select`` per distinct episode straight into place, on rows viewed as wide
-        words (a 128×128×3 uint8 frame is 6144 int64 words, ~8× faster to gather than 49152 bytes)."""
+        One numpy fancy-index read per distinct episode in the batch, on rows viewed as wide words (a
+        128×128×3 uint8 frame is 6144 int64 words, ~8× faster to move than 49152 bytes).  numpy, not
+        torch: torch's multi-threaded index kernels stall for milliseconds per call when the cores are
+        busy with other work (training, rollouts), while these copies are memory-bound anyway."""
         batch, frames = rows.shape
         row_shape, dtype = EPISODE_KEYS[key]
         views = self._row_views[key]
-        output = torch.empty((batch * frames, views[0].shape[1]), dtype=views[0].dtype)
-        distinct, counts = torch.unique_consecutive(episodes, return_counts=True)
-        flat_rows = rows.reshape(-1)
-        start = 0
-        for episode, count in zip(distinct.tolist(), counts.tolist(), strict=True):
-            stop = start + count * frames
-            torch.index_select(views[episode], 0, flat_rows[start:stop], out=output[start:stop])
-            start = stop
-        return output.view(dtype).reshape(batch, frames, *row_shape)
+        output = np.empty((batch, frames, views[0].shape[1]), dtype=views[0].dtype)
+        episodes_np, rows_np = episodes.numpy(), rows.numpy()
+        order = np.argsort(episodes_np, kind="stable")
+        distinct, starts = np.unique(episodes_np[order], return_index=True)
+        for episode, members in zip(distinct.tolist(), np.split(order, starts[1:]), strict=True):
+            output[members] = views[episode][rows_np[members]]
+        return torch.from_numpy(output).view(dtype).reshape(batch, frames, *row_shape)
 
     def __repr__(self) -> str:
         return (
