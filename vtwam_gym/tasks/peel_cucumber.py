@@ -48,7 +48,7 @@ from vtwam_gym.disturbances import DisturbanceSet, PushSpec, ShiftSpec
 from vtwam_gym.env import DOWN, VTWAMEnv, surface_score
 from vtwam_gym.experts import action_toward, axial_load, resample_path, shear_load
 from vtwam_gym.scene import add_free_tool, add_geom, add_scene_camera, set_geom_size
-from vtwam_gym.tasks.wipe_board import exclude_arm_self_collisions, pair_contacts
+from vtwam_gym.tasks.wipe_board import pair_contacts
 
 N_CELLS = 8
 CELL_PITCH = 0.010  # along the cucumber's axis [m]
@@ -100,7 +100,6 @@ class PeelCucumberEnv(VTWAMEnv):
 
     # ----------------------------------------------------------------- scene
     def build_scene(self, spec: mujoco.MjSpec) -> None:
-        exclude_arm_self_collisions(spec)
         fixture = spec.worldbody.add_body()
         fixture.name = "fixture"
         fixture.mocap = True

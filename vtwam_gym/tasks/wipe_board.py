@@ -40,7 +40,6 @@ import numpy as np
 from vtwam_gym.disturbances import DisturbanceSet, PushSpec, ShiftSpec
 from vtwam_gym.env import DOWN, VTWAMEnv, surface_score
 from vtwam_gym.experts import action_toward, axial_load, resample_path
-from vtwam_gym.robot import JOINT_NAMES
 from vtwam_gym.scene import add_free_tool, add_geom, add_scene_camera
 
 N_U, N_V = 6, 3  # cells per stroke, strokes
@@ -83,23 +82,6 @@ def pair_contacts(model: mujoco.MjModel, data: mujoco.MjData, geom_a: int, geom_
     return out
 
 
-def exclude_arm_self_collisions(spec: mujoco.MjSpec) -> None:
-    """Exclude contacts between non-adjacent arm links (and the base), where none is already excluded.
-
-    Workaround: the robot's link capsules overlap at the joints they skip (link2–link4 by 37 mm and link4–link6
-    by 83 mm at the home pose), and those contacts push on the elbow with kN-scale forces, so the arm lags its
-    command by 15–20 mm and saturates joint 4 as soon as the tool presses on anything.  This belongs in
-    :mod:`vtwam_gym.robot`; it is idempotent, so it keeps working once the robot excludes the pairs itself.
-    """
-    chain = ["base"] + [f"link{i}" for i in range(1, len(JOINT_NAMES) + 1)] + ["gripper"]
-    present = {frozenset((e.bodyname1, e.bodyname2)) for e in spec.excludes}
-    for i, first in enumerate(chain):
-        for second in chain[i + 2 :]:
-            if frozenset((first, second)) not in present:
-                exclude = spec.add_exclude()
-                exclude.bodyname1, exclude.bodyname2 = first, second
-
-
 def _quat_from_roll_pitch(roll: float, pitch: float) -> np.ndarray:
     """Quaternion (4,) of a rotation by ``roll`` about world x, then ``pitch`` about world y [rad]."""
     qx = np.array([math.cos(roll / 2), math.sin(roll / 2), 0.0, 0.0])
@@ -132,7 +114,6 @@ class WipeBoardEnv(VTWAMEnv):
 
     # ----------------------------------------------------------------- scene
     def build_scene(self, spec: mujoco.MjSpec) -> None:
-        exclude_arm_self_collisions(spec)
         board = spec.worldbody.add_body()
         board.name = "board"
         board.mocap = True
