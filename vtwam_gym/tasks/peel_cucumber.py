@@ -13,7 +13,7 @@ visible, and both expert modes plan along the true axis.  With ``disturbance=Tru
 
 Depth: the blade's penetration into the skin, read from the blade–cucumber contact as ``−dist`` — for two
 capsules exactly ``r_cucumber + r_blade − (distance between their axes)``.  How deep a given push goes is set
-by the cucumber's soft contact (``solref``/``solimp``; about 1 mm at 4 N nominally).
+by the cucumber's soft contact (``solref``/``solimp``; about 0.65 mm at 3.5 N and 1.0 mm at 5.4 N nominally).
 
 Score (the paper's metric): a skin cell is peeled when a blade–cucumber contact point lies within
 ``PEEL_RADIUS`` of the cell's centre with the depth inside ``DEPTH_BAND`` = [0.4, 1.8] mm.  Shallower peels
