@@ -340,10 +340,13 @@ def test_interrupted_collection_resumes(dataset_dir, tmp_path):
     shutil.copytree(kept_dir, half_written)
     (half_written / "data" / "wrist_rgb.memmap").unlink()
     before = {p.name: p.stat().st_mtime_ns for p in (kept_dir / "data").iterdir()}
+    # ... and, killed, the lock of a process that no longer runs.
+    finished = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    (out / data_module.LOCK_FILE).write_text(finished.stdout.strip())
 
     summary = collect_demonstrations(TASK, 2, out, workers=1, keep_failed=True)
     assert summary["resumed_from"] == {"kept": 1, "failed": 0} and summary["kept"] == 2
-    assert not half_written.exists()
+    assert not half_written.exists() and not (out / data_module.LOCK_FILE).exists()
     assert {p.name: p.stat().st_mtime_ns for p in (kept_dir / "data").iterdir()} == before  # kept, not redone
     resumed, reference = DemoDataset(out), DemoDataset(dataset_dir)
     assert resumed.num_episodes == 2
@@ -402,6 +405,15 @@ def test_bad_collection_arguments_are_refused(dataset_dir, tmp_path):
 
 def _complete_episodes(out: Path) -> list[str]:
     return sorted(p.name for p in (out / "episodes").glob("ep_*")) if (out / "episodes").is_dir() else []
+
+
+def test_a_second_collection_into_the_same_folder_is_refused(tmp_path):
+    out = tmp_path / "busy"
+    out.mkdir()
+    (out / data_module.LOCK_FILE).write_text(str(os.getpid()))  # a live collector holds the folder
+    with pytest.raises(RuntimeError, match=f"process {os.getpid()}"):
+        collect_demonstrations(TASK, 1, out, workers=1)
+    assert not (out / "episodes").exists() or not any((out / "episodes").iterdir())
 
 
 @pytest.mark.slow

@@ -33,6 +33,7 @@ row and is flagged in the ``*_is_pad`` masks.  The window shape comes from a :cl
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import multiprocessing
@@ -328,6 +329,7 @@ def _rollout(env, expert, seed: int, disturbed: bool) -> tuple[dict, TensorDict]
         "physics_unstable": bool(info.get("physics_unstable", False)),
         "truncated": bool(truncated),
         "contact_steps": int(steps["contact"][:length].sum()),
+        "taxel_shear_stiffness_n_per_mm": float(stiffness),
     }
     return record, steps
 
@@ -356,6 +358,49 @@ class _InProcessExecutor:
 
     def shutdown(self, wait: bool = True, cancel_futures: bool = False) -> None:
         pass
+
+
+LOCK_FILE = ".collect.lock"
+
+
+@contextlib.contextmanager
+def _collection_lock(out: Path):
+    """Hold ``out/.collect.lock`` (this process's id) for the duration of a collection.
+
+    A second collection into the same folder would delete the first one's half-written episodes; it is
+    refused.  A lock left by a process that no longer runs (killed) is taken over."""
+    path = out / LOCK_FILE
+    for _ in range(2):
+        try:
+            descriptor = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        except FileExistsError:
+            try:
+                owner = int(path.read_text() or "0")
+            except (OSError, ValueError):
+                owner = 0
+            if owner and _process_alive(owner):
+                raise RuntimeError(f"{out} is being collected by process {owner} (lock file {path})") from None
+            path.unlink(missing_ok=True)  # stale: its owner is gone
+            continue
+        with os.fdopen(descriptor, "w") as handle:
+            handle.write(str(os.getpid()))
+        break
+    else:
+        raise RuntimeError(f"could not take the collection lock {path}")
+    try:
+        yield
+    finally:
+        path.unlink(missing_ok=True)
+
+
+def _process_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 def _settings(env_id: str, episodes: int, disturbed_fraction: float, keep_failed: bool, seed: int) -> dict:
@@ -400,6 +445,7 @@ def _write_metadata(out: Path, settings: dict, kept: dict[int, dict], failed: di
     from vtwam_gym.sensors.xense import XenseConfig
 
     env_id = settings["env_id"]
+    stiffness = {r.get("taxel_shear_stiffness_n_per_mm", XenseConfig().taxel_shear_stiffness) for r in kept.values()}
     episodes = [
         {k: v for k, v in record.items() if k not in ("files", "format_version", "wall_s")}
         | {"dir": f"{EPISODES_DIR}/{_episode_dirname(seed)}"}
@@ -416,7 +462,7 @@ def _write_metadata(out: Path, settings: dict, kept: dict[int, dict], failed: di
         "contact_label": {
             "rule": "norm(shear_load(tactile_t) - shear_load(tactile_0)) > threshold_n",
             "threshold_n": CONTACT_LOAD_THRESHOLD_N,
-            "taxel_shear_stiffness_n_per_mm": XenseConfig().taxel_shear_stiffness,
+            "taxel_shear_stiffness_n_per_mm": stiffness.pop() if len(stiffness) == 1 else sorted(stiffness),
         },
         "keys": {
             k: {"row_shape": list(s), "dtype": str(d).removeprefix("torch.")} for k, (s, d) in EPISODE_KEYS.items()
@@ -464,7 +510,8 @@ def collect_demonstrations(
     says so (a share ``disturbed_fraction`` of the attempts).  An attempt that does not succeed
     (``info["is_success"]`` false at its end) is discarded unless ``keep_failed``; new attempts are
     drawn until ``episodes`` are kept or ``max_attempts`` (default ``3 · episodes + 10``) have run.
-    ``workers`` processes each own one environment (``workers=1`` runs in this process).
+    ``workers`` processes roll out episodes, each in a new environment of its own (``workers=1`` runs
+    them in this process).  A lock file refuses a second collection into the same ``out`` meanwhile.
     Rerun on the same ``out`` after an interruption, it keeps every complete episode, deletes
     half-written ones and skips seeds already tried.  ``progress(kept, failed, episodes)`` is called
     once at the start and after every attempt.  When done it writes ``stats.json`` and the final
@@ -485,6 +532,23 @@ def collect_demonstrations(
     previous = _check_resumable(out, settings)
     episodes_dir = out / EPISODES_DIR
     episodes_dir.mkdir(parents=True, exist_ok=True)
+    with _collection_lock(out):
+        return _collect(out, settings, previous, episodes, workers, max_attempts, progress)
+
+
+def _collect(
+    out: Path,
+    settings: dict,
+    previous: dict | None,
+    episodes: int,
+    workers: int,
+    max_attempts: int,
+    progress: Callable[[int, int, int], None] | None,
+) -> dict:
+    """The body of :func:`collect_demonstrations`, run while holding the folder's lock."""
+    env_id, seed = settings["env_id"], settings["base_seed"]
+    disturbed_fraction, keep_failed = settings["disturbed_fraction"], settings["keep_failed"]
+    episodes_dir = out / EPISODES_DIR
     kept = _scan_episodes(episodes_dir)
     failed = {int(r["seed"]): r for r in (previous or {}).get("failed_discarded", [])}
     resumed = {"kept": len(kept), "failed": len(failed)}
