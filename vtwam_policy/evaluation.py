@@ -1,0 +1,172 @@
+"""The paper's evaluation protocol, in simulation.
+
+- Trials: ``trials`` (paper: 20) episodes per setting, from fixed seeds. Trial ``i`` resets the
+  environment with seed ``EVAL_SEED_BASE + i`` and seeds the policy's sampling noise with the same
+  number, so an evaluation is exactly repeatable. The base (100 000) keeps the evaluation scenes
+  apart from the demonstration scenes, which are collected from seeds 0, 1, 2, … (a policy is not
+  scored on the initial conditions it was trained on).
+- Execution: receding horizon (:class:`~vtwam_policy.rollout.ChunkExecutor`: 16-action chunks,
+  8 executed, then replan), until the environment ends the episode (success, a dropped tool, or
+  the task's step limit).
+- Score: the task's ``info["score"]`` at the end of the trial (the paper's metric: {0, 0.5, 1}
+  by coverage for surface tasks, {0, 1} for insertion tasks); ``mean_score`` is their mean.
+- ``disturbance=True`` turns the environment's standard contact-disturbance set on.
+
+Every evaluation writes ``eval.json`` (DESIGN: ``task, variant, mode, trials, seeds, scores,
+mean_score, disturbance, checkpoint``, plus per-trial details) and can write an animated GIF of
+one trial rendered with both tactile panels.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from vtwam_policy.model import VTWAM, _atomic_write
+from vtwam_policy.rollout import DEFAULT_EXECUTE_STEPS, ChunkExecutor
+
+EVAL_SEED_BASE = 100_000
+EVAL_FILE = "eval.json"
+EVAL_KEYS = ("task", "variant", "mode", "trials", "seeds", "scores", "mean_score", "disturbance", "checkpoint")
+VIDEO_FRAME_STRIDE = 2  # render every 2nd control step: a 15 fps GIF of a 30 Hz episode
+
+
+def evaluation_seeds(trials: int) -> list[int]:
+    """The fixed seeds of an evaluation of ``trials`` trials."""
+    if not isinstance(trials, int) or isinstance(trials, bool) or trials <= 0:
+        raise ValueError(f"trials must be a positive int, got {trials!r}")
+    return [EVAL_SEED_BASE + i for i in range(trials)]
+
+
+def run_trial(env, executor: ChunkExecutor, seed: int, record_video: bool = False) -> tuple[dict, list]:
+    """One episode of the policy from ``seed``; returns its record and (if asked) rendered frames."""
+    observation, info = env.reset(seed=seed)
+    executor.reset(seed)
+    frames = [env.render()] if record_video else []
+    steps, terminated, truncated = 0, False, False
+    while not (terminated or truncated):
+        observation, _, terminated, truncated, info = env.step(executor(observation))
+        steps += 1
+        if record_video and steps % VIDEO_FRAME_STRIDE == 0:
+            frames.append(env.render())
+    record = {
+        "seed": int(seed),
+        "score": float(info["score"]),
+        "coverage": float(info["coverage"]) if info.get("coverage") is not None else None,
+        "steps": steps,
+        "replans": executor.replans,
+        "tool_dropped": bool(info.get("tool_dropped", False)),
+        "physics_unstable": bool(info.get("physics_unstable", False)),
+    }
+    return record, frames
+
+
+def evaluate_policy(
+    model: VTWAM,
+    task: str,
+    trials: int = 20,
+    mode: str = "visual_cache",
+    disturbance: bool = False,
+    execute_steps: int = DEFAULT_EXECUTE_STEPS,
+    checkpoint: str | None = None,
+    video_path: str | os.PathLike | None = None,
+    max_episode_steps: int | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Evaluate ``model`` on ``task`` by the protocol above; returns the ``eval.json`` payload.
+
+    ``video_path``: write trial 0 as an animated GIF there. ``max_episode_steps`` shortens the
+    episodes (for smoke tests only; results with it are not the paper's protocol).
+    """
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    import gymnasium as gym
+    from tqdm import tqdm
+
+    import vtwam_gym
+
+    env_id = vtwam_gym.task_id(task)
+    seeds = evaluation_seeds(trials)
+    kwargs = {"max_episode_steps": max_episode_steps} if max_episode_steps is not None else {}
+    env = gym.make(env_id, render_mode="rgb_array", disturbance=disturbance, **kwargs)
+    executor = ChunkExecutor(model, mode=mode, execute_steps=execute_steps, instruction=env.unwrapped.instruction)
+    # A new env's first reset differs from later resets with the same seed (vtwam_gym/env.py: the IK
+    # posture prior); one throw-away reset makes every trial a function of its seed alone.
+    env.reset(seed=0)
+    records, started = [], time.perf_counter()
+    try:
+        for index, seed in enumerate(tqdm(seeds, desc=f"eval {model.config.variant}", disable=not progress)):
+            record, frames = run_trial(env, executor, seed, record_video=index == 0 and video_path is not None)
+            records.append(record)
+            if frames:
+                write_gif(frames, video_path, fps=env.metadata["render_fps"] / VIDEO_FRAME_STRIDE)
+    finally:
+        env.close()
+    scores = [r["score"] for r in records]
+    return {
+        "task": env_id.split("/")[-1].removesuffix("-v0"),
+        "variant": model.config.variant,
+        "mode": mode,
+        "trials": trials,
+        "seeds": seeds,
+        "scores": scores,
+        "mean_score": float(np.mean(scores)),
+        "disturbance": bool(disturbance),
+        "checkpoint": checkpoint,
+        "env_id": env_id,
+        "execute_steps": execute_steps,
+        "max_episode_steps": max_episode_steps,
+        "success_rate": float(np.mean([s >= 1.0 for s in scores])),
+        "per_trial": records,
+        "video": str(video_path) if video_path is not None else None,
+        "wall_s": time.perf_counter() - started,
+    }
+
+
+def write_eval(path: str | os.PathLike, result: dict[str, Any]) -> Path:
+    """Write an evaluation result as JSON, atomically, after checking it has DESIGN's keys."""
+    missing = [key for key in EVAL_KEYS if key not in result]
+    if missing:
+        raise ValueError(f"evaluation result lacks {missing}")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    _atomic_write(path, lambda temporary: temporary.write_text(json.dumps(result, indent=2)))
+    return path
+
+
+def read_eval(path: str | os.PathLike) -> dict[str, Any]:
+    """Read and validate an ``eval.json`` (ValueError naming the file and what is wrong)."""
+    path = Path(path)
+    try:
+        result = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as error:
+        raise ValueError(f"cannot read evaluation file {path}: {error}") from error
+    missing = [key for key in EVAL_KEYS if key not in result]
+    if missing:
+        raise ValueError(f"evaluation file {path} lacks {missing}")
+    if len(result["scores"]) != result["trials"] or len(result["seeds"]) != result["trials"]:
+        raise ValueError(f"evaluation file {path}: scores/seeds do not match trials={result['trials']}")
+    return result
+
+
+def write_gif(frames: list[np.ndarray], path: str | os.PathLike, fps: float) -> Path:
+    """Frames (H, W, 3) uint8 -> an animated GIF (Pillow), written atomically."""
+    from PIL import Image
+
+    if not frames:
+        raise ValueError("no frames to write")
+    images = [Image.fromarray(np.asarray(frame, dtype=np.uint8)) for frame in frames]
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    duration_ms = int(round(1000 / fps))
+    _atomic_write(
+        path,
+        lambda temporary: images[0].save(
+            temporary, format="GIF", save_all=True, append_images=images[1:], duration=duration_ms, loop=0
+        ),
+    )
+    return path
