@@ -18,6 +18,7 @@ TASK_ENTRY_POINTS: dict[str, str] = {
     "VTWAM/PeelCucumber-v0": "vtwam_gym.tasks.peel_cucumber:PeelCucumberEnv",
     "VTWAM/SwipeCard-v0": "vtwam_gym.tasks.swipe_card:SwipeCardEnv",
     "VTWAM/InsertPlug-v0": "vtwam_gym.tasks.insert_plug:InsertPlugEnv",
+    "VTWAM/InsertTube-v0": "vtwam_gym.tasks.insert_tube:InsertTubeEnv",
 }
 TASKS: tuple[str, ...] = tuple(TASK_ENTRY_POINTS)
 MAX_EPISODE_STEPS: dict[str, int] = {
@@ -26,6 +27,7 @@ MAX_EPISODE_STEPS: dict[str, int] = {
     "VTWAM/PeelCucumber-v0": 300,
     "VTWAM/SwipeCard-v0": 300,
     "VTWAM/InsertPlug-v0": 300,
+    "VTWAM/InsertTube-v0": 400,
 }
 
 

@@ -5,9 +5,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import mujoco
 import numpy as np
 
-from vtwam_gym.control import _rotation_error
+from vtwam_gym.control import _axis_angle_to_mat, _rotation_error
 from vtwam_gym.env import DOWN
 
 
@@ -107,7 +108,9 @@ class InsertionExpert:
     Privileged state it uses: ``hole_planned_pos`` (3,) — the *planned* centre of the hole's mouth [m], not the
     true one — and ``tool_tip`` (3,) — the tool tip [m], read once per episode to know the tool's in-hand
     offset.  Everything else is touch: the axial load on the pads (:func:`axial_load`, tared before contact)
-    and the lateral shear (:func:`lateral_load_world`), plus the measured TCP height (proprio).
+    and the lateral shear (:func:`lateral_load_world`), plus the measured TCP height (proprio).  With
+    ``keep_upright`` it also reads the tool's pose every step (``tool_tip``, ``tool_quat``) and turns the gripper
+    so that the tool's axis stays vertical: a long tool that tilts in the grasp wedges in a tight hole.
 
     Phases: ``approach`` (tip above the planned hole) → ``descend`` (slowly, until the axial load shows
     contact with the face) → ``search`` (raster under a light force-regulated press; the face height is
@@ -135,11 +138,15 @@ class InsertionExpert:
     jam_shear = 3.0  # N, lateral load that means a tilt jam
     comply_gain = 0.0001  # m per N of lateral load, per step
     open_loop_press = 0.002  # m the open-loop plan commands below the planned full depth
+    upright_tolerance = 0.008  # rad of tool tilt tolerated before ``keep_upright`` turns the wrist
 
-    def __init__(self, env, geometry: InsertionGeometry, tactile_feedback: bool = True) -> None:
+    def __init__(self, env, geometry: InsertionGeometry, tactile_feedback: bool = True,
+                 keep_upright: bool = False) -> None:
         self.env = env.unwrapped
         self.geometry = geometry
         self.tactile_feedback = tactile_feedback
+        self.keep_upright = keep_upright
+        self.target_mat = DOWN
         self._episode = -1
 
     # ------------------------------------------------------------ planning
@@ -156,7 +163,7 @@ class InsertionExpert:
         # error while moving fast sideways is over a centimetre.
         self.hover_z = self.hole[2] + self.geometry.hover
         self.tip_z = max(float(state["tool_tip"][2]), self.hover_z)  # commanded tip height [m]
-        self.face_z: float | None = None  # TCP height [m] at which the tip rests on the face (learnt by touch)
+        self.face_z: float | None = None  # tip height [m] at which it rests on the face (learnt by touch)
         self._new_search(self.hole[:2], passes=0)
         # Closed loop, the descent ends at the start of the raster; open loop, at the planned hole.
         self.xy = (self.path[0] if self.tactile_feedback else self.hole[:2]).copy()
@@ -182,12 +189,32 @@ class InsertionExpert:
             self.tare = raw  # the tool's weight, felt before any contact
         force = raw - self.tare
         measured_tcp = obs["proprio"][:3].astype(float)
+        if self.keep_upright and self.phase in ("approach", "descend", "search"):
+            # Only on the way and on the face: once the tip is in the hole, turning the wrist wedges it.
+            self._upright(env.privileged_state(), obs["proprio"][3:9].astype(float))
         if self.tactile_feedback:
             self._step_closed_loop(force, lateral_load_world(env, tactile), measured_tcp)
         else:
             self._step_open_loop(measured_tcp)
         target_tip = np.array([self.xy[0], self.xy[1], self.tip_z])
-        return action_toward(env, target_tip - self.tip_offset, DOWN)
+        return action_toward(env, target_tip - self.tip_offset, self.target_mat)
+
+    def _upright(self, state: dict, tcp_rot6d: np.ndarray) -> None:
+        """Aim the gripper so the tool's axis points straight down, and use the tip offset it will then have."""
+        quat = np.asarray(state["tool_quat"], float)
+        axis = np.zeros(9)
+        mujoco.mju_quat2Mat(axis, quat)
+        axis = axis.reshape(3, 3)[:, 2]
+        down = np.array([0.0, 0.0, -1.0])
+        turn = np.cross(axis, down)
+        angle = float(np.arctan2(np.linalg.norm(turn), axis @ down))
+        if angle < self.upright_tolerance and self.target_mat is not DOWN:
+            return  # a dead band: turning the wrist for every small wobble shakes the light press
+        correction = _axis_angle_to_mat(turn / max(np.linalg.norm(turn), 1e-12) * angle)
+        col0, col1 = tcp_rot6d[:3], tcp_rot6d[3:]
+        tcp_mat = np.column_stack([col0, col1, np.cross(col0, col1)])
+        self.target_mat = correction @ tcp_mat
+        self.tip_offset = correction @ (state["tool_tip"] - state["tcp_pos"])
 
     def _arrived(self, measured_tcp: np.ndarray, tol: float = 0.0015) -> bool:
         target = np.array([self.xy[0], self.xy[1], self.tip_z]) - self.tip_offset
@@ -212,7 +239,8 @@ class InsertionExpert:
             self.tip_z = max(bottom, self.tip_z - self.approach_speed)
 
     def _step_closed_loop(self, force: float, lateral: np.ndarray, measured_tcp: np.ndarray) -> None:
-        tip_z = measured_tcp[2] + self.tip_offset[2]
+        tip = measured_tcp + self.tip_offset  # where the tool tip is
+        tip_z = tip[2]
         if self.phase == "approach":
             if self._approach_step(measured_tcp):
                 self.phase = "descend"
@@ -220,35 +248,35 @@ class InsertionExpert:
             near = self.tip_z < self.hole[2] + 0.003
             self.tip_z -= self.approach_speed if near else self.descend_speed
             if force > self.contact_on:
-                self.face_z = measured_tcp[2]
+                self.face_z = tip[2]
                 self.tip_z = tip_z  # take back the lead the command has on the arm
                 self.phase = "search"
             elif tip_z < self.hole[2] - self.drop_height:  # went straight into the hole
-                self._enter_insert(measured_tcp)
+                self._enter_insert(tip)
         elif self.phase == "search":
-            self._search_step(force, measured_tcp)
+            self._search_step(force, tip)
         elif self.phase == "probe":
             self.tip_z -= self.approach_speed
-            if measured_tcp[2] < self.face_z - self.drop_height:
-                self._enter_insert(measured_tcp)
+            if tip[2] < self.face_z - self.drop_height:
+                self._enter_insert(tip)
             elif force > self.press_force:
                 self.phase = "search"  # the face again: it was not the hole
         elif self.phase == "insert":
-            self._insert_step(force, lateral, measured_tcp, tip_z)
+            self._insert_step(force, lateral, tip)
         elif self.phase == "backoff":
             self.tip_z += 0.0008
             self.backoff_steps -= 1
             if self.backoff_steps <= 0:
-                self.xy = measured_tcp[:2] + self.tip_offset[:2]
+                self.xy = tip[:2]
                 self.phase = "insert"
 
-    def _search_step(self, force: float, measured_tcp: np.ndarray) -> None:
+    def _search_step(self, force: float, tip: np.ndarray) -> None:
         self.tip_z -= float(np.clip(self.force_gain * (self.press_force - force), -0.0005, 0.0005))
         if 0.5 * self.press_force < force < 2.0 * self.press_force:
-            self.face_z += 0.2 * (measured_tcp[2] - self.face_z)  # track the face height under a light press
-        if force < self.contact_off and measured_tcp[2] < self.face_z - self.sink_height:
-            # The load vanished while the TCP sank: maybe over the hole.  Stop where the arm is and feel down.
-            self.xy = measured_tcp[:2] + self.tip_offset[:2]
+            self.face_z += 0.2 * (tip[2] - self.face_z)  # track the face height under a light press
+        if force < self.contact_off and tip[2] < self.face_z - self.sink_height:
+            # The load vanished while the tip sank: maybe over the hole.  Stop where the arm is and feel down.
+            self.xy = tip[:2]
             self.phase = "probe"
             return
         self.k += 1
@@ -256,18 +284,18 @@ class InsertionExpert:
             self._new_search(self.search_centre, self.passes + 1)  # next pass, lines shifted half a pitch
         self.xy = self.path[self.k]
 
-    def _enter_insert(self, measured_tcp: np.ndarray) -> None:
+    def _enter_insert(self, tip: np.ndarray) -> None:
         # Hold the place where the tool dropped in (the command leads the arm along the raster).
-        self.xy = measured_tcp[:2] + self.tip_offset[:2]
-        self.tip_z = min(self.tip_z, measured_tcp[2] + self.tip_offset[2])
+        self.xy = tip[:2]
+        self.tip_z = min(self.tip_z, tip[2])
         self.jam_steps = 0
         self.phase = "insert"
 
-    def _insert_step(self, force: float, lateral: np.ndarray, measured_tcp: np.ndarray, tip_z: float) -> None:
-        if measured_tcp[2] > self.face_z + 0.0005:
+    def _insert_step(self, force: float, lateral: np.ndarray, tip: np.ndarray) -> None:
+        if tip[2] > self.face_z + 0.0005:
             # The tool came back out of the hole (a push or a moving fixture): search again around here.
-            self._new_search(measured_tcp[:2] + self.tip_offset[:2], self.passes)
-            self.tip_z = tip_z
+            self._new_search(tip[:2], self.passes)
+            self.tip_z = tip[2]
             self.phase = "descend"
             return
         if force > self.insert_force:

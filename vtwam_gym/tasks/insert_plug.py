@@ -148,7 +148,7 @@ class InsertPlugEnv(VTWAMEnv):
         return 1.0 if self._seated else 0.0
 
     def contact_force(self) -> float:
-        return _normal_force_between(self.model, self.data, self._plug_geoms, self._socket_geoms)
+        return normal_force_between(self.model, self.data, self._plug_geoms, self._socket_geoms)
 
     def reward(self) -> float:
         force = self.contact_force()
@@ -193,7 +193,7 @@ def _add_socket_geoms(body, hole_half, depth: float, half_width: float, rgba, pr
              rgba=[0.2, 0.2, 0.22, 1], **material)
 
 
-def _normal_force_between(model: mujoco.MjModel, data: mujoco.MjData, geoms_a: np.ndarray,
+def normal_force_between(model: mujoco.MjModel, data: mujoco.MjData, geoms_a: np.ndarray,
                           geoms_b: np.ndarray) -> float:
     """Total normal contact force [N] between any geom of ``geoms_a`` and any of ``geoms_b``."""
     if data.ncon == 0:
