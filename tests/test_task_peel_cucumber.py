@@ -30,7 +30,7 @@ def _blade_at(env: PeelCucumberEnv, monkeypatch, pos: np.ndarray, depth: float) 
 def test_depth_inside_band_peels_the_cell_under_the_blade(env, monkeypatch):
     env.reset(seed=0)
     _blade_at(env, monkeypatch, env.cells_world()[3], 0.5 * sum(DEPTH_BAND))
-    assert np.flatnonzero(env.peeled).tolist() == [3]
+    assert np.flatnonzero(env.cells.done).tolist() == [3]
     assert not env.jammed
     np.testing.assert_allclose(env.model.geom_rgba[env._skin[3]], FLESH_RGBA)  # the flesh shows
     assert not np.allclose(env.model.geom_rgba[env._skin[4]], FLESH_RGBA)
@@ -39,7 +39,7 @@ def test_depth_inside_band_peels_the_cell_under_the_blade(env, monkeypatch):
 def test_too_shallow_peels_nothing(env, monkeypatch):
     env.reset(seed=0)
     _blade_at(env, monkeypatch, env.cells_world()[3], 0.5 * DEPTH_BAND[0])
-    assert not env.peeled.any() and not env.jammed
+    assert not env.cells.done.any() and not env.jammed
 
 
 def test_too_deep_jams_and_backing_off_releases(env, monkeypatch):
@@ -47,21 +47,21 @@ def test_too_deep_jams_and_backing_off_releases(env, monkeypatch):
     dof = slice(env._tool_dofadr, env._tool_dofadr + 3)
     env.data.qvel[dof] = [0.05, 0.0, -0.01]  # the peeler moving along +x (and a little down)
     _blade_at(env, monkeypatch, env.cells_world()[3], DEPTH_BAND[1] + 0.0005)
-    assert env.jammed and not env.peeled.any()
+    assert env.jammed and not env.cells.done.any()
     force = env.data.qfrc_applied[dof]
     np.testing.assert_allclose(force, [-JAM_FORCE, 0.0, 0.0], atol=1e-9)  # resists the motion along the skin
     _blade_at(env, monkeypatch, env.cells_world()[3], 0.5 * sum(DEPTH_BAND))  # backed off into the band
-    assert not env.jammed and env.peeled[3]
+    assert not env.jammed and env.cells.done[3]
     assert not env.data.qfrc_applied[dof].any()
 
 
 def test_score_by_peeled_fraction(env):
     env.reset(seed=0)
-    env.peeled[: N_CELLS // 2] = True  # exactly half: not "more than half"
+    env.cells.done[: N_CELLS // 2] = True  # exactly half: not "more than half"
     assert env.coverage == 0.5 and env.score() == 0.0
-    env.peeled[N_CELLS // 2] = True
+    env.cells.done[N_CELLS // 2] = True
     assert env.score() == 0.5
-    env.peeled[:] = True
+    env.cells.done[:] = True
     assert env.score() == 1.0
     env.reset(seed=0)
     assert env.score() == 0.0

@@ -34,7 +34,7 @@ def test_force_inside_band_wipes_the_cell_under_the_contact(env, monkeypatch):
     env.reset(seed=0)
     cells = env.cells_world()
     _wipe_with(env, monkeypatch, [(cells[7], 5.0)])
-    assert np.flatnonzero(env.wiped).tolist() == [7]
+    assert np.flatnonzero(env.cells.done).tolist() == [7]
     assert env.model.geom_rgba[env._ink[7], 3] == 0.0  # the ink vanishes from the camera
     assert env.model.geom_rgba[env._ink[8], 3] == 1.0
 
@@ -43,7 +43,7 @@ def test_force_inside_band_wipes_the_cell_under_the_contact(env, monkeypatch):
 def test_force_outside_band_wipes_nothing(env, monkeypatch, force):
     env.reset(seed=0)
     _wipe_with(env, monkeypatch, [(env.cells_world()[7], force)])
-    assert not env.wiped.any()
+    assert not env.cells.done.any()
 
 
 def test_wipe_radius_is_a_distance_on_the_board(env, monkeypatch):
@@ -51,19 +51,19 @@ def test_wipe_radius_is_a_distance_on_the_board(env, monkeypatch):
     cells = env.cells_world()
     outward = (cells[0] - cells[1]) / np.linalg.norm(cells[0] - cells[1])  # away from the stroke's other cells
     _wipe_with(env, monkeypatch, [(cells[0] + (WIPE_RADIUS + 0.001) * outward, 5.0)])
-    assert not env.wiped.any()
+    assert not env.cells.done.any()
     _wipe_with(env, monkeypatch, [(cells[0] + (WIPE_RADIUS - 0.001) * outward, 5.0)])
-    assert env.wiped[0] and env.wiped.sum() == 1
+    assert env.cells.done[0] and env.cells.done.sum() == 1
 
 
 def test_score_by_coverage(env):
     env.reset(seed=0)
     n = N_U * N_V
-    env.wiped[: n // 2] = True  # exactly half: not "more than half"
+    env.cells.done[: n // 2] = True  # exactly half: not "more than half"
     assert env.coverage == 0.5 and env.score() == 0.0
-    env.wiped[n // 2] = True
+    env.cells.done[n // 2] = True
     assert env.score() == 0.5
-    env.wiped[:] = True
+    env.cells.done[:] = True
     assert env.coverage == 1.0 and env.score() == 1.0
     env.reset(seed=0)
     assert env.coverage == 0.0 and env.score() == 0.0  # progress resets
@@ -93,7 +93,7 @@ def test_real_contact_force_is_reported_and_wipes():
         pos = np.array([cell[0], cell[1], max(target_z, env.controller.target_pos[2] - 0.002)])
         *_, info = env.step(action_toward(env, pos, DOWN))
     assert info["contact"] and WIPE_FORCE_BAND[0] < info["contact_force"] < WIPE_FORCE_BAND[1]
-    assert env.wiped[N_U + 2]
+    assert env.cells.done[N_U + 2]
     env.close()
 
 

@@ -454,3 +454,57 @@ def surface_score(coverage: float) -> float:
     if coverage > 0.5:
         return 0.5
     return 0.0
+
+
+class CoverageCells:
+    """The target cells of a surface task: which are done, and the marker geoms that show them.
+
+    Args:
+        model: the compiled model (marker colours are changed in it as cells get done).
+        marker_geoms: (N,) geom ids drawing the cells.
+        done_rgba: colour of a done cell's marker; ``None`` hides it (alpha 0).
+    """
+
+    def __init__(self, model: mujoco.MjModel, marker_geoms, done_rgba=None) -> None:
+        self.model = model
+        self.markers = np.asarray(marker_geoms, dtype=int)
+        self.done = np.zeros(len(self.markers), bool)
+        self.done_rgba = done_rgba
+        self.newly_done = 0
+
+    def mark_near(self, centres_world: np.ndarray, points, radius: float) -> None:
+        """Mark every cell whose centre (N, 3) [m] lies within ``radius`` [m] of one of ``points`` (k, 3)."""
+        before = int(self.done.sum())
+        for point in points:
+            self.done |= np.linalg.norm(centres_world - np.asarray(point), axis=1) < radius
+        self.newly_done = int(self.done.sum()) - before
+        if self.done_rgba is None:
+            self.model.geom_rgba[self.markers[self.done], 3] = 0.0
+        else:
+            self.model.geom_rgba[self.markers[self.done]] = self.done_rgba
+
+    @property
+    def fraction(self) -> float:
+        return float(self.done.mean())
+
+    @property
+    def progress_reward(self) -> float:
+        """Newly done cells of the last update, as a fraction of all cells."""
+        return self.newly_done / len(self.done)
+
+
+class SurfaceTaskEnv(VTWAMEnv):
+    """A surface-interaction task scored by the coverage of target cells (``self.cells``, set in reset_task)."""
+
+    surface_task: ClassVar[bool] = True
+    cells: CoverageCells
+
+    @property
+    def coverage(self) -> float:
+        return self.cells.fraction
+
+    def score(self) -> float:
+        return surface_score(self.coverage)
+
+    def task_info(self) -> dict[str, Any]:
+        return {"coverage": self.coverage}

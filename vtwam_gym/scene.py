@@ -74,3 +74,20 @@ def set_geom_size(model: mujoco.MjModel, geom_id: int, size) -> None:
     else:
         rbound = half.max()
     model.geom_rbound[geom_id] = float(rbound)
+
+
+def pair_contacts(model: mujoco.MjModel, data: mujoco.MjData, geom_a: int, geom_b: int) -> list:
+    """``(world position (3,) [m], normal force [N], penetration [m])`` of each active contact between geoms
+    ``geom_a`` and ``geom_b``; the penetration is ``−dist``, the overlap that MuJoCo's soft contact allows."""
+    if data.ncon == 0:
+        return []
+    geoms = data.contact.geom
+    hits = np.flatnonzero(
+        ((geoms[:, 0] == geom_a) & (geoms[:, 1] == geom_b)) | ((geoms[:, 1] == geom_a) & (geoms[:, 0] == geom_b))
+    )
+    out = []
+    for c in hits:
+        adr = data.contact.efc_address[c]
+        if adr >= 0:  # with elliptic cones the first efc row of a contact is its normal force
+            out.append((data.contact.pos[c].copy(), float(data.efc_force[adr]), float(-data.contact.dist[c])))
+    return out

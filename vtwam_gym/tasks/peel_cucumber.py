@@ -45,10 +45,9 @@ import mujoco
 import numpy as np
 
 from vtwam_gym.disturbances import DisturbanceSet, PushSpec, ShiftSpec
-from vtwam_gym.env import DOWN, VTWAMEnv, surface_score
+from vtwam_gym.env import DOWN, CoverageCells, SurfaceTaskEnv
 from vtwam_gym.experts import action_toward, axial_load, resample_path, shear_load
-from vtwam_gym.scene import add_free_tool, add_geom, add_scene_camera, set_geom_size
-from vtwam_gym.tasks.wipe_board import pair_contacts
+from vtwam_gym.scene import add_free_tool, add_geom, add_scene_camera, pair_contacts, set_geom_size
 
 N_CELLS = 8
 CELL_PITCH = 0.010  # along the cucumber's axis [m]
@@ -77,7 +76,7 @@ def _yaw_quat(yaw: float) -> np.ndarray:
     return np.array([math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)])
 
 
-class PeelCucumberEnv(VTWAMEnv):
+class PeelCucumberEnv(SurfaceTaskEnv):
     task_name = "PeelCucumber"
     instruction = "peel a strip of skin along the top of the cucumber with the peeler"
     max_episode_steps = 300
@@ -155,8 +154,7 @@ class PeelCucumberEnv(VTWAMEnv):
         self._fixture_mocap = m.body("fixture").mocapid[0]
         self.data.mocap_pos[self._fixture_mocap] = [x, y, base]
         self.data.mocap_quat[self._fixture_mocap] = _yaw_quat(yaw)
-        self.peeled = np.zeros(N_CELLS, bool)
-        self._new_cells = 0
+        self.cells = CoverageCells(m, self._skin, done_rgba=FLESH_RGBA)
         self.jammed = False
         self.depth = 0.0
 
@@ -180,16 +178,11 @@ class PeelCucumberEnv(VTWAMEnv):
         return sum(c[1] for c in self._blade_contacts())
 
     def update_progress(self) -> None:
-        before = int(self.peeled.sum())
         contacts = self._blade_contacts()
         self.depth = max((c[2] for c in contacts), default=0.0)
         self.jammed = self.depth > DEPTH_BAND[1]
-        if contacts and DEPTH_BAND[0] <= self.depth <= DEPTH_BAND[1]:
-            cells = self.cells_world()
-            for pos, *_ in contacts:
-                self.peeled |= np.linalg.norm(cells - pos, axis=1) < PEEL_RADIUS
-        self._new_cells = int(self.peeled.sum()) - before
-        self.model.geom_rgba[self._skin[self.peeled]] = FLESH_RGBA
+        in_band = bool(contacts) and DEPTH_BAND[0] <= self.depth <= DEPTH_BAND[1]
+        self.cells.mark_near(self.cells_world(), [c[0] for c in contacts] if in_band else [], PEEL_RADIUS)
         self._apply_jam()
 
     def _apply_jam(self) -> None:
@@ -206,19 +199,12 @@ class PeelCucumberEnv(VTWAMEnv):
             return
         self.data.qfrc_applied[dof] = -JAM_FORCE * min(1.0, speed / JAM_SPEED) * velocity / speed
 
-    @property
-    def coverage(self) -> float:
-        return float(self.peeled.mean())
-
-    def score(self) -> float:
-        return surface_score(self.coverage)
-
     def reward(self) -> float:
         in_band = DEPTH_BAND[0] <= self.depth <= DEPTH_BAND[1]
-        return self._new_cells / len(self.peeled) + 0.05 * in_band - 0.05 * self.jammed
+        return self.cells.progress_reward + 0.05 * in_band - 0.05 * self.jammed
 
     def task_info(self) -> dict:
-        return {"coverage": self.coverage, "depth_mm": 1e3 * self.depth, "jammed": self.jammed}
+        return {**super().task_info(), "depth_mm": 1e3 * self.depth, "jammed": self.jammed}
 
     def privileged_state(self) -> dict[str, np.ndarray]:
         state = super().privileged_state()
@@ -226,7 +212,7 @@ class PeelCucumberEnv(VTWAMEnv):
         state["fixture_pos"] = pos
         state["fixture_yaw"] = np.array([self.yaw])
         state["cucumber_radius"] = np.array([self.cucumber_radius])
-        state["peeled"] = self.peeled.astype(np.float32)
+        state["peeled"] = self.cells.done.astype(np.float32)
         state["depth"] = np.array([self.depth])
         return state
 
@@ -292,7 +278,7 @@ class PeelCucumberExpert:
         self.pass_jammed = False
 
     def _after_pass(self) -> None:
-        if self.env.peeled.all() or self.passes >= self.max_passes:
+        if self.env.cells.done.all() or self.passes >= self.max_passes:
             self.done = True
             return
         if self.tactile_feedback and not self.pass_jammed:

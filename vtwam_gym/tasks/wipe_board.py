@@ -38,9 +38,9 @@ import mujoco
 import numpy as np
 
 from vtwam_gym.disturbances import DisturbanceSet, PushSpec, ShiftSpec
-from vtwam_gym.env import DOWN, VTWAMEnv, surface_score
+from vtwam_gym.env import DOWN, CoverageCells, SurfaceTaskEnv
 from vtwam_gym.experts import action_toward, axial_load, resample_path
-from vtwam_gym.scene import add_free_tool, add_geom, add_scene_camera
+from vtwam_gym.scene import add_free_tool, add_geom, add_scene_camera, pair_contacts
 
 N_U, N_V = 6, 3  # cells per stroke, strokes
 CELL_PITCH_U = 0.012  # along a stroke [m]
@@ -65,23 +65,6 @@ def cell_centres() -> np.ndarray:
     return np.array([(ui, vi, 0.0) for vi in v for ui in u])
 
 
-def pair_contacts(model: mujoco.MjModel, data: mujoco.MjData, geom_a: int, geom_b: int) -> list:
-    """``(world position (3,) [m], normal force [N], penetration [m])`` of each active contact between geoms
-    ``geom_a`` and ``geom_b``; the penetration is ``−dist``, the overlap that MuJoCo's soft contact allows."""
-    if data.ncon == 0:
-        return []
-    geoms = data.contact.geom
-    hits = np.flatnonzero(
-        ((geoms[:, 0] == geom_a) & (geoms[:, 1] == geom_b)) | ((geoms[:, 1] == geom_a) & (geoms[:, 0] == geom_b))
-    )
-    out = []
-    for c in hits:
-        adr = data.contact.efc_address[c]
-        if adr >= 0:  # with elliptic cones the first efc row of a contact is its normal force
-            out.append((data.contact.pos[c].copy(), float(data.efc_force[adr]), float(-data.contact.dist[c])))
-    return out
-
-
 def _quat_from_roll_pitch(roll: float, pitch: float) -> np.ndarray:
     """Quaternion (4,) of a rotation by ``roll`` about world x, then ``pitch`` about world y [rad]."""
     qx = np.array([math.cos(roll / 2), math.sin(roll / 2), 0.0, 0.0])
@@ -91,7 +74,7 @@ def _quat_from_roll_pitch(roll: float, pitch: float) -> np.ndarray:
     return quat
 
 
-class WipeBoardEnv(VTWAMEnv):
+class WipeBoardEnv(SurfaceTaskEnv):
     task_name = "WipeBoard"
     instruction = "erase the marker strokes on the whiteboard with the eraser"
     max_episode_steps = 360
@@ -152,8 +135,7 @@ class WipeBoardEnv(VTWAMEnv):
         self.data.mocap_quat[self._board_mocap] = _quat_from_roll_pitch(roll, pitch)
         self.cells_local = cell_centres()
         self._ink = np.array([m.geom(f"ink{i}").id for i in range(N_U * N_V)])
-        self.wiped = np.zeros(N_U * N_V, bool)
-        self._new_cells = 0
+        self.cells = CoverageCells(m, self._ink)
         self._board = m.geom("board").id
         self._felt = m.geom("felt").id
 
@@ -177,37 +159,22 @@ class WipeBoardEnv(VTWAMEnv):
         return sum(c[1] for c in self._felt_board_contacts())
 
     def update_progress(self) -> None:
-        before = int(self.wiped.sum())
         contacts = self._felt_board_contacts()
         force = sum(c[1] for c in contacts)
-        if contacts and WIPE_FORCE_BAND[0] <= force <= WIPE_FORCE_BAND[1]:
-            cells = self.cells_world()
-            for pos, *_ in contacts:
-                self.wiped |= np.linalg.norm(cells - pos, axis=1) < WIPE_RADIUS
-        self._new_cells = int(self.wiped.sum()) - before
-        self.model.geom_rgba[self._ink[self.wiped], 3] = 0.0
-
-    @property
-    def coverage(self) -> float:
-        return float(self.wiped.mean())
-
-    def score(self) -> float:
-        return surface_score(self.coverage)
+        in_band = bool(contacts) and WIPE_FORCE_BAND[0] <= force <= WIPE_FORCE_BAND[1]
+        self.cells.mark_near(self.cells_world(), [c[0] for c in contacts] if in_band else [], WIPE_RADIUS)
 
     def reward(self) -> float:
         force = self.contact_force()
         in_band = WIPE_FORCE_BAND[0] <= force <= WIPE_FORCE_BAND[1]
-        return self._new_cells / len(self.wiped) + 0.05 * in_band - 0.01 * max(0.0, force - WIPE_FORCE_BAND[1])
-
-    def task_info(self) -> dict:
-        return {"coverage": self.coverage}
+        return self.cells.progress_reward + 0.05 * in_band - 0.01 * max(0.0, force - WIPE_FORCE_BAND[1])
 
     def privileged_state(self) -> dict[str, np.ndarray]:
         state = super().privileged_state()
         pos, _ = self.board_pose()
         state["board_pos"] = pos
         state["board_quat"] = self.data.mocap_quat[self._board_mocap].copy()
-        state["wiped"] = self.wiped.astype(np.float32)
+        state["wiped"] = self.cells.done.astype(np.float32)
         return state
 
     def make_expert(self, tactile_feedback: bool = True) -> WipeBoardExpert:
@@ -272,7 +239,7 @@ class WipeBoardExpert:
 
     def _after_stroke(self) -> None:
         """Queue again the strokes with ink left (what the camera sees), then start the next one or finish."""
-        wiped = self.env.wiped.reshape(N_V, N_U)
+        wiped = self.env.cells.done.reshape(N_V, N_U)
         for row in range(N_V):
             if not wiped[row].all() and row not in self.queue and self.passes[row] < self.max_passes:
                 self.queue.append(row)

@@ -34,9 +34,9 @@ import mujoco
 import numpy as np
 
 from vtwam_gym.disturbances import DisturbanceSet, ShiftSpec
-from vtwam_gym.env import DOWN, VTWAMEnv, surface_score
+from vtwam_gym.env import DOWN, CoverageCells, SurfaceTaskEnv
 from vtwam_gym.experts import action_toward, axial_load, resample_path
-from vtwam_gym.scene import add_free_tool, add_geom, add_scene_camera, set_geom_size
+from vtwam_gym.scene import add_free_tool, add_geom, add_scene_camera, pair_contacts, set_geom_size
 
 N_AZ, N_EL = 5, 2
 BAND_AZ = (math.radians(150.0), math.radians(210.0))  # facing the robot (−x)
@@ -45,12 +45,13 @@ WIPE_RADIUS = 0.014
 MIN_WIPE_FORCE = 1.0
 GENTLE_FORCE = (1.0, 12.0)
 NOMINAL = {"radius": 0.07, "half_height": 0.055, "support_top": 0.13, "x": 0.50, "y": 0.0}
+SIZE_RANGE = 0.004  # vase radius and half-height vary by ± this [m]
 HEAD_RADIUS = 0.016  # the sponge head is a foam ball [m]
 HEAD_OFFSET = 0.05  # head centre below the TCP along the approach axis [m]
 HANDLE_RADIUS, HANDLE_HALF_LENGTH = 0.012, 0.018  # round handle along the approach axis [m]
 
 
-class WipeVaseEnv(VTWAMEnv):
+class WipeVaseEnv(SurfaceTaskEnv):
     task_name = "WipeVase"
     instruction = "wipe the band on the vase with the sponge"
     max_episode_steps = 300
@@ -79,8 +80,10 @@ class WipeVaseEnv(VTWAMEnv):
                  rgba=[0.45, 0.35, 0.28, 1])
         add_geom(support, "support_post", type="cylinder", size=[0.02, 0.5], pos=[0, 0, -0.516],
                  rgba=[0.3, 0.3, 0.32, 1], contype=0, conaffinity=0)
-        add_geom(support, "vase", type="ellipsoid",
-                 size=[NOMINAL["radius"], NOMINAL["radius"], NOMINAL["half_height"]],
+        # Compiled at its largest size: the body's bounding-volume tree is built at compile time and not
+        # updated by set_geom_size, so a vase grown past it would lose contacts.
+        largest = (NOMINAL["radius"] + SIZE_RANGE, NOMINAL["half_height"] + SIZE_RANGE)
+        add_geom(support, "vase", type="ellipsoid", size=[largest[0], largest[0], largest[1]],
                  pos=[0, 0, NOMINAL["half_height"] * 0.97], rgba=[0.30, 0.52, 0.72, 1],
                  friction=[0.4, 0.005, 0.0001], solref=[0.01, 1.0], condim=3)
         # Dirt patches start at their nominal cells: a geom built at its body's origin would be compiled as
@@ -103,8 +106,8 @@ class WipeVaseEnv(VTWAMEnv):
     # ---------------------------------------------------------------- reset
     def reset_task(self, rng: np.random.Generator) -> None:
         m = self.model
-        radius = NOMINAL["radius"] + rng.uniform(-0.004, 0.004)
-        half_height = NOMINAL["half_height"] + rng.uniform(-0.004, 0.004)
+        radius = NOMINAL["radius"] + rng.uniform(-SIZE_RANGE, SIZE_RANGE)
+        half_height = NOMINAL["half_height"] + rng.uniform(-SIZE_RANGE, SIZE_RANGE)
         top = NOMINAL["support_top"] + rng.uniform(-0.015, 0.015)
         x = NOMINAL["x"] + rng.uniform(-0.015, 0.015)
         y = NOMINAL["y"] + rng.uniform(-0.015, 0.015)
@@ -121,9 +124,7 @@ class WipeVaseEnv(VTWAMEnv):
             normal = _ellipsoid_normal(p - m.geom_pos[vase], radius, half_height)
             m.geom_pos[gid] = p + 0.0006 * normal
             m.geom_quat[gid] = _quat_z_to(normal)
-        self._dirt = np.array([m.geom(f"dirt{i}").id for i in range(N_AZ * N_EL)])
-        self.wiped = np.zeros(N_AZ * N_EL, bool)
-        self._new_cells = 0
+        self.cells = CoverageCells(m, [m.geom(f"dirt{i}").id for i in range(N_AZ * N_EL)])
         self._vase = vase
         self._head = m.geom("sponge_head").id
 
@@ -141,56 +142,27 @@ class WipeVaseEnv(VTWAMEnv):
         return np.array(pts)
 
     # ------------------------------------------------------------- progress
-    def _head_vase_contacts(self) -> list[tuple[np.ndarray, float]]:
-        """(world position, normal force [N]) of each sponge-head/vase contact."""
-        out = []
-        data = self.data
-        if data.ncon == 0:
-            return out
-        geoms = data.contact.geom
-        hits = np.flatnonzero(
-            ((geoms[:, 0] == self._head) & (geoms[:, 1] == self._vase))
-            | ((geoms[:, 1] == self._head) & (geoms[:, 0] == self._vase))
-        )
-        for c in hits:
-            adr = data.contact.efc_address[c]
-            if adr >= 0:
-                out.append((data.contact.pos[c].copy(), float(data.efc_force[adr])))
-        return out
+    def _head_vase_contacts(self) -> list:
+        return pair_contacts(self.model, self.data, self._head, self._vase)
 
     def contact_force(self) -> float:
-        return sum(f for _, f in self._head_vase_contacts())
+        return sum(c[1] for c in self._head_vase_contacts())
 
     def update_progress(self) -> None:
-        before = int(self.wiped.sum())
-        support_pos = self.data.mocap_pos[self._support_mocap]
-        cells_world = self.cells_local + support_pos
-        for pos, force in self._head_vase_contacts():
-            if force >= MIN_WIPE_FORCE:
-                self.wiped |= np.linalg.norm(cells_world - pos, axis=1) < WIPE_RADIUS
-        self._new_cells = int(self.wiped.sum()) - before
-        self.model.geom_rgba[self._dirt[self.wiped], 3] = 0.0
-
-    @property
-    def coverage(self) -> float:
-        return float(self.wiped.mean())
-
-    def score(self) -> float:
-        return surface_score(self.coverage)
+        cells_world = self.cells_local + self.data.mocap_pos[self._support_mocap]
+        firm = [c[0] for c in self._head_vase_contacts() if c[1] >= MIN_WIPE_FORCE]
+        self.cells.mark_near(cells_world, firm, WIPE_RADIUS)
 
     def reward(self) -> float:
         force = self.contact_force()
         gentle = GENTLE_FORCE[0] <= force <= GENTLE_FORCE[1]
-        return self._new_cells / len(self.wiped) + 0.05 * gentle - 0.01 * max(0.0, force - GENTLE_FORCE[1])
-
-    def task_info(self) -> dict:
-        return {"coverage": self.coverage}
+        return self.cells.progress_reward + 0.05 * gentle - 0.01 * max(0.0, force - GENTLE_FORCE[1])
 
     def privileged_state(self) -> dict[str, np.ndarray]:
         state = super().privileged_state()
         state["support_pos"] = self.data.mocap_pos[self._support_mocap].copy()
         state["vase_shape"] = np.array(self.vase_shape)
-        state["wiped"] = self.wiped.astype(np.float32)
+        state["wiped"] = self.cells.done.astype(np.float32)
         return state
 
     def make_expert(self, tactile_feedback: bool = True) -> WipeVaseExpert:
