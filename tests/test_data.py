@@ -288,6 +288,20 @@ def test_missing_file_is_refused(dataset_dir, tmp_path):
     assert str(target) in str(error.value)
 
 
+def test_non_finite_values_are_refused(dataset_dir, tmp_path):
+    copy = _copy(dataset_dir, tmp_path)
+    target = _first_episode(copy) / "proprio.memmap"
+    values = np.memmap(target, dtype=np.float32, mode="r+")
+    values[5] = np.nan
+    values.flush()
+    del values
+    with pytest.raises(DatasetError, match="NaN") as error:
+        DemoDataset(copy, verify_checksums=False)  # with checksums on, the CRC32 refuses it first
+    assert str(target) in str(error.value)
+    with pytest.raises(DatasetError, match="CRC32"):
+        DemoDataset(copy)
+
+
 @pytest.mark.parametrize("damage", ["version", "json", "stats", "incomplete"])
 def test_damaged_metadata_is_refused(dataset_dir, tmp_path, damage):
     copy = _copy(dataset_dir, tmp_path)

@@ -718,10 +718,11 @@ class DemoDataset:
                 or tuple(steps[key].shape) != (length + 1, *row_shape)
             ):
                 raise DatasetError(f"episode data in {directory / EPISODE_DATA} has a wrong entry for {key!r}")
+        # numpy, single-threaded: torch's threaded reductions stall for milliseconds on busy cores.
         for key in ("proprio", "action", "tactile", "contact_force"):
-            if not bool(torch.isfinite(steps[key]).all()):
+            if not np.isfinite(steps[key].numpy()).all():
                 raise DatasetError(f"{directory / EPISODE_DATA / (key + '.memmap')} holds NaN or inf")
-        if not bool((steps["action"].abs() <= 1.0).all()):
+        if not (np.abs(steps["action"].numpy()) <= 1.0).all():
             raise DatasetError(f"{directory / EPISODE_DATA / 'action.memmap'} holds actions outside [-1, 1]")
         return steps
 
