@@ -3,7 +3,8 @@
 The floor is what no implementation of the same scene can avoid: the model's physics substeps
 (``mj_step`` × ``n_substeps``) plus one 128×128 render of the wrist camera, measured in the same run on the
 same model and state.  The ratio ``step_time_camera / floor`` is what the target (≤ 1.3) is about; it is
-robust to the machine being shared and noisy because both sides are timed in one process, interleaved.
+robust to the machine being shared and noisy because both sides are timed in one process, alternating
+step by step, and compared by their medians.
 
 Usage::
 
@@ -30,32 +31,50 @@ import numpy as np  # noqa: E402
 import vtwam_gym  # noqa: E402
 
 
-def _time_env_steps(env: gym.Env, actions: np.ndarray) -> float:
-    """Seconds per control step for ``env.step`` over the given actions (resets on episode end)."""
+def _interleaved(env: gym.Env, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-step seconds of ``env.step`` and of the floor, measured alternately step by step.
+
+    The floor is one control step's unavoidable work on the same model: ``n_substeps`` × ``mj_step`` on a
+    second ``MjData`` plus one wrist render with the env's own renderer (one GL context per process, as
+    in the env).  Alternating the two at every step puts them under the same machine load, so their
+    ratio holds on a shared, noisy machine.
+    """
+    u = env.unwrapped
     env.reset(seed=0)
-    start = time.perf_counter()
+    u.render_wrist()
+    renderer = u._renderer
+    floor_data = mujoco.MjData(u.model)
+    floor_data.qpos[:] = u.data.qpos
+    floor_data.mocap_pos[:] = u.data.mocap_pos
+    floor_data.ctrl[:] = u.data.ctrl
+    mujoco.mj_forward(u.model, floor_data)
+    env_s, floor_s = [], []
     for action in actions:
+        start = time.perf_counter()
         _, _, terminated, truncated, _ = env.step(action)
+        middle = time.perf_counter()
+        mujoco.mj_step(u.model, floor_data, u.n_substeps)
+        renderer.update_scene(floor_data, camera="wrist")
+        renderer.render()
+        end = time.perf_counter()
+        env_s.append(middle - start)
+        floor_s.append(end - middle)
         if terminated or truncated:
             env.reset()
-    return (time.perf_counter() - start) / len(actions)
+    return np.array(env_s), np.array(floor_s)
 
 
-def _time_floor(env: gym.Env, repeats: int) -> float:
-    """Seconds for the unavoidable work of one control step: n_substeps × mj_step + one wrist render."""
-    u = env.unwrapped
-    u.render_wrist()  # the env's own renderer (one GL context per process, as in the env)
-    renderer = u._renderer
-    data = mujoco.MjData(u.model)
-    data.qpos[:] = u.data.qpos
-    data.ctrl[:] = u.data.ctrl
-    mujoco.mj_forward(u.model, data)
-    start = time.perf_counter()
-    for _ in range(repeats):
-        mujoco.mj_step(u.model, data, u.n_substeps)
-        renderer.update_scene(data, camera="wrist")
-        renderer.render()
-    return (time.perf_counter() - start) / repeats
+def _time_env_steps(env: gym.Env, actions: np.ndarray) -> np.ndarray:
+    """Per-step seconds of ``env.step`` over the given actions (resets on episode end)."""
+    env.reset(seed=0)
+    times = []
+    for action in actions:
+        start = time.perf_counter()
+        _, _, terminated, truncated, _ = env.step(action)
+        times.append(time.perf_counter() - start)
+        if terminated or truncated:
+            env.reset()
+    return np.array(times)
 
 
 def _random_actions(env: gym.Env, steps: int, seed: int = 0) -> np.ndarray:
@@ -65,26 +84,24 @@ def _random_actions(env: gym.Env, steps: int, seed: int = 0) -> np.ndarray:
     return actions
 
 
-def measure_task(env_id: str, steps: int, rounds: int = 3) -> dict:
-    """Interleave rounds of (camera on, camera off, floor) and keep the best of each (least disturbed)."""
+def measure_task(env_id: str, steps: int) -> dict:
+    """Median per-step times: camera on (interleaved with the floor), and camera off."""
     cam_env = gym.make(env_id, camera=True)
     nocam_env = gym.make(env_id, camera=False)
     actions = _random_actions(cam_env, steps)
-    cam, nocam, floor = [], [], []
-    for _ in range(rounds):
-        cam.append(_time_env_steps(cam_env, actions))
-        nocam.append(_time_env_steps(nocam_env, actions))
-        floor.append(_time_floor(cam_env, steps))
+    cam, floor = _interleaved(cam_env, actions)
+    nocam = _time_env_steps(nocam_env, actions)
+    cam_ms, floor_ms, nocam_ms = (1e3 * float(np.median(x)) for x in (cam, floor, nocam))
     result = {
         "task": env_id,
-        "steps_per_round": steps,
-        "camera_steps_per_s": 1.0 / min(cam),
-        "no_camera_steps_per_s": 1.0 / min(nocam),
-        "floor_steps_per_s": 1.0 / min(floor),
-        "camera_over_floor": min(cam) / min(floor),
-        "step_ms_camera": 1e3 * min(cam),
-        "step_ms_no_camera": 1e3 * min(nocam),
-        "floor_ms": 1e3 * min(floor),
+        "steps": steps,
+        "camera_steps_per_s": 1e3 / cam_ms,
+        "no_camera_steps_per_s": 1e3 / nocam_ms,
+        "floor_steps_per_s": 1e3 / floor_ms,
+        "camera_over_floor": cam_ms / floor_ms,
+        "step_ms_camera_median": cam_ms,
+        "step_ms_no_camera_median": nocam_ms,
+        "floor_ms_median": floor_ms,
         "n_substeps": cam_env.unwrapped.n_substeps,
     }
     cam_env.close()
@@ -96,16 +113,17 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--tasks", nargs="*", default=[t.split("/")[1][:-3] for t in vtwam_gym.TASKS])
     parser.add_argument("--steps", type=int, default=300)
-    parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--out", default=None, help="also write the JSON here")
     args = parser.parse_args()
-    results = [measure_task(vtwam_gym.task_id(t), args.steps, args.rounds) for t in args.tasks]
+    load_before = os.getloadavg()[0]  # the machine may be shared: the ratio is what the target is about
+    results = [measure_task(vtwam_gym.task_id(t), args.steps) for t in args.tasks]
     report = {
         "benchmark": "env_throughput",
         "command": " ".join(["python"] + sys.argv),
         "platform": platform.platform(),
         "processor": platform.processor(),
         "cores": os.cpu_count(),
+        "load_average_1min_before_after": [load_before, os.getloadavg()[0]],
         "mujoco": mujoco.__version__,
         "mujoco_gl": os.environ.get("MUJOCO_GL"),
         "targets": {"camera_steps_per_s": ">= 500", "camera_over_floor": "<= 1.3"},
