@@ -68,7 +68,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     )
     parser.add_argument("--eval-trials", type=int, default=None, help="evaluation trials (default 20; 0 skips)")
     parser.add_argument("--disturbance", action="store_true", help="evaluate with contact disturbances on")
-    parser.add_argument("--mode", default="visual_cache", choices=["visual_cache", "joint"], help="inference mode")
+    parser.add_argument(
+        "--mode",
+        default=None,
+        choices=["visual_cache", "joint"],
+        help="inference mode (default visual_cache; sym: joint)",
+    )
     parser.add_argument("--out", default=None, help="run folder (default runs/bc/<task>-<variant>[-quick])")
     parser.add_argument(
         "--resume", default=None, metavar="RUN", help="continue the run in RUN from its last checkpoint"
@@ -103,7 +108,8 @@ def resolve_config(args: argparse.Namespace) -> tuple[TrainConfig, Path, int]:
     preset = QUICK if args.quick else {}
     if args.resume:
         saved, _, _ = read_run_config(args.resume)
-        config = TrainConfig.from_dict(saved.to_dict() | given | ({"data": args.data} if args.data else {}))
+        given |= {"progress": not args.no_progress} | ({"data": args.data} if args.data else {})
+        config = TrainConfig.from_dict(saved.to_dict() | given)
         return config, Path(args.resume), args.demos or DEFAULTS["demos"]
     task = given.get("task", "WipeVase")
     values = {k: v for k, v in preset.items() if k in TrainConfig.__dataclass_fields__} | given

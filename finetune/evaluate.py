@@ -20,7 +20,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from vtwam_policy.evaluation import evaluate_policy, write_eval  # noqa: E402
+from vtwam_policy.evaluation import default_mode, evaluate_policy, write_eval  # noqa: E402
 from vtwam_policy.model import VTWAM  # noqa: E402
 from vtwam_policy.rollout import DEFAULT_EXECUTE_STEPS  # noqa: E402
 from vtwam_policy.train import CHECKPOINTS_DIR, resolve_checkpoint  # noqa: E402
@@ -32,7 +32,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--task", default="WipeVase", help="task name (default WipeVase)")
     parser.add_argument("--trials", type=int, default=20, help="trials, from seeds 100000, 100001, ...")
     parser.add_argument("--disturbance", action="store_true", help="turn the contact disturbances on")
-    parser.add_argument("--mode", default="visual_cache", choices=["visual_cache", "joint"])
+    parser.add_argument(
+        "--mode", default=None, choices=["visual_cache", "joint"], help="default visual_cache; sym: joint"
+    )
     parser.add_argument(
         "--execute-steps",
         type=int,
@@ -58,6 +60,7 @@ def main(argv: list[str] | None = None) -> dict:
     except ValueError as error:
         raise SystemExit(f"error: {error}") from error
     run_dir = checkpoint.parent.parent if checkpoint.parent.name == CHECKPOINTS_DIR else checkpoint
+    mode = args.mode or default_mode(model.config.variant)
     suffix = ("_disturbance" if args.disturbance else "") + ("_joint" if args.mode == "joint" else "")
     out = Path(args.out) if args.out else run_dir / f"eval{suffix}.json"
     video = None if args.no_video else Path(args.video) if args.video else out.with_name(f"{out.stem}_video.gif")
@@ -65,7 +68,7 @@ def main(argv: list[str] | None = None) -> dict:
         model,
         args.task,
         trials=args.trials,
-        mode=args.mode,
+        mode=mode,
         disturbance=args.disturbance,
         execute_steps=args.execute_steps,
         checkpoint=str(checkpoint),

@@ -36,6 +36,12 @@ EVAL_KEYS = ("task", "variant", "mode", "trials", "seeds", "scores", "mean_score
 VIDEO_FRAME_STRIDE = 2  # render every 2nd control step: a 15 fps GIF of a 30 Hz episode
 
 
+def default_mode(variant: str) -> str:
+    """Inference mode of an evaluation unless one is asked for: ``visual_cache``, except ``sym``,
+    whose tactile and action tokens attend to future vision and which therefore runs ``joint``."""
+    return "joint" if variant == "sym" else "visual_cache"
+
+
 def evaluation_seeds(trials: int) -> list[int]:
     """The fixed seeds of an evaluation of ``trials`` trials."""
     if not isinstance(trials, int) or isinstance(trials, bool) or trials <= 0:
@@ -70,7 +76,7 @@ def evaluate_policy(
     model: VTWAM,
     task: str,
     trials: int = 20,
-    mode: str = "visual_cache",
+    mode: str | None = None,
     disturbance: bool = False,
     execute_steps: int = DEFAULT_EXECUTE_STEPS,
     checkpoint: str | None = None,
@@ -80,10 +86,12 @@ def evaluate_policy(
 ) -> dict[str, Any]:
     """Evaluate ``model`` on ``task`` by the protocol above; returns the ``eval.json`` payload.
 
-    ``video_path``: write trial 0 as an animated GIF there. ``max_episode_steps`` shortens the
-    episodes (for smoke tests only; results with it are not the paper's protocol).
+    ``mode``: default :func:`default_mode`. ``video_path``: write trial 0 as an animated GIF there.
+    ``max_episode_steps`` shortens the episodes (for smoke tests only; results with it are not the
+    paper's protocol).
     """
     os.environ.setdefault("MUJOCO_GL", "egl")
+    mode = mode or default_mode(model.config.variant)
     import gymnasium as gym
     from tqdm import tqdm
 
