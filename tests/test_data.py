@@ -125,6 +125,13 @@ def test_window_fields_line_up_with_stored_episode(dataset):
                 assert torch.equal(batch["tactile"][row, k], episode["tactile"][t + offset])
 
 
+def test_edits_to_an_episode_never_reach_the_files(dataset_dir, tmp_path):
+    copy = _copy(dataset_dir, tmp_path)
+    DemoDataset(copy).episode(0)["action"].mul_(0.5)
+    reopened = DemoDataset(copy)  # CRC32 verified: the files are untouched
+    assert torch.equal(reopened.episode(0)["action"], DemoDataset(dataset_dir).episode(0)["action"])
+
+
 def test_window_order_follows_the_ids(dataset):
     ids = torch.tensor([dataset.num_windows - 1, 3, 200, 3])
     batch = dataset.windows(ids)
@@ -244,7 +251,7 @@ def test_stored_contact_labels_follow_the_rule(dataset):
     stiffness = dataset.metadata["contact_label"]["taxel_shear_stiffness_n_per_mm"]
     for i in range(dataset.num_episodes):
         episode = dataset.episode(i)
-        expected = contact_labels(episode["tactile"].as_subclass(torch.Tensor), stiffness)
+        expected = contact_labels(episode["tactile"], stiffness)
         assert episode["contact"].tolist() == expected.tolist()
         assert 0 < expected.sum() < len(expected)
 

@@ -152,7 +152,7 @@ def _dtype_size(dtype: torch.dtype) -> int:
 
 def _row_words(frames: torch.Tensor) -> np.ndarray:
     """A (N, ...) tensor as a (N, words) numpy view in the widest integer type that divides a row's bytes."""
-    flat = frames.as_subclass(torch.Tensor).reshape(frames.shape[0], -1).view(torch.uint8).numpy()
+    flat = frames.reshape(frames.shape[0], -1).view(torch.uint8).numpy()
     for word in (np.int64, np.int32, np.int16):
         if flat.shape[1] % np.dtype(word).itemsize == 0:
             return flat.view(word)
@@ -215,8 +215,11 @@ def _validate_episode(directory: Path, verify_checksums: bool) -> dict:
     missing_keys = sorted(set(EPISODE_KEYS) - set(files))
     if missing_keys:
         raise DatasetError(f"episode record {record_path} lists no file for {missing_keys}")
-    if not (directory / EPISODE_DATA / "meta.json").is_file():
-        raise DatasetError(f"episode data index {directory / EPISODE_DATA / 'meta.json'} is missing")
+    # tensordict's own index (so that TensorDict.load_memmap reads the folder too) must agree.
+    index = _read_json(directory / EPISODE_DATA / "meta.json", "episode data index")
+    for key in EPISODE_KEYS:
+        if not isinstance(index.get(key), dict) or index[key].get("shape") != files[key].get("shape"):
+            raise DatasetError(f"episode data index {directory / EPISODE_DATA / 'meta.json'} disagrees about {key!r}")
     for key, (row_shape, dtype) in EPISODE_KEYS.items():
         path = directory / EPISODE_DATA / f"{key}.memmap"
         expected_shape = [length + 1, *row_shape]
@@ -235,11 +238,21 @@ def _validate_episode(directory: Path, verify_checksums: bool) -> dict:
     return record
 
 
-def _load_episode_data(directory: Path) -> TensorDict:
-    try:
-        return TensorDict.load_memmap(directory / EPISODE_DATA)
-    except Exception as error:  # tensordict raises several types for a damaged index
-        raise DatasetError(f"episode data in {directory / EPISODE_DATA} cannot be read: {error}") from error
+_NUMPY_DTYPES = {torch.uint8: np.uint8, torch.float32: np.float32, torch.bool: np.bool_}
+
+
+def _map_episode(directory: Path, length: int) -> TensorDict:
+    """The episode's data files as a TensorDict of batch size [length + 1], memory-mapped copy-on-write:
+    reads come from the page cache, and in-place edits by a caller stay in memory, never reach the file."""
+    tensors = {}
+    for key, (row_shape, dtype) in EPISODE_KEYS.items():
+        path = directory / EPISODE_DATA / f"{key}.memmap"
+        try:
+            array = np.memmap(path, dtype=_NUMPY_DTYPES[dtype], mode="c", shape=(length + 1, *row_shape))
+        except (OSError, ValueError) as error:
+            raise DatasetError(f"episode data file {path} cannot be mapped: {error}") from error
+        tensors[key] = torch.from_numpy(array)
+    return TensorDict(tensors, batch_size=[length + 1])
 
 
 # ------------------------------------------------------------------------------ collection
@@ -589,7 +602,9 @@ def _collect(
     finally:
         executor.shutdown(wait=True, cancel_futures=True)
 
-    stats = compute_dataset_stats([_load_episode_data(episodes_dir / _episode_dirname(s)) for s in sorted(kept)])
+    stats = compute_dataset_stats(
+        [_map_episode(episodes_dir / _episode_dirname(s), kept[s]["length"]) for s in sorted(kept)]
+    )
     _atomic_write_json(out / STATS_FILE, {"format_version": FORMAT_VERSION, "stats": _stats_to_json(stats)})
     wall = time.perf_counter() - start
     metadata = _write_metadata(out, settings, kept, failed, complete=True)
@@ -709,15 +724,13 @@ class DemoDataset:
 
     def _open_episode(self, index: int) -> TensorDict:
         directory = self.path / self.metadata["episodes"][index]["dir"]
-        steps = _load_episode_data(directory)
-        length = self.episode_records[index]["length"]
-        for key, (row_shape, dtype) in EPISODE_KEYS.items():
-            if (
-                key not in steps.keys()
-                or steps[key].dtype != dtype
-                or tuple(steps[key].shape) != (length + 1, *row_shape)
-            ):
-                raise DatasetError(f"episode data in {directory / EPISODE_DATA} has a wrong entry for {key!r}")
+        record, entry = self.episode_records[index], self.metadata["episodes"][index]
+        if (record["seed"], record["length"]) != (entry.get("seed"), entry.get("length")):
+            raise DatasetError(
+                f"dataset metadata {self.path / METADATA_FILE} disagrees with {directory / EPISODE_RECORD} "
+                f"about seed/length: {(entry.get('seed'), entry.get('length'))} != {(record['seed'], record['length'])}"
+            )
+        steps = _map_episode(directory, record["length"])
         # numpy, single-threaded: torch's threaded reductions stall for milliseconds on busy cores.
         for key in ("proprio", "action", "tactile", "contact_force"):
             if not np.isfinite(steps[key].numpy()).all():
@@ -735,8 +748,7 @@ class DemoDataset:
         self._window_step = torch.cat([torch.arange(int(n)) for n in lengths])
         # proprio, action and contact are small: keep them in memory, concatenated over episodes.
         self._small = {
-            key: torch.cat([steps[key].as_subclass(torch.Tensor) for steps in self._episodes])
-            for key in ("proprio", "action", "contact")
+            key: torch.cat([steps[key] for steps in self._episodes]) for key in ("proprio", "action", "contact")
         }
         self._row_views = {
             key: [_row_words(steps[key]) for steps in self._episodes] for key in ("wrist_rgb", "tactile")
