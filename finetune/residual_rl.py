@@ -1,0 +1,111 @@
+"""Residual RL fine-tuning of a frozen VT-WAM under contact disturbances (logic: vtwam_policy/residual.py).
+
+With no arguments: WipeVase, the default bc.py run as base (runs/bc/WipeVase-vtwam; make it with
+``python finetune/bc.py --task WipeVase``), PPO in torchrl over 2 collector workers, 60 000 frames with the
+standard contact disturbances, evaluation of base and base+residual on the same 20 disturbed seeds every
+20 000 frames, run folder runs/residual_rl/WipeVase-torchrl (eval.json, learning_curve.png, metrics.jsonl,
+curve.jsonl, tensorboard/, checkpoint/).
+
+    MUJOCO_GL=egl python finetune/residual_rl.py [--task WipeVase] [--base RUN_OR_CKPT] [--scale 0.1]
+        [--backend torchrl|sb3] [--algo ppo|sac] [--total-frames N] [--frames-per-batch N] [--workers 2]
+        [--eval-every N] [--eval-trials 20] [--out RUN] [--quick]
+    MUJOCO_GL=egl python finetune/residual_rl.py --resume RUN   # continue a killed run from its checkpoint
+
+``--quick``: the quick bc run as base (runs/bc/<task>-vtwam-quick, from ``python finetune/bc.py --quick``),
+1 200 frames of 120-step episodes, 2 evaluation trials: an end-to-end smoke run of about 3 minutes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from vtwam_policy.residual import ResidualConfig, read_run_config, train_residual  # noqa: E402
+
+QUICK = {
+    "total_frames": 1_200,
+    "frames_per_batch": 400,
+    "minibatch_size": 100,
+    "ppo_epochs": 3,
+    "eval_every": 1_200,
+    "eval_trials": 2,
+    "max_episode_steps": 120,
+}
+FLAGS = ("task", "base", "backend", "algo", "scale", "total_frames", "frames_per_batch", "workers", "eval_every",
+         "eval_trials", "max_episode_steps", "seed", "lr", "minibatch_size", "ppo_epochs")
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    # Every default is None so that explicitly given flags can be told apart (and checked on --resume).
+    parser.add_argument("--task", default=None, help="task name (default WipeVase)")
+    parser.add_argument("--base", default=None, help="base VT-WAM run or checkpoint folder "
+                        "(default runs/bc/<task>-vtwam, with --quick runs/bc/<task>-vtwam-quick)")
+    parser.add_argument("--backend", default=None, choices=["torchrl", "sb3"], help="RL library (default torchrl)")
+    parser.add_argument("--algo", default=None, choices=["ppo", "sac"], help="algorithm (default ppo; sac: sb3)")
+    parser.add_argument("--scale", type=float, default=None, help="residual scale, action units (default 0.1)")
+    parser.add_argument("--total-frames", type=int, default=None, help="environment steps (default 60000)")
+    parser.add_argument("--frames-per-batch", type=int, default=None, help="PPO batch, frames (default 2000)")
+    parser.add_argument("--workers", type=int, default=None, help="collector worker processes (default 2)")
+    parser.add_argument("--eval-every", type=int, default=None, help="frames between evaluations (default 20000)")
+    parser.add_argument("--eval-trials", type=int, default=None, help="evaluation trials (default 20; 0 skips)")
+    parser.add_argument("--max-episode-steps", type=int, default=None, help="shorter episodes (smoke runs)")
+    parser.add_argument("--minibatch-size", type=int, default=None, help="PPO minibatch (default 250)")
+    parser.add_argument("--ppo-epochs", type=int, default=None, help="PPO passes over each batch (default 5)")
+    parser.add_argument("--lr", type=float, default=None, help="learning rate (default 3e-4)")
+    parser.add_argument("--seed", type=int, default=None, help="seed (default 0)")
+    parser.add_argument("--out", default=None, help="run folder (default runs/residual_rl/<task>-<backend>...)")
+    parser.add_argument("--resume", default=None, metavar="RUN", help="continue the run in RUN")
+    parser.add_argument("--quick", action="store_true", help="smoke run of about 3 minutes")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    return parser.parse_args(argv)
+
+
+def resolve_config(args: argparse.Namespace) -> tuple[ResidualConfig, Path]:
+    """Defaults <- --quick <- explicit flags (with --resume: the saved config <- explicit flags)."""
+    given = {name: getattr(args, name) for name in FLAGS if getattr(args, name) is not None}
+    if args.resume:
+        saved = read_run_config(args.resume).to_dict()
+        return ResidualConfig.from_dict(saved | given | {"progress": not args.no_progress}), Path(args.resume)
+    task = given.get("task", "WipeVase")
+    values = (QUICK if args.quick else {}) | given
+    values.setdefault("base", f"runs/bc/{task}-vtwam{'-quick' if args.quick else ''}")
+    config = ResidualConfig(**values, progress=not args.no_progress)
+    config.validate()
+    name = f"{task}-{config.backend}" + (f"-{config.algo}" if config.backend == "sb3" else "")
+    return config, Path(args.out or f"runs/residual_rl/{name}{'-quick' if args.quick else ''}")
+
+
+def main(argv: list[str] | None = None) -> dict:
+    started = time.perf_counter()
+    args = parse_args(argv)
+    try:
+        config, run_dir = resolve_config(args)
+        if not Path(config.base).exists():
+            quick = " --quick" if args.quick else ""
+            raise ValueError(f"base {config.base} does not exist; make it with "
+                             f"`python finetune/bc.py --task {config.task}{quick}` or pass --base")
+        result = train_residual(config, run_dir, resume=args.resume is not None)
+    except ValueError as error:
+        raise SystemExit(f"error: {error}") from error
+    if "base" in result:
+        base, residual = result["base"], result["residual"]
+        print()
+        print("| task | backend | frames | base score | base+residual score | improvement | wall (min) |")
+        print("|---|---|---|---|---|---|---|")
+        print(f"| {config.task} | {config.backend}-{config.algo} | {result['frames']} | {base['mean_score']:.3f} | "
+              f"{residual['mean_score']:.3f} | {result['improvement']:+.3f} | {result['wall_s'] / 60:.1f} |")
+        print(f"scores: base {base['scores']}  residual {residual['scores']}")
+    print(f"run folder: {run_dir} (this call: {(time.perf_counter() - started) / 60:.1f} min)")
+    return result
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,679 @@
+"""Residual RL fine-tuning of a frozen VT-WAM under contact disturbances.
+
+The frozen VT-WAM runs its receding-horizon chunks (a :class:`~vtwam_policy.rollout.ChunkExecutor`: 16-action
+chunks, 8 played, then replan) inside :class:`vtwam_gym.wrappers.ResidualActionWrapper`; the agent's action
+is the residual, applied as ``clip(base + scale · residual, -1, 1)`` (scale 0.1 by default). The inputs of
+the residual policy and of the critic are documented in :mod:`vtwam_policy.actor`. Training uses the task's
+dense reward with the standard contact disturbances on (``make(..., disturbance=True)``).
+
+Two backends:
+
+* ``torchrl`` (default): PPO — ``MultiSyncCollector`` over ``workers`` processes (each loads its own copy of
+  the frozen base and steps its own environment; a single ``Collector`` when ``workers == 1``), ``GAE``,
+  ``ClipPPOLoss`` with an asymmetric critic that sees the privileged simulator state.
+* ``sb3``: stable-baselines3 PPO or SAC on the same wrapper (observation filtered to the residual policy's
+  inputs; SB3 shares those inputs between actor and critic, so there is no privileged critic). The last layer
+  of the SB3 actor is zeroed too, so both backends start exactly at the base policy.
+
+Evaluation (:func:`evaluate_residual`): the paper's protocol of :mod:`vtwam_policy.evaluation` with the
+disturbances on — trials from seeds ``100000 + i``, base noise seeded by the same number, deterministic
+residual. The base is frozen and deterministic per seed, so it is evaluated once per run and that result is
+reused at every evaluation.
+
+Run folder::
+
+    config.json                   the ResidualConfig of the run
+    metrics.jsonl                 one line per training batch (frames, wall_s, episode return / score, losses)
+    curve.jsonl                   one line per evaluation (frames, wall_s, mean score)
+    eval_base.json                the base's evaluation (DESIGN's eval form)
+    eval.json                     {"base", "residual", "frames", "wall_s", "curve"}
+    learning_curve.png            training score and evaluation score against frames, base as a line
+    tensorboard/                  the metrics for TensorBoard
+    checkpoint/                   LATEST state (torchrl: state.pt; sb3: model.zip + state.json), atomic
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import math
+import os
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from vtwam_policy.evaluation import EVAL_KEYS, evaluation_seeds, read_eval, run_trial, write_eval
+from vtwam_policy.model import VTWAM, _atomic_write
+from vtwam_policy.rollout import DEFAULT_EXECUTE_STEPS, ChunkExecutor
+
+CONFIG_FILE = "config.json"
+METRICS_FILE = "metrics.jsonl"
+CURVE_FILE = "curve.jsonl"
+BASE_EVAL_FILE = "eval_base.json"
+EVAL_FILE = "eval.json"
+PLOT_FILE = "learning_curve.png"
+CHECKPOINT_DIR = "checkpoint"
+BACKENDS = ("torchrl", "sb3")
+ALGOS = ("ppo", "sac")
+
+
+@dataclass
+class ResidualConfig:
+    """Everything that decides what a residual-RL run computes.
+
+    Frames are environment steps (summed over workers). PPO: every ``frames_per_batch`` frames, ``ppo_epochs``
+    passes of minibatches of ``minibatch_size`` over the batch. ``eval_every``: frames between evaluations
+    (one more at the end). ``max_episode_steps``: shorter episodes (smoke runs only; ``None`` = the task's).
+    """
+
+    task: str = "WipeVase"
+    base: str = "runs/bc/WipeVase-vtwam"
+    backend: str = "torchrl"
+    algo: str = "ppo"
+    scale: float = 0.1
+    total_frames: int = 60_000
+    frames_per_batch: int = 2_000
+    workers: int = 2
+    ppo_epochs: int = 5
+    minibatch_size: int = 250
+    lr: float = 3e-4
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip_epsilon: float = 0.2
+    entropy_coeff: float = 1e-3
+    critic_coeff: float = 0.5
+    max_grad_norm: float = 0.5
+    initial_std: float = 0.5
+    eval_every: int = 20_000
+    eval_trials: int = 20
+    max_episode_steps: int | None = None
+    execute_steps: int = DEFAULT_EXECUTE_STEPS
+    seed: int = 0
+    progress: bool = True
+
+    def validate(self) -> None:
+        import vtwam_gym
+
+        vtwam_gym.task_id(self.task)
+        if self.backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
+        if self.algo not in ALGOS or (self.backend == "torchrl" and self.algo != "ppo"):
+            raise ValueError(f"algo must be one of {ALGOS} (torchrl: ppo only), got {self.algo!r}")
+        for name in ("total_frames", "frames_per_batch", "workers", "ppo_epochs", "minibatch_size", "eval_every"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
+                raise ValueError(f"{name} must be a positive int, got {value!r}")
+        if self.frames_per_batch % self.workers:
+            raise ValueError(f"frames_per_batch ({self.frames_per_batch}) must be a multiple of workers")
+        if self.minibatch_size > self.frames_per_batch:
+            raise ValueError("minibatch_size must not exceed frames_per_batch")
+        if not isinstance(self.eval_trials, int) or self.eval_trials < 0:
+            raise ValueError(f"eval_trials must be a non-negative int, got {self.eval_trials!r}")
+        if self.max_episode_steps is not None and self.max_episode_steps <= 0:
+            raise ValueError(f"max_episode_steps must be positive or None, got {self.max_episode_steps!r}")
+        for name in ("scale", "lr", "clip_epsilon", "max_grad_norm", "initial_std"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be a positive finite number, got {value!r}")
+        if not (0 < self.gamma <= 1 and 0 <= self.gae_lambda <= 1):
+            raise ValueError(f"gamma must be in (0, 1] and gae_lambda in [0, 1], got {self.gamma}, {self.gae_lambda}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> ResidualConfig:
+        unknown = sorted(set(values) - {f.name for f in dataclasses.fields(cls)})
+        if unknown:
+            raise ValueError(f"unknown residual config fields {unknown}")
+        config = cls(**values)
+        config.validate()
+        return config
+
+
+# ----------------------------------------------------------------------------- environments
+
+
+def load_base(checkpoint: str | os.PathLike, device: str = "cpu") -> VTWAM:
+    """The frozen base VT-WAM from a run folder (its newest checkpoint) or a checkpoint folder."""
+    from vtwam_policy.train import resolve_checkpoint
+
+    model = VTWAM.load(resolve_checkpoint(checkpoint), map_location=device).to(device)
+    return model.eval().requires_grad_(False)
+
+
+def make_residual_gym_env(
+    task: str,
+    base: str | os.PathLike | VTWAM,
+    scale: float = 0.1,
+    privileged: bool = False,
+    disturbance: bool = True,
+    max_episode_steps: int | None = None,
+    execute_steps: int = DEFAULT_EXECUTE_STEPS,
+):
+    """``ResidualActionWrapper(gym.make(task, disturbance=...), ChunkExecutor(base), scale)``: the residual
+    environment (``base`` a loaded model or a checkpoint / run folder, loaded here)."""
+    import gymnasium as gym
+
+    import vtwam_gym
+    from vtwam_gym.wrappers import ResidualActionWrapper
+
+    model = base if isinstance(base, VTWAM) else load_base(base)
+    kwargs = {"max_episode_steps": max_episode_steps} if max_episode_steps is not None else {}
+    env = gym.make(vtwam_gym.task_id(task), disturbance=disturbance, **kwargs)
+    executor = ChunkExecutor(model, execute_steps=execute_steps, instruction=env.unwrapped.instruction)
+    return ResidualActionWrapper(env, executor, scale=scale, privileged=privileged)
+
+
+def make_torchrl_env(config: ResidualConfig):
+    """One training environment for a collector worker: the residual gym env (privileged state on) in
+    torchrl's ``GymWrapper``, reading ``info["score"]``, without the image and raw tactile field (the residual
+    and critic do not read them; leaving them out keeps inter-process batches small), with episode returns."""
+    from torchrl.envs import Compose, ExcludeTransform, GymWrapper, RewardSum, TransformedEnv
+
+    torch.set_num_threads(1)  # one core per worker; the machine's cores are the workers
+    gym_env = make_residual_gym_env(
+        config.task, config.base, config.scale, privileged=True,
+        max_episode_steps=config.max_episode_steps, execute_steps=config.execute_steps,
+    )
+    env = GymWrapper(gym_env, device="cpu")
+    env.set_info_dict_reader(_score_reader())
+    return TransformedEnv(env, Compose(ExcludeTransform("wrist_rgb", "tactile"), RewardSum()))
+
+
+def _score_reader():
+    """torchrl info reader that copies ``info["score"]`` (a Python float) into the TensorDict as ``score`` (1,)."""
+    from torchrl.data import Composite, Unbounded
+    from torchrl.envs.gym_like import BaseInfoDictReader
+
+    class ScoreReader(BaseInfoDictReader):
+        def __call__(self, info_dict, tensordict):
+            tensordict.set("score", torch.tensor([float(info_dict.get("score", 0.0))]))
+            return tensordict
+
+        @property
+        def info_spec(self):
+            return Composite(score=Unbounded((1,), dtype=torch.float32), shape=[])
+
+    return ScoreReader()
+
+
+def observation_dims(env) -> dict[str, int]:
+    """Feature size of each vector observation key of a residual gym env."""
+    return {key: int(np.prod(space.shape)) for key, space in env.observation_space.spaces.items()
+            if key not in ("wrist_rgb", "tactile")}
+
+
+# ----------------------------------------------------------------------------- evaluation
+
+
+class _ResidualExecutor:
+    """Adapter for :func:`~vtwam_policy.evaluation.run_trial`: ``obs -> residual`` (zero for the base alone),
+    with the base executor's replan count."""
+
+    def __init__(self, env, residual_fn=None):
+        self.env, self.residual_fn = env, residual_fn
+
+    def reset(self, seed: int) -> None:  # the wrapper resets the base on env.reset(seed)
+        pass
+
+    @property
+    def replans(self) -> int:
+        return self.env.base_policy.replans
+
+    def __call__(self, observation) -> np.ndarray:
+        if self.residual_fn is None:
+            return np.zeros(7, np.float32)
+        return np.asarray(self.residual_fn(observation), np.float32)
+
+
+def evaluate_residual(env, residual_fn, trials: int, label: str, checkpoint: str | None,
+                      progress: bool = False) -> dict[str, Any]:
+    """Evaluate base (``residual_fn=None``) or base + residual on ``trials`` disturbed seeds.
+
+    ``env``: a :class:`~vtwam_gym.wrappers.ResidualActionWrapper` around a ChunkExecutor base. Returns DESIGN's
+    eval form plus ``per_trial`` and ``wall_s``.
+    """
+    from tqdm import tqdm
+
+    seeds = evaluation_seeds(trials)
+    executor = _ResidualExecutor(env, residual_fn)
+    env.reset(seed=0)  # a new env's first reset differs from later ones (see vtwam_policy/evaluation.py)
+    started = time.perf_counter()
+    records = [run_trial(env, executor, seed)[0] for seed in tqdm(seeds, desc=f"eval {label}", disable=not progress,
+                                                                   leave=False)]
+    scores = [r["score"] for r in records]
+    model = env.base_policy.model
+    return {
+        "task": env.unwrapped.task_name or env.spec.id.split("/")[-1].removesuffix("-v0"),
+        "variant": model.config.variant + ("" if residual_fn is None else "+residual"),
+        "mode": env.base_policy.mode,
+        "trials": trials,
+        "seeds": seeds,
+        "scores": scores,
+        "mean_score": float(np.mean(scores)),
+        "disturbance": bool(env.unwrapped.disturbance),
+        "checkpoint": checkpoint,
+        "residual_scale": env.scale,
+        "execute_steps": env.base_policy.execute_steps,
+        "success_rate": float(np.mean([s >= 1.0 for s in scores])),
+        "per_trial": records,
+        "wall_s": time.perf_counter() - started,
+    }
+
+
+# ----------------------------------------------------------------------------- run folder
+
+
+class RunLog:
+    """metrics.jsonl / curve.jsonl / TensorBoard of a run; on resume, rows past the checkpoint are dropped."""
+
+    def __init__(self, run_dir: Path, frames: int, progress_total: int, progress: bool):
+        from torch.utils.tensorboard import SummaryWriter
+        from tqdm import tqdm
+
+        self.run_dir = run_dir
+        for name in (METRICS_FILE, CURVE_FILE):
+            rows = [r for r in read_jsonl(run_dir / name) if r["frames"] <= frames]
+            text = "".join(json.dumps(r) + "\n" for r in rows)
+            _atomic_write(run_dir / name, lambda p, text=text: p.write_text(text))
+        self.writer = SummaryWriter(str(run_dir / "tensorboard"), purge_step=frames + 1)
+        self.bar = tqdm(total=progress_total, initial=frames, unit="frame", desc="residual RL", disable=not progress)
+
+    def metrics(self, row: dict[str, Any]) -> None:
+        self._append(METRICS_FILE, row, "train")
+        self.bar.n = row["frames"]
+        shown = ("episode_score", "episode_return")
+        self.bar.set_postfix({k: f"{row[k]:.3g}" for k in shown if row.get(k) is not None})
+
+    def curve(self, row: dict[str, Any]) -> None:
+        self._append(CURVE_FILE, row, "eval")
+
+    def _append(self, name: str, row: dict[str, Any], prefix: str) -> None:
+        with open(self.run_dir / name, "a") as file:
+            file.write(json.dumps(row) + "\n")
+        for key, value in row.items():
+            if key != "frames" and isinstance(value, (int, float)) and value is not None:
+                self.writer.add_scalar(f"{prefix}/{key}", value, row["frames"])
+        self.writer.flush()
+
+    def close(self) -> None:
+        self.bar.close()
+        self.writer.close()
+
+
+def read_jsonl(path: Path) -> list[dict[str, Any]]:
+    if not path.is_file():
+        return []
+    rows = []
+    for number, line in enumerate(path.read_text().splitlines(), 1):
+        if line.strip():
+            try:
+                rows.append(json.loads(line))
+            except json.JSONDecodeError as error:
+                raise ValueError(f"{path} line {number} is not JSON: {error}") from error
+    return rows
+
+
+def prepare_run(config: ResidualConfig, run_dir: Path, resume: bool) -> None:
+    """Write (fresh run) or check (resume) the run's config.json; refuse to overwrite a run by accident."""
+    path = run_dir / CONFIG_FILE
+    if resume:
+        saved = read_run_config(run_dir)
+        changed = {k: (v, config.to_dict()[k]) for k, v in saved.to_dict().items()
+                   if k not in ("progress", "eval_every", "eval_trials", "workers") and config.to_dict()[k] != v}
+        if changed:
+            raise ValueError(f"--resume of {run_dir} with changed settings (saved, given): {changed}")
+        return
+    if path.exists():
+        raise ValueError(f"{run_dir} already holds a run; continue it with --resume or choose another --out")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    _atomic_write(path, lambda p: p.write_text(json.dumps(config.to_dict(), indent=2)))
+
+
+def read_run_config(run_dir: str | os.PathLike) -> ResidualConfig:
+    path = Path(run_dir) / CONFIG_FILE
+    try:
+        values = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as error:
+        raise ValueError(f"cannot read residual run config {path}: {error}") from error
+    return ResidualConfig.from_dict(values)
+
+
+def base_evaluation(env, config: ResidualConfig, run_dir: Path) -> dict[str, Any]:
+    """The base's evaluation, computed once per run (``eval_base.json``) and reused."""
+    path = run_dir / BASE_EVAL_FILE
+    if path.is_file():
+        result = read_eval(path)
+        if result["trials"] == config.eval_trials:
+            return result
+    result = evaluate_residual(env, None, config.eval_trials, "base", config.base, progress=config.progress)
+    write_eval(path, result)
+    return result
+
+
+def finish_run(run_dir: Path, base_eval: dict, residual_eval: dict, frames: int, wall_s: float) -> dict[str, Any]:
+    """Write eval.json and the learning-curve plot; returns the eval.json payload."""
+    missing = [k for k in EVAL_KEYS for e in (base_eval, residual_eval) if k not in e]
+    if missing:
+        raise ValueError(f"evaluation results lack {sorted(set(missing))}")
+    payload = {
+        "base": base_eval,
+        "residual": residual_eval,
+        "frames": int(frames),
+        "wall_s": float(wall_s),
+        "improvement": residual_eval["mean_score"] - base_eval["mean_score"],
+        "curve": read_jsonl(run_dir / CURVE_FILE),
+    }
+    _atomic_write(run_dir / EVAL_FILE, lambda p: p.write_text(json.dumps(payload, indent=2)))
+    plot_learning_curve(run_dir, base_eval["mean_score"])
+    return payload
+
+
+def plot_learning_curve(run_dir: Path, base_score: float) -> Path:
+    """Training-episode score (and return) and evaluation score against frames, with the base's score."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    metrics, curve = read_jsonl(run_dir / METRICS_FILE), read_jsonl(run_dir / CURVE_FILE)
+    figure, (ax_score, ax_return) = plt.subplots(1, 2, figsize=(11, 4))
+    train_rows = [r for r in metrics if r.get("episode_score") is not None]
+    if train_rows:
+        ax_score.plot([r["frames"] for r in train_rows], [r["episode_score"] for r in train_rows], alpha=0.5,
+                      label="training episodes (stochastic)")
+        ax_return.plot([r["frames"] for r in train_rows], [r["episode_return"] for r in train_rows])
+    if curve:
+        ax_score.plot([r["frames"] for r in curve], [r["mean_score"] for r in curve], "o-",
+                      label="evaluation: base + residual")
+    ax_score.axhline(base_score, color="k", linestyle="--", label="evaluation: base")
+    ax_score.set(xlabel="frames", ylabel="score", title="score (disturbed)", ylim=(-0.05, 1.05))
+    ax_score.legend(fontsize=8)
+    ax_return.set(xlabel="frames", ylabel="return", title="training episode return")
+    figure.tight_layout()
+    path = run_dir / PLOT_FILE
+    _atomic_write(path, lambda p: figure.savefig(p, format="png", dpi=100))
+    plt.close(figure)
+    return path
+
+
+def save_state(run_dir: Path, write) -> Path:
+    """Write the checkpoint folder under a temporary name via ``write(folder)``, then swap it in."""
+    final = run_dir / CHECKPOINT_DIR
+    temporary = run_dir / f".tmp-{CHECKPOINT_DIR}-{os.getpid()}"
+    old = run_dir / f".old-{CHECKPOINT_DIR}-{os.getpid()}"
+    shutil.rmtree(temporary, ignore_errors=True)
+    temporary.mkdir(parents=True)
+    write(temporary)
+    if final.exists():
+        os.replace(final, old)
+    os.replace(temporary, final)
+    shutil.rmtree(old, ignore_errors=True)
+    return final
+
+
+def _episode_stats(batch) -> dict[str, float | None]:
+    """Mean return and final score of the episodes that ended in ``batch``."""
+    done = batch.get(("next", "done")).squeeze(-1)
+    if not bool(done.any()):
+        return {"episode_return": None, "episode_score": None, "episodes": 0}
+    returns = batch.get(("next", "episode_reward")).squeeze(-1)[done]
+    scores = batch.get(("next", "score")).reshape(done.shape)[done]
+    return {"episode_return": float(returns.mean()), "episode_score": float(scores.float().mean()),
+            "episodes": int(done.sum())}
+
+
+# ----------------------------------------------------------------------------- torchrl PPO
+
+
+def train_torchrl(config: ResidualConfig, run_dir: Path, resume: bool = False) -> dict[str, Any]:
+    """PPO of the residual (torchrl); returns the eval.json payload."""
+    from torchrl.collectors import Collector, MultiSyncCollector
+    from torchrl.objectives import ClipPPOLoss
+    from torchrl.objectives.value import GAE
+
+    from vtwam_policy.actor import deterministic_residual, make_critic, make_residual_actor
+
+    torch.manual_seed(config.seed)
+    eval_env = make_residual_gym_env(config.task, config.base, config.scale, privileged=True,
+                                     max_episode_steps=config.max_episode_steps, execute_steps=config.execute_steps)
+    dims = observation_dims(eval_env)
+    actor = make_residual_actor(dims, initial_std=config.initial_std)
+    critic = make_critic(dims)
+    loss_module = ClipPPOLoss(actor, critic, clip_epsilon=config.clip_epsilon, entropy_coeff=config.entropy_coeff,
+                              critic_coeff=config.critic_coeff, normalize_advantage=True)
+    advantage = GAE(gamma=config.gamma, lmbda=config.gae_lambda, value_network=critic, average_gae=False)
+    optimizer = torch.optim.Adam(loss_module.parameters(), lr=config.lr)
+    frames, wall_before, next_eval = 0, 0.0, config.eval_every
+    state_path = run_dir / CHECKPOINT_DIR / "state.pt"
+    if resume and state_path.is_file():
+        state = torch.load(state_path, weights_only=False)
+        actor.load_state_dict(state["actor"])
+        critic.load_state_dict(state["critic"])
+        optimizer.load_state_dict(state["optimizer"])
+        frames, wall_before, next_eval = state["frames"], state["wall_s"], state["next_eval"]
+        torch.set_rng_state(state["torch_rng"])
+    started = time.perf_counter()
+
+    def wall() -> float:
+        return wall_before + time.perf_counter() - started
+
+    log = RunLog(run_dir, frames, config.total_frames, config.progress)
+    base_eval = base_evaluation(eval_env, config, run_dir) if config.eval_trials else None
+
+    def residual_fn(observation):
+        return deterministic_residual(actor, observation)
+
+    def evaluate_now() -> dict | None:
+        if not config.eval_trials:
+            return None
+        result = evaluate_residual(eval_env, residual_fn, config.eval_trials, "base+residual",
+                                   str(run_dir / CHECKPOINT_DIR), progress=config.progress)
+        log.curve({"frames": frames, "wall_s": wall(), "mean_score": result["mean_score"],
+                   "base_mean_score": base_eval["mean_score"]})
+        return result
+
+    def checkpoint() -> None:
+        def write(folder: Path) -> None:
+            state = {"actor": actor.state_dict(), "critic": critic.state_dict(), "optimizer": optimizer.state_dict(),
+                     "frames": frames, "wall_s": wall(), "next_eval": next_eval, "torch_rng": torch.get_rng_state(),
+                     "config": config.to_dict()}
+            torch.save(state, folder / "state.pt")
+        save_state(run_dir, write)
+
+    remaining = config.total_frames - frames
+    result = None
+    if remaining > 0:
+        env_fn = functools.partial(make_torchrl_env, config)
+        per_worker = config.frames_per_batch
+        if config.workers == 1:
+            collector = Collector(env_fn, actor, frames_per_batch=per_worker, total_frames=remaining)
+        else:
+            collector = MultiSyncCollector([env_fn] * config.workers, actor, frames_per_batch=per_worker,
+                                           total_frames=remaining)
+        collector.set_seed(config.seed + frames)
+        try:
+            for batch in collector:
+                frames += batch.numel()
+                stats = _episode_stats(batch)
+                losses = ppo_update(batch, advantage, loss_module, optimizer, config)
+                collector.update_policy_weights_()
+                log.metrics({"frames": frames, "wall_s": wall(), **stats, **losses,
+                             "residual_std": float(actor.module[0].module.log_std.detach().exp().mean())})
+                if frames >= next_eval or frames >= config.total_frames:
+                    result = evaluate_now()
+                    next_eval = frames + config.eval_every
+                checkpoint()
+        finally:
+            collector.shutdown()
+    if result is None and config.eval_trials:
+        result = evaluate_now()
+    eval_env.close()
+    log.close()
+    if not config.eval_trials:
+        return {"frames": frames, "wall_s": wall()}
+    return finish_run(run_dir, base_eval, result, frames, wall())
+
+
+def ppo_update(batch, advantage, loss_module, optimizer, config: ResidualConfig) -> dict[str, float]:
+    """GAE on the batch (time along its last batch dimension), then ``ppo_epochs`` passes of minibatches."""
+    with torch.no_grad():
+        advantage(batch)
+    data = batch.reshape(-1)
+    sums: dict[str, float] = {}
+    count = 0
+    for _ in range(config.ppo_epochs):
+        order = torch.randperm(data.numel())
+        for start in range(0, data.numel() - config.minibatch_size + 1, config.minibatch_size):
+            minibatch = data[order[start : start + config.minibatch_size]]
+            losses = loss_module(minibatch)
+            total = losses["loss_objective"] + losses["loss_critic"] + losses["loss_entropy"]
+            optimizer.zero_grad()
+            total.backward()
+            torch.nn.utils.clip_grad_norm_(loss_module.parameters(), config.max_grad_norm)
+            optimizer.step()
+            for key in ("loss_objective", "loss_critic", "loss_entropy", "entropy", "clip_fraction", "kl_approx"):
+                if key in losses.keys():
+                    sums[key] = sums.get(key, 0.0) + float(losses[key].detach().mean())
+            count += 1
+    return {key: value / max(1, count) for key, value in sums.items()}
+
+
+# ----------------------------------------------------------------------------- stable-baselines3
+
+
+def make_sb3_env(config: ResidualConfig, base: VTWAM):
+    """The residual env with its observation filtered to the residual policy's inputs, in SB3's Monitor."""
+    from gymnasium.wrappers import FilterObservation
+    from stable_baselines3.common.monitor import Monitor
+
+    from vtwam_policy.actor import RESIDUAL_OBS_KEYS
+
+    env = make_residual_gym_env(config.task, base, config.scale, max_episode_steps=config.max_episode_steps,
+                                execute_steps=config.execute_steps)
+    scores = EpisodeScores(env)
+    return scores, Monitor(FilterObservation(scores, list(RESIDUAL_OBS_KEYS)))
+
+
+class EpisodeScores(gym.Wrapper):
+    """Records ``info["score"]`` at the end of every episode of the env it wraps (``.scores``)."""
+
+    def __init__(self, env: gym.Env):
+        super().__init__(env)
+        self.scores: list[float] = []
+
+    def step(self, action):
+        observation, reward, terminated, truncated, info = self.env.step(action)
+        if terminated or truncated:
+            self.scores.append(float(info["score"]))
+        return observation, reward, terminated, truncated, info
+
+
+def make_sb3_model(config: ResidualConfig, env, tensorboard_dir: Path):
+    """SB3 PPO or SAC with the same network sizes and a zeroed last actor layer (starts at the base)."""
+    from stable_baselines3 import PPO, SAC
+
+    from vtwam_policy.actor import DEFAULT_HIDDEN
+
+    common = dict(gamma=config.gamma, learning_rate=config.lr, seed=config.seed, device="cpu", verbose=0,
+                  tensorboard_log=str(tensorboard_dir))
+    if config.algo == "ppo":
+        model = PPO("MultiInputPolicy", env, n_steps=config.frames_per_batch, batch_size=config.minibatch_size,
+                    n_epochs=config.ppo_epochs, gae_lambda=config.gae_lambda, clip_range=config.clip_epsilon,
+                    ent_coef=config.entropy_coeff, vf_coef=config.critic_coeff, max_grad_norm=config.max_grad_norm,
+                    policy_kwargs=dict(net_arch=list(DEFAULT_HIDDEN), log_std_init=math.log(config.initial_std * 0.2)),
+                    **common)
+        head = model.policy.action_net
+    else:
+        model = SAC("MultiInputPolicy", env, batch_size=256, learning_starts=min(1000, config.total_frames // 4),
+                    buffer_size=max(10_000, config.total_frames), policy_kwargs=dict(net_arch=list(DEFAULT_HIDDEN)),
+                    **common)
+        head = model.actor.mu
+    with torch.no_grad():
+        head.weight.zero_()
+        head.bias.zero_()
+    return model
+
+
+def sb3_residual_fn(model):
+    """``obs -> residual`` for evaluation: SB3's deterministic action on the policy's observation keys."""
+    from vtwam_policy.actor import RESIDUAL_OBS_KEYS
+
+    def residual(observation):
+        action, _ = model.predict({k: observation[k] for k in RESIDUAL_OBS_KEYS}, deterministic=True)
+        return action
+
+    return residual
+
+
+def train_sb3(config: ResidualConfig, run_dir: Path, resume: bool = False) -> dict[str, Any]:
+    """SB3 PPO/SAC of the same residual, learning in chunks of ``eval_every`` frames; returns the eval.json
+    payload. One environment (SB3's PPO and SAC step it in this process)."""
+    from stable_baselines3 import PPO, SAC
+
+    base = load_base(config.base)
+    eval_env = make_residual_gym_env(config.task, base, config.scale, max_episode_steps=config.max_episode_steps,
+                                     execute_steps=config.execute_steps)
+    recorder, train_env = make_sb3_env(config, base)
+    algo = {"ppo": PPO, "sac": SAC}[config.algo]
+    folder = run_dir / CHECKPOINT_DIR
+    frames, wall_before = 0, 0.0
+    if resume and (folder / "model.zip").is_file():
+        model = algo.load(folder / "model.zip", env=train_env, device="cpu")
+        saved = json.loads((folder / "state.json").read_text())
+        frames, wall_before = saved["frames"], saved["wall_s"]
+    else:
+        model = make_sb3_model(config, train_env, run_dir / "tensorboard")
+    started = time.perf_counter()
+
+    def wall() -> float:
+        return wall_before + time.perf_counter() - started
+
+    log = RunLog(run_dir, frames, config.total_frames, config.progress)
+    base_eval = base_evaluation(eval_env, config, run_dir) if config.eval_trials else None
+    result = None
+    while frames < config.total_frames:
+        chunk = min(config.eval_every, config.total_frames - frames)
+        model.learn(total_timesteps=chunk, reset_num_timesteps=False)
+        frames = int(model.num_timesteps)
+        recent_returns, recent_scores = train_env.get_episode_rewards()[-20:], recorder.scores[-20:]
+        log.metrics({"frames": frames, "wall_s": wall(),
+                     "episode_return": float(np.mean(recent_returns)) if recent_returns else None,
+                     "episode_score": float(np.mean(recent_scores)) if recent_scores else None})
+        if config.eval_trials:
+            result = evaluate_residual(eval_env, sb3_residual_fn(model), config.eval_trials, "base+residual",
+                                       str(folder / "model.zip"), progress=config.progress)
+            log.curve({"frames": frames, "wall_s": wall(), "mean_score": result["mean_score"],
+                       "base_mean_score": base_eval["mean_score"]})
+
+        def write(target: Path, frames=frames) -> None:
+            model.save(target / "model.zip")
+            (target / "state.json").write_text(json.dumps({"frames": frames, "wall_s": wall(),
+                                                           "config": config.to_dict()}))
+        save_state(run_dir, write)
+    if result is None and config.eval_trials:
+        result = evaluate_residual(eval_env, sb3_residual_fn(model), config.eval_trials, "base+residual",
+                                   str(folder / "model.zip"), progress=config.progress)
+    eval_env.close()
+    train_env.close()
+    log.close()
+    if not config.eval_trials:
+        return {"frames": frames, "wall_s": wall()}
+    return finish_run(run_dir, base_eval, result, frames, wall())
+
+
+def train_residual(config: ResidualConfig, run_dir: str | os.PathLike, resume: bool = False) -> dict[str, Any]:
+    """Run (or, with ``resume``, continue) residual fine-tuning into ``run_dir``; returns the eval.json payload."""
+    config.validate()
+    run_dir = Path(run_dir)
+    prepare_run(config, run_dir, resume)
+    trainer = train_torchrl if config.backend == "torchrl" else train_sb3
+    return trainer(config, run_dir, resume)
