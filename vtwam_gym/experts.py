@@ -94,12 +94,15 @@ class InsertionGeometry:
         search_half_size: the raster search covers the square ± this around the planned hole [m].
         search_pitch: line spacing of the raster [m]; at most about twice the clearance, so no hole is missed.
         hover: height of the tool tip above the hole's mouth before the descent [m].
+        search_speed: speed along the raster [m per step]; slow enough that the tool has time to drop into
+            the hole while it passes over it (a short, wide plug needs it slower than a long, thin tube).
     """
 
     depth: float
     search_half_size: float
     search_pitch: float
     hover: float = 0.015
+    search_speed: float = 0.0008
 
 
 class InsertionExpert:
@@ -130,7 +133,6 @@ class InsertionExpert:
     force_gain = 0.0001  # m of height correction per N of force error, per step
     descend_speed = 0.002  # m per step, far above the face
     approach_speed = 0.0003  # m per step, within 3 mm of the planned face
-    search_speed = 0.0008  # m per step along the raster
     sink_height = 0.0003  # m below the face at which a vanished load starts a probe
     drop_height = 0.0015  # m below the face that means "in the hole"
     insert_speed = 0.0008  # m per step while pushing in
@@ -174,7 +176,7 @@ class InsertionExpert:
         g = self.geometry
         self.passes = passes
         self.search_centre = np.asarray(centre, float)[:2].copy()
-        self.path = self.search_centre[None, :] + raster_path(g.search_half_size, g.search_pitch, self.search_speed,
+        self.path = self.search_centre[None, :] + raster_path(g.search_half_size, g.search_pitch, g.search_speed,
                                                                phase=0.5 * (passes % 2))
         self.k = 0
 

@@ -168,7 +168,7 @@ class InsertPlugEnv(VTWAMEnv):
 
     def make_expert(self, tactile_feedback: bool = True) -> InsertionExpert:
         geometry = InsertionGeometry(depth=SOCKET_DEPTH, search_half_size=POSITION_ERROR + 0.0015,
-                                     search_pitch=2 * CLEARANCE)
+                                     search_pitch=2 * CLEARANCE, search_speed=0.0005)
         return InsertionExpert(self, geometry, tactile_feedback=tactile_feedback)
 
 
