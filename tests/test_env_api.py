@@ -74,6 +74,18 @@ def test_same_seed_same_observations_with_disturbances(env):
     b.close()
 
 
+def test_reused_env_reset_matches_a_fresh_env(env):
+    fresh = gym.make(env.spec.id)
+    env.reset(seed=2)
+    for _ in range(5):
+        env.step(env.action_space.sample())
+    used_obs, _ = env.reset(seed=9)
+    fresh_obs, _ = fresh.reset(seed=9)
+    for key in fresh_obs:
+        np.testing.assert_array_equal(used_obs[key], fresh_obs[key])
+    fresh.close()
+
+
 def test_different_seeds_differ(env):
     o1, _ = env.reset(seed=1)
     o2, _ = env.reset(seed=2)

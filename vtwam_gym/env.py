@@ -310,6 +310,8 @@ class VTWAMEnv(gym.Env):
     def _place_robot_and_tool(self, rng: np.random.Generator) -> None:
         model, data = self.model, self.data
         jitter = rng.uniform(-self.home_jitter, self.home_jitter, 3)
+        # The IK's posture term pulls toward rest_qpos: reset it, so an episode never depends on the last one.
+        self.controller.rest_qpos = self._home_q.copy()
         q = home_joint_positions(self.controller, np.asarray(self.home_tcp_pos) + jitter, DOWN, self._home_q)
         data.qpos[self._arm_qadr] = q
         data.ctrl[:7] = q
