@@ -311,7 +311,7 @@ class VTWAMEnv(gym.Env):
         model, data = self.model, self.data
         jitter = rng.uniform(-self.home_jitter, self.home_jitter, 3)
         # The IK's posture term pulls toward rest_qpos: reset it, so an episode never depends on the last one.
-        self.controller.rest_qpos = self._home_q.copy()
+        self.controller.rest_qpos = _NOMINAL_ARM_GUESS.copy()
         q = home_joint_positions(self.controller, np.asarray(self.home_tcp_pos) + jitter, DOWN, self._home_q)
         data.qpos[self._arm_qadr] = q
         data.ctrl[:7] = q
