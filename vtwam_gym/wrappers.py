@@ -84,7 +84,7 @@ def _max_steps(env: gym.Env) -> int:
     return int(env.unwrapped.max_episode_steps)
 
 
-class ResidualActionWrapper(gym.Wrapper):
+class ResidualActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Residual actions on top of a frozen base policy.
 
     Args:
@@ -113,7 +113,8 @@ class ResidualActionWrapper(gym.Wrapper):
         scale: float = DEFAULT_RESIDUAL_SCALE,
         privileged: bool = False,
     ) -> None:
-        super().__init__(env)
+        gym.utils.RecordConstructorArgs.__init__(self, base_policy=base_policy, scale=scale, privileged=privileged)
+        gym.Wrapper.__init__(self, env)
         if not callable(base_policy):
             raise ValueError(f"base_policy must be callable obs -> action, got {type(base_policy).__name__}")
         if not (isinstance(scale, (int, float)) and np.isfinite(scale) and 0.0 < scale <= 2.0):
