@@ -241,3 +241,25 @@ def test_cli_quick_runs_end_to_end(base_checkpoint, tmp_path, backend):
     done = _run_cli(["--quick", "--base", str(base_checkpoint), "--out", str(run), *backend], timeout=900)
     assert done.returncode == 0, done.stderr[-3000:]
     _check_eval(run, 1200)
+
+
+def test_ppo_loss_at_collection_weights_has_unit_ratio_and_no_clipping():
+    """The log-prob stored at collection and the one ClipPPOLoss recomputes agree (TanhNormal round trip)."""
+    from torchrl.objectives import ClipPPOLoss
+    from torchrl.objectives.value import GAE
+
+    dims = {"proprio": 17, "tactile_features": 14, "base_action": 7, "privileged": 20}
+    actor, critic = make_residual_actor(dims), make_critic(dims)
+    torch.manual_seed(0)
+    batch = TensorDict({k: torch.randn(64, d) for k, d in dims.items()}, batch_size=[64])
+    with torch.no_grad():
+        actor(batch)
+    step = TensorDict({k: torch.randn(64, d) for k, d in dims.items()}, batch_size=[64])
+    step["reward"] = torch.randn(64, 1)
+    step["done"] = step["terminated"] = torch.zeros(64, 1, dtype=torch.bool)
+    batch["next"] = step
+    loss = ClipPPOLoss(actor, critic, clip_epsilon=0.2, normalize_advantage=True)
+    GAE(gamma=0.99, lmbda=0.95, value_network=critic, average_gae=False)(batch)
+    out = loss(batch)
+    assert float(out["clip_fraction"]) == 0.0
+    assert float(out["max_ratio"]) == pytest.approx(1.0, abs=1e-4)
