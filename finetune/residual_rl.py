@@ -108,4 +108,10 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
+    import torch
+
+    # One intra-op thread unless OMP_NUM_THREADS says otherwise: the cores belong to the collector workers and
+    # the environments, and on busy cores torch's thread pool stalls (measured on the shared 2-core machine:
+    # a tiny-preset chunk took 15.6 s with 2 threads, 0.69 s with 1).
+    torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", 1)))
     main()

@@ -30,6 +30,15 @@ from vtwam_policy.rollout import ChunkExecutor
 REPO = Path(__file__).resolve().parents[1]
 
 
+@pytest.fixture(scope="module", autouse=True)
+def one_torch_thread():
+    """One intra-op thread, as finetune/residual_rl.py uses (torch's pool stalls on busy cores)."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
 @pytest.fixture(scope="module")
 def base_model() -> VTWAM:
     torch.manual_seed(0)
