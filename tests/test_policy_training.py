@@ -1,6 +1,5 @@
 """Losses per variant, padding, normalisation, and the tiny model overfitting a small set."""
 
-import time
 
 import pytest
 import torch
@@ -57,14 +56,14 @@ def test_normalization_stats():
 
 def test_tiny_model_overfits_small_set():
     """Fixed noise and flow times (same generator seed each step) turn the objective into
-    regression on a fixed set; the tiny model must cut it by 10x in well under two minutes."""
+    regression on a fixed set; the tiny model must cut it by 10x within 300 steps (about 6 s on an idle
+    core — a speed figure, so it is not asserted here: timing belongs to benchmarks/policy_latency.py)."""
     torch.manual_seed(0)
     model = VTWAM(VTWAMConfig.tiny())
     batch = make_synthetic_batch(model.config, 4, seed=3)
     model.set_normalization(compute_normalization(batch))
     trainable = [p for p in model.parameters() if p.requires_grad]
     optimizer = torch.optim.AdamW(trainable, lr=2e-3, weight_decay=0.0)
-    started = time.perf_counter()
     history = []
     for _ in range(300):
         losses = model.loss(batch, generator=torch.Generator().manual_seed(0))
@@ -75,6 +74,4 @@ def test_tiny_model_overfits_small_set():
         history.append(losses["loss"].item())
         if history[-1] < history[0] / 20:
             break
-    elapsed = time.perf_counter() - started
-    assert elapsed < 120
     assert min(history[-5:]) <= history[0] / 10, (history[0], history[-5:])
