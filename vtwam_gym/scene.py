@@ -42,6 +42,15 @@ def add_geom(body, name: str | None = None, **attrs):
     return geom
 
 
+def add_mocap_body(spec: mujoco.MjSpec, name: str, pos) -> mujoco.MjsBody:
+    """A mocap body (a support, fixture or reader that the disturbances can move) at ``pos`` (3,) [m]."""
+    body = spec.worldbody.add_body()
+    body.name = name
+    body.mocap = True
+    body.pos = list(pos)
+    return body
+
+
 def add_free_tool(spec: mujoco.MjSpec, name: str = "tool") -> mujoco.MjsBody:
     """A free body for a hand-held tool; its geoms are added by the task."""
     body = spec.worldbody.add_body()

@@ -42,7 +42,7 @@ import numpy as np
 from vtwam_gym.disturbances import DisturbanceSet, PushSpec, ShiftSpec
 from vtwam_gym.env import VTWAMEnv
 from vtwam_gym.experts import InsertionExpert, InsertionGeometry
-from vtwam_gym.scene import add_free_tool, add_geom, add_scene_camera
+from vtwam_gym.scene import add_free_tool, add_geom, add_mocap_body, add_scene_camera
 
 # The plug body: a flat box between the pads (half sizes along world x, the closing direction y, the approach
 # axis).  Its face contact resists turning about the pad normal far better than a round handle's line contact,
@@ -75,24 +75,15 @@ class InsertPlugEnv(VTWAMEnv):
     disturbances = DisturbanceSet(
         shift=ShiftSpec(body="socket", direction=(0.0, 0.0, 1.0), magnitude=(0.0, 0.0), window=(70, 120),
                         duration_steps=6, lateral=(0.0007, 0.0015)),
-        p_shift=1.0,
         push=PushSpec(body="tool", magnitude=(2.0, 5.0), window=(20, 90), duration_steps=4),
         p_push=0.5,
         contact_geoms=(*SOCKET_GEOMS, "plug_pin"),
         friction_scale=(0.6, 1.5),
-        p_friction=0.5,
-        softness_scale=(1.0, 2.0),
-        p_softness=0.3,
-        sensor_noise_mm=(0.005, 0.02),
-        p_sensor=0.5,
     )
 
     # ----------------------------------------------------------------- scene
     def build_scene(self, spec: mujoco.MjSpec) -> None:
-        socket = spec.worldbody.add_body()
-        socket.name = "socket"
-        socket.mocap = True
-        socket.pos = [NOMINAL["x"], NOMINAL["y"], NOMINAL["top"]]
+        socket = add_mocap_body(spec, "socket", [NOMINAL["x"], NOMINAL["y"], NOMINAL["top"]])
         _add_socket_geoms(socket, HOLE_HALF, SOCKET_DEPTH, SOCKET_HALF_WIDTH, rgba=[0.92, 0.92, 0.90, 1])
         add_geom(socket, "socket_post", type="cylinder", size=[0.015, 0.5], pos=[0, 0, -0.5 - SOCKET_DEPTH - 0.01],
                  rgba=[0.3, 0.3, 0.32, 1], contype=0, conaffinity=0)

@@ -42,7 +42,7 @@ import numpy as np
 from vtwam_gym.disturbances import DisturbanceSet, PushSpec, ShiftSpec
 from vtwam_gym.env import VTWAMEnv
 from vtwam_gym.experts import InsertionExpert, InsertionGeometry
-from vtwam_gym.scene import add_free_tool, add_geom, add_scene_camera
+from vtwam_gym.scene import add_free_tool, add_geom, add_mocap_body, add_scene_camera
 from vtwam_gym.tasks.insert_plug import RIGID_PLASTIC, normal_force_between
 
 TUBE_RADIUS = 0.004  # [m]
@@ -72,24 +72,15 @@ class InsertTubeEnv(VTWAMEnv):
     disturbances = DisturbanceSet(
         shift=ShiftSpec(body="rack", direction=(0.0, 0.0, 1.0), magnitude=(0.0, 0.0), window=(70, 120),
                         duration_steps=6, lateral=(0.0007, 0.0015)),
-        p_shift=1.0,
         push=PushSpec(body="tool", magnitude=(2.0, 5.0), window=(20, 90), duration_steps=4),
         p_push=0.5,
         contact_geoms=(*RACK_GEOMS, "tube"),
         friction_scale=(0.6, 1.5),
-        p_friction=0.5,
-        softness_scale=(1.0, 2.0),
-        p_softness=0.3,
-        sensor_noise_mm=(0.005, 0.02),
-        p_sensor=0.5,
     )
 
     # ----------------------------------------------------------------- scene
     def build_scene(self, spec: mujoco.MjSpec) -> None:
-        rack = spec.worldbody.add_body()
-        rack.name = "rack"
-        rack.mocap = True
-        rack.pos = [NOMINAL["x"], NOMINAL["y"], NOMINAL["top"]]
+        rack = add_mocap_body(spec, "rack", [NOMINAL["x"], NOMINAL["y"], NOMINAL["top"]])
         _add_rack_geoms(rack)
         tool = add_free_tool(spec)
         add_geom(tool, "tube", type="cylinder", size=[TUBE_RADIUS, (TUBE_TIP - TUBE_TOP) / 2],

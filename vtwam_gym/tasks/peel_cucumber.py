@@ -47,7 +47,7 @@ import numpy as np
 from vtwam_gym.disturbances import DisturbanceSet, PushSpec, ShiftSpec
 from vtwam_gym.env import DOWN, CoverageCells, SurfaceTaskEnv
 from vtwam_gym.experts import action_toward, axial_load, resample_path, shear_load
-from vtwam_gym.scene import add_free_tool, add_geom, add_scene_camera, pair_contacts, set_geom_size
+from vtwam_gym.scene import add_free_tool, add_geom, add_mocap_body, add_scene_camera, pair_contacts, set_geom_size
 
 N_CELLS = 8
 CELL_PITCH = 0.010  # along the cucumber's axis [m]
@@ -85,24 +85,16 @@ class PeelCucumberEnv(SurfaceTaskEnv):
     disturbances = DisturbanceSet(
         shift=ShiftSpec(body="fixture", direction=(0.0, 0.0, -1.0), magnitude=(0.005, 0.012),
                         window=(35, 75), duration_steps=5),
-        p_shift=1.0,
         push=PushSpec(body="tool", magnitude=(2.0, 4.0), window=(35, 80), duration_steps=4),
         p_push=0.5,
         contact_geoms=("cucumber", "blade"),
         friction_scale=(0.6, 1.4),
-        p_friction=0.5,
         softness_scale=(1.0, 1.4),
-        p_softness=0.3,
-        sensor_noise_mm=(0.005, 0.02),
-        p_sensor=0.5,
     )
 
     # ----------------------------------------------------------------- scene
     def build_scene(self, spec: mujoco.MjSpec) -> None:
-        fixture = spec.worldbody.add_body()
-        fixture.name = "fixture"
-        fixture.mocap = True
-        fixture.pos = [NOMINAL["x"], NOMINAL["y"], NOMINAL["base"]]
+        fixture = add_mocap_body(spec, "fixture", [NOMINAL["x"], NOMINAL["y"], NOMINAL["base"]])
         add_geom(fixture, "fixture_base", type="box", size=[0.09, 0.035, 0.008], pos=[0, 0, -0.008],
                  rgba=[0.55, 0.42, 0.30, 1])
         add_geom(fixture, "fixture_post", type="cylinder", size=[0.02, 0.5], pos=[0, 0, -0.516],

@@ -49,7 +49,7 @@ import numpy as np
 from vtwam_gym.disturbances import DisturbanceSet, PushSpec, ShiftSpec
 from vtwam_gym.env import DOWN, VTWAMEnv
 from vtwam_gym.experts import action_toward, axial_load
-from vtwam_gym.scene import add_free_tool, add_geom, add_scene_camera
+from vtwam_gym.scene import add_free_tool, add_geom, add_mocap_body, add_scene_camera
 
 # Card: a thin plastic key card standing on edge between the pads [m].
 CARD_WIDTH = 0.030  # along the slot (tool x)
@@ -83,19 +83,11 @@ class SwipeCardEnv(VTWAMEnv):
         p_push=0.5,
         contact_geoms=("card", "wall_left", "wall_right", "slot_floor"),
         friction_scale=(0.6, 1.6),
-        p_friction=0.5,
-        softness_scale=(1.0, 2.0),
-        p_softness=0.3,
-        sensor_noise_mm=(0.005, 0.02),
-        p_sensor=0.5,
     )
 
     # ----------------------------------------------------------------- scene
     def build_scene(self, spec: mujoco.MjSpec) -> None:
-        reader = spec.worldbody.add_body()
-        reader.name = "reader"
-        reader.mocap = True
-        reader.pos = [NOMINAL["x"], NOMINAL["y"], NOMINAL["top"]]
+        reader = add_mocap_body(spec, "reader", [NOMINAL["x"], NOMINAL["y"], NOMINAL["top"]])
         wall_y = SLOT_GAP / 2 + WALL_THICKNESS / 2
         contact = {"friction": [0.3, 0.005, 0.0001], "condim": 4, "solref": [0.004, 1.0]}
         for side, sign in (("left", -1.0), ("right", 1.0)):

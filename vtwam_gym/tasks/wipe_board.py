@@ -40,7 +40,7 @@ import numpy as np
 from vtwam_gym.disturbances import DisturbanceSet, PushSpec, ShiftSpec
 from vtwam_gym.env import DOWN, CoverageCells, SurfaceTaskEnv
 from vtwam_gym.experts import action_toward, axial_load, resample_path
-from vtwam_gym.scene import add_free_tool, add_geom, add_scene_camera, pair_contacts
+from vtwam_gym.scene import add_free_tool, add_geom, add_mocap_body, add_scene_camera, pair_contacts
 
 N_U, N_V = 6, 3  # cells per stroke, strokes
 CELL_PITCH_U = 0.012  # along a stroke [m]
@@ -83,24 +83,15 @@ class WipeBoardEnv(SurfaceTaskEnv):
     disturbances = DisturbanceSet(
         shift=ShiftSpec(body="board", direction=(0.0, 0.0, -1.0), magnitude=(0.008, 0.020),
                         window=(50, 120), duration_steps=6),
-        p_shift=1.0,
         push=PushSpec(body="tool", magnitude=(2.0, 5.0), window=(40, 160), duration_steps=4),
         p_push=0.5,
         contact_geoms=("board", "felt"),
         friction_scale=(0.6, 1.4),
-        p_friction=0.5,
-        softness_scale=(1.0, 2.0),
-        p_softness=0.3,
-        sensor_noise_mm=(0.005, 0.02),
-        p_sensor=0.5,
     )
 
     # ----------------------------------------------------------------- scene
     def build_scene(self, spec: mujoco.MjSpec) -> None:
-        board = spec.worldbody.add_body()
-        board.name = "board"
-        board.mocap = True
-        board.pos = [NOMINAL["x"], NOMINAL["y"], NOMINAL["top"]]
+        board = add_mocap_body(spec, "board", [NOMINAL["x"], NOMINAL["y"], NOMINAL["top"]])
         add_geom(board, "board", type="box", size=list(BOARD_HALF), pos=[0, 0, -BOARD_HALF[2]],
                  rgba=[0.96, 0.96, 0.94, 1], friction=[0.35, 0.005, 0.0001], solref=[0.01, 1.0], condim=3)
         add_geom(board, "board_post", type="cylinder", size=[0.02, 0.5], pos=[0, 0, -0.516],

@@ -36,7 +36,7 @@ import numpy as np
 from vtwam_gym.disturbances import DisturbanceSet, ShiftSpec
 from vtwam_gym.env import DOWN, CoverageCells, SurfaceTaskEnv
 from vtwam_gym.experts import action_toward, axial_load, resample_path
-from vtwam_gym.scene import add_free_tool, add_geom, add_scene_camera, pair_contacts, set_geom_size
+from vtwam_gym.scene import add_free_tool, add_geom, add_mocap_body, add_scene_camera, pair_contacts, set_geom_size
 
 N_AZ, N_EL = 5, 2
 BAND_AZ = (math.radians(150.0), math.radians(210.0))  # facing the robot (−x)
@@ -60,22 +60,13 @@ class WipeVaseEnv(SurfaceTaskEnv):
     disturbances = DisturbanceSet(
         shift=ShiftSpec(body="support", direction=(0.0, 0.0, -1.0), magnitude=(0.010, 0.030),
                         window=(45, 80), duration_steps=6),
-        p_shift=1.0,
         contact_geoms=("vase", "sponge_head"),
         friction_scale=(0.6, 1.4),
-        p_friction=0.5,
-        softness_scale=(1.0, 2.0),
-        p_softness=0.3,
-        sensor_noise_mm=(0.005, 0.02),
-        p_sensor=0.5,
     )
 
     # ----------------------------------------------------------------- scene
     def build_scene(self, spec: mujoco.MjSpec) -> None:
-        support = spec.worldbody.add_body()
-        support.name = "support"
-        support.mocap = True
-        support.pos = [NOMINAL["x"], NOMINAL["y"], NOMINAL["support_top"]]
+        support = add_mocap_body(spec, "support", [NOMINAL["x"], NOMINAL["y"], NOMINAL["support_top"]])
         add_geom(support, "support_plate", type="box", size=[0.09, 0.09, 0.008], pos=[0, 0, -0.008],
                  rgba=[0.45, 0.35, 0.28, 1])
         add_geom(support, "support_post", type="cylinder", size=[0.02, 0.5], pos=[0, 0, -0.516],
