@@ -272,3 +272,15 @@ def test_ppo_loss_at_collection_weights_has_unit_ratio_and_no_clipping():
     out = loss(batch)
     assert float(out["clip_fraction"]) == 0.0
     assert float(out["max_ratio"]) == pytest.approx(1.0, abs=1e-4)
+
+
+def test_vtwam_actor_drives_a_torchrl_rollout_on_its_own(base_model):
+    from torchrl.envs import GymEnv, InitTracker, TransformedEnv
+
+    env = TransformedEnv(GymEnv("VTWAM/WipeVase-v0", disturbance=True, max_episode_steps=10), InitTracker())
+    actor = VTWAMActor(base_model, execute_steps=4)
+    rollout = env.rollout(10, actor, break_when_any_done=True)
+    steps = rollout.shape[0]
+    assert rollout["action"].shape == (steps, 7) and torch.all(rollout["action"].abs() <= 1.0)
+    assert actor.executor.replans == -(-steps // 4)  # one chunk per 4 steps, starting at the reset
+    env.close()
