@@ -2,7 +2,8 @@
 weights, and finetune/residual_rl.py end to end.
 
 The base policy in these tests is an untrained tiny VT-WAM (a real model, real chunks; its actions are just
-not useful), so no imitation run is needed. ``-m slow``: the ``--quick`` runs of both backends.
+not useful), so no imitation run is needed. ``-m slow``: the ``--quick`` runs of both backends (torchrl PPO,
+SB3 PPO, SB3 SAC).
 """
 
 from __future__ import annotations
@@ -226,7 +227,6 @@ def _check_eval(run: Path, frames: int) -> dict:
     return result
 
 
-@pytest.mark.slow
 def test_cli_torchrl_tiny_run_and_resume(base_checkpoint, tmp_path):
     run = tmp_path / "run"
     args = ["--base", str(base_checkpoint), "--total-frames", "48", "--frames-per-batch", "24", "--minibatch-size",
