@@ -100,7 +100,17 @@ def test_window_sampler_is_resumable_and_splits_ranks(dataset):
     assert not set(ids[0].tolist()) & set(ids[1].tolist())
 
 
-def test_training_writes_run_and_resume_continues_exactly(dataset, tmp_path):
+@pytest.fixture
+def one_intra_op_thread():
+    """Bitwise comparisons need one intra-op thread: with several, some CPU kernels reduce in an order that
+    varies from run to run, so two identical fresh runs already differ in the last bits (seen in CI)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def test_training_writes_run_and_resume_continues_exactly(dataset, tmp_path, one_intra_op_thread):
     """An uninterrupted 4-step run against one that crashes after step 3 (last checkpoint: step 2)
     and resumes: the resumed run recomputes steps 3 and 4 with bitwise the same losses and weights."""
     config = tiny_config(dataset.path)

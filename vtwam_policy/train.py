@@ -19,7 +19,8 @@ A checkpoint folder is written under a temporary name and renamed into place, th
 replaced; a process killed at any moment leaves the previous checkpoint intact. ``train_state.pt``
 holds the step, optimiser and scheduler state, the window sampler's position and every rank's
 noise-generator state, so a resumed run takes exactly the steps the uninterrupted run would take
-(on CPU: bitwise the same losses).
+(on CPU with one intra-op thread: bitwise the same losses and weights; several threads may reorder
+some reductions and differ in the last bits).
 
 Data parallelism: started by ``torchrun``, every rank reads the rank/world-size environment
 variables, joins a process group (gloo on CPU, NCCL on CUDA) and trains a
