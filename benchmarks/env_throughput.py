@@ -1,7 +1,7 @@
 """Control steps per second of each task, with and without the wrist camera, against the floor.
 
 The floor is what no implementation of the same scene can avoid: the model's physics substeps
-(``mj_step`` × ``n_substeps``) plus one 128×128 render of the wrist camera, measured in the same run on the
+(``mj_step`` × ``n_substeps``, sensors off) plus one 128×128 render of the wrist camera, measured in the same run on the
 same model and state.  The ratio ``step_time_camera / floor`` is what the target (≤ 1.3) is about; it is
 robust to the machine being shared and noisy because both sides are timed in one process, alternating
 step by step, and compared by their medians.
@@ -35,8 +35,9 @@ def _interleaved(env: gym.Env, actions: np.ndarray) -> tuple[np.ndarray, np.ndar
     """Per-step seconds of ``env.step`` and of the floor, measured alternately step by step.
 
     The floor is one control step's unavoidable work on the same model: ``n_substeps`` × ``mj_step`` on a
-    second ``MjData`` plus one wrist render with the env's own renderer (one GL context per process, as
-    in the env).  Alternating the two at every step puts them under the same machine load, so their
+    second ``MjData`` with the sensors switched off (the tactile sensor's evaluation is the environment's
+    work, not the floor's) plus one wrist render with the env's own renderer (one GL context per process,
+    as in the env).  Alternating the two at every step puts them under the same machine load, so their
     ratio holds on a shared, noisy machine.
     """
     u = env.unwrapped
@@ -48,12 +49,15 @@ def _interleaved(env: gym.Env, actions: np.ndarray) -> tuple[np.ndarray, np.ndar
     floor_data.mocap_pos[:] = u.data.mocap_pos
     floor_data.ctrl[:] = u.data.ctrl
     mujoco.mj_forward(u.model, floor_data)
+    sensors_off = int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
     env_s, floor_s = [], []
     for action in actions:
         start = time.perf_counter()
         _, _, terminated, truncated, _ = env.step(action)
         middle = time.perf_counter()
+        u.model.opt.disableflags |= sensors_off
         mujoco.mj_step(u.model, floor_data, u.n_substeps)
+        u.model.opt.disableflags &= ~sensors_off
         renderer.update_scene(floor_data, camera="wrist")
         renderer.render()
         end = time.perf_counter()

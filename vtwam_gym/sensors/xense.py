@@ -129,11 +129,13 @@ class ElastomerFilter:
 def _central_gradient(field: np.ndarray, spacing: float) -> np.ndarray:
     """Gradient (rows, cols, 2) of ``field`` (rows, cols) by central differences, zero beyond the border
     (the gel is clamped there)."""
-    padded = np.pad(field, 1)
-    grad = np.empty(field.shape + (2,))
-    grad[..., 0] = padded[2:, 1:-1] - padded[:-2, 1:-1]
-    grad[..., 1] = padded[1:-1, 2:] - padded[1:-1, :-2]
-    return grad / (2.0 * spacing)
+    grad = np.zeros(field.shape + (2,))
+    grad[:-1, :, 0] += field[1:]
+    grad[1:, :, 0] -= field[:-1]
+    grad[:, :-1, 1] += field[:, 1:]
+    grad[:, 1:, 1] -= field[:, :-1]
+    grad /= 2.0 * spacing
+    return grad
 
 
 def _dirichlet_sine_basis(n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -231,7 +233,13 @@ class XenseSensor:
         frame_pos = data.site_xpos[self.frame_site]
         frame_mat = data.site_xmat[self.frame_site].reshape(3, 3)
         force = world.sum(axis=0)
-        moment = np.cross(contacts.pos[on_pad] - frame_pos, world).sum(axis=0)
+        lever = contacts.pos[on_pad] - frame_pos
+        # r × F written out: np.cross costs more than the whole rest of this function on a few contacts.
+        moment = np.array([
+            (lever[:, 1] * world[:, 2] - lever[:, 2] * world[:, 1]).sum(),
+            (lever[:, 2] * world[:, 0] - lever[:, 0] * world[:, 2]).sum(),
+            (lever[:, 0] * world[:, 1] - lever[:, 1] * world[:, 0]).sum(),
+        ])
         return np.concatenate([frame_mat.T @ force, frame_mat.T @ moment])
 
     def _contact_frame_forces(self, data: mujoco.MjData, contact_ids: np.ndarray) -> np.ndarray:
