@@ -58,7 +58,8 @@ def _interleaved(env: gym.Env, actions: np.ndarray) -> tuple[np.ndarray, np.ndar
         u.model.opt.disableflags |= sensors_off
         mujoco.mj_step(u.model, floor_data, u.n_substeps)
         u.model.opt.disableflags &= ~sensors_off
-        renderer.update_scene(floor_data, camera="wrist")
+        # Render the environment's own current state: the same view, so the same fill cost.
+        renderer.update_scene(u.data, camera="wrist")
         renderer.render()
         end = time.perf_counter()
         env_s.append(middle - start)
