@@ -100,3 +100,10 @@ def pair_contacts(model: mujoco.MjModel, data: mujoco.MjData, geom_a: int, geom_
         if adr >= 0:  # with elliptic cones the first efc row of a contact is its normal force
             out.append((data.contact.pos[c].copy(), float(data.efc_force[adr]), float(-data.contact.dist[c])))
     return out
+
+
+def mocap_pose(data: mujoco.MjData, mocap_id: int) -> tuple[np.ndarray, np.ndarray]:
+    """Current position (3,) [m] and rotation matrix (3, 3) of mocap body ``mocap_id`` in the world."""
+    mat = np.zeros(9)
+    mujoco.mju_quat2Mat(mat, data.mocap_quat[mocap_id])
+    return data.mocap_pos[mocap_id].copy(), mat.reshape(3, 3)

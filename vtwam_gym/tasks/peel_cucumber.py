@@ -47,7 +47,15 @@ import numpy as np
 from vtwam_gym.disturbances import DisturbanceSet, PushSpec, ShiftSpec
 from vtwam_gym.env import DOWN, CoverageCells, SurfaceTaskEnv
 from vtwam_gym.experts import action_toward, axial_load, resample_path, shear_load
-from vtwam_gym.scene import add_free_tool, add_geom, add_mocap_body, add_scene_camera, pair_contacts, set_geom_size
+from vtwam_gym.scene import (
+    add_free_tool,
+    add_geom,
+    add_mocap_body,
+    add_scene_camera,
+    mocap_pose,
+    pair_contacts,
+    set_geom_size,
+)
 
 N_CELLS = 8
 CELL_PITCH = 0.010  # along the cucumber's axis [m]
@@ -152,10 +160,7 @@ class PeelCucumberEnv(SurfaceTaskEnv):
 
     def fixture_pose(self) -> tuple[np.ndarray, np.ndarray]:
         """Current fixture origin (3,) [m] and rotation matrix (3, 3) in the world."""
-        mocap = self._fixture_mocap
-        mat = np.zeros(9)
-        mujoco.mju_quat2Mat(mat, self.data.mocap_quat[mocap])
-        return self.data.mocap_pos[mocap].copy(), mat.reshape(3, 3)
+        return mocap_pose(self.data, self._fixture_mocap)
 
     def cells_world(self) -> np.ndarray:
         """Skin-cell centres (N_CELLS, 3) in the world frame [m]."""

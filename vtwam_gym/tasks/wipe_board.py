@@ -40,7 +40,7 @@ import numpy as np
 from vtwam_gym.disturbances import DisturbanceSet, PushSpec, ShiftSpec
 from vtwam_gym.env import DOWN, CoverageCells, SurfaceTaskEnv
 from vtwam_gym.experts import action_toward, axial_load, resample_path
-from vtwam_gym.scene import add_free_tool, add_geom, add_mocap_body, add_scene_camera, pair_contacts
+from vtwam_gym.scene import add_free_tool, add_geom, add_mocap_body, add_scene_camera, mocap_pose, pair_contacts
 
 N_U, N_V = 6, 3  # cells per stroke, strokes
 CELL_PITCH_U = 0.012  # along a stroke [m]
@@ -132,10 +132,7 @@ class WipeBoardEnv(SurfaceTaskEnv):
 
     def board_pose(self) -> tuple[np.ndarray, np.ndarray]:
         """Current board-frame origin (3,) [m] and rotation matrix (3, 3) in the world."""
-        mocap = self._board_mocap
-        mat = np.zeros(9)
-        mujoco.mju_quat2Mat(mat, self.data.mocap_quat[mocap])
-        return self.data.mocap_pos[mocap].copy(), mat.reshape(3, 3)
+        return mocap_pose(self.data, self._board_mocap)
 
     def cells_world(self) -> np.ndarray:
         """Cell centres (N, 3) in the world frame [m]."""
