@@ -87,6 +87,7 @@ class VTWAMEnv(gym.Env):
     surface_task: ClassVar[bool] = True
     disturbances: ClassVar[DisturbanceSet] = DisturbanceSet()
     tool_body: ClassVar[str] = "tool"
+    grasp_width: ClassVar[float] = 0.0  # the held tool's width between the pads [m]
     home_tcp_pos: ClassVar[tuple[float, float, float]] = (0.45, 0.0, 0.32)
     home_jitter: ClassVar[float] = 0.01
     view_camera: ClassVar[str] = "scene"
@@ -163,8 +164,11 @@ class VTWAMEnv(gym.Env):
         raise NotImplementedError
 
     def tool_grasp_pose(self) -> tuple[np.ndarray, np.ndarray, float]:
-        """Tool pose relative to the TCP: position (3,) [m], quaternion (4,), and grasp width [m]."""
-        raise NotImplementedError
+        """Tool pose relative to the TCP: position (3,) [m], quaternion (4,), and grasp width [m].
+
+        By default the tool body's frame sits at the TCP, aligned with it, held at ``grasp_width``.
+        """
+        return np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]), self.grasp_width
 
     def update_progress(self) -> None:
         """Update the task's progress (coverage, insertion depth) from the current contacts/state."""

@@ -51,6 +51,12 @@ def add_mocap_body(spec: mujoco.MjSpec, name: str, pos) -> mujoco.MjsBody:
     return body
 
 
+def add_stand_post(body, name: str) -> None:
+    """A visual-only post (no collisions) under a support, fixture or board: 2 cm radius, 1 m long."""
+    add_geom(body, name, type="cylinder", size=[0.02, 0.5], pos=[0, 0, -0.516], rgba=[0.3, 0.3, 0.32, 1],
+             contype=0, conaffinity=0)
+
+
 def add_free_tool(spec: mujoco.MjSpec, name: str = "tool") -> mujoco.MjsBody:
     """A free body for a hand-held tool; its geoms are added by the task."""
     body = spec.worldbody.add_body()

@@ -68,6 +68,7 @@ SOCKET_GEOMS = ("socket_wall_px", "socket_wall_nx", "socket_wall_py", "socket_wa
 
 class InsertPlugEnv(VTWAMEnv):
     task_name = "InsertPlug"
+    grasp_width = 2 * HANDLE_HALF_WIDTH
     instruction = "insert the plug into the socket"
     max_episode_steps = 300
     surface_task = False
@@ -94,9 +95,6 @@ class InsertPlugEnv(VTWAMEnv):
                  pos=[0, 0, (PIN_TIP + PIN_TOP) / 2], mass=0.01, rgba=[0.8, 0.65, 0.25, 1],
                  **RIGID_PLASTIC)
         add_scene_camera(spec, pos=[0.72, -0.30, 0.30], target=[0.50, 0.0, 0.12])
-
-    def tool_grasp_pose(self):
-        return np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]), 2 * HANDLE_HALF_WIDTH
 
     # ---------------------------------------------------------------- reset
     def reset_task(self, rng: np.random.Generator) -> None:

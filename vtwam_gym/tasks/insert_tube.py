@@ -65,6 +65,7 @@ RACK_GEOMS = ("rack_wall_px", "rack_wall_nx", "rack_floor", *(f"rack_cross{i}" f
 
 class InsertTubeEnv(VTWAMEnv):
     task_name = "InsertTube"
+    grasp_width = 2 * TUBE_RADIUS
     instruction = "put the glass tube into the marked hole of the rack"
     max_episode_steps = 400
     surface_task = False
@@ -87,9 +88,6 @@ class InsertTubeEnv(VTWAMEnv):
                  pos=[0, 0, (TUBE_TIP + TUBE_TOP) / 2], mass=0.02, rgba=[0.85, 0.92, 1.0, TUBE_ALPHA],
                  **RIGID_PLASTIC)
         add_scene_camera(spec, pos=[0.72, -0.30, 0.30], target=[0.50, 0.0, 0.10])
-
-    def tool_grasp_pose(self):
-        return np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]), 2 * TUBE_RADIUS
 
     # ---------------------------------------------------------------- reset
     def reset_task(self, rng: np.random.Generator) -> None:

@@ -52,6 +52,7 @@ from vtwam_gym.scene import (
     add_geom,
     add_mocap_body,
     add_scene_camera,
+    add_stand_post,
     mocap_pose,
     pair_contacts,
     set_geom_size,
@@ -86,6 +87,7 @@ def _yaw_quat(yaw: float) -> np.ndarray:
 
 class PeelCucumberEnv(SurfaceTaskEnv):
     task_name = "PeelCucumber"
+    grasp_width = 2 * HANDLE_RADIUS
     instruction = "peel a strip of skin along the top of the cucumber with the peeler"
     max_episode_steps = 300
     surface_task = True
@@ -105,8 +107,7 @@ class PeelCucumberEnv(SurfaceTaskEnv):
         fixture = add_mocap_body(spec, "fixture", [NOMINAL["x"], NOMINAL["y"], NOMINAL["base"]])
         add_geom(fixture, "fixture_base", type="box", size=[0.09, 0.035, 0.008], pos=[0, 0, -0.008],
                  rgba=[0.55, 0.42, 0.30, 1])
-        add_geom(fixture, "fixture_post", type="cylinder", size=[0.02, 0.5], pos=[0, 0, -0.516],
-                 rgba=[0.3, 0.3, 0.32, 1], contype=0, conaffinity=0)
+        add_stand_post(fixture, "fixture_post")
         # Compiled at the largest radius: the fixture's bounding-volume tree is computed at compile time and not
         # updated by set_geom_size, so a cucumber grown past it would lose contacts near its top.
         r = NOMINAL["radius"] + RADIUS_RANGE
@@ -130,9 +131,6 @@ class PeelCucumberEnv(SurfaceTaskEnv):
     def _cell_u() -> np.ndarray:
         """Cell positions along the cucumber's axis [m] (fixture x), centred on the fixture."""
         return (np.arange(N_CELLS) - (N_CELLS - 1) / 2) * CELL_PITCH
-
-    def tool_grasp_pose(self):
-        return np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]), 2 * HANDLE_RADIUS
 
     # ---------------------------------------------------------------- reset
     def reset_task(self, rng: np.random.Generator) -> None:

@@ -71,6 +71,7 @@ N_BINS = 50  # swipe progress cells along the slot (2 mm each)
 
 class SwipeCardEnv(VTWAMEnv):
     task_name = "SwipeCard"
+    grasp_width = CARD_THICKNESS
     instruction = "swipe the card through the reader's slot"
     max_episode_steps = 300
     surface_task = False
@@ -102,9 +103,6 @@ class SwipeCardEnv(VTWAMEnv):
                  pos=[0.0, 0.0, CARD_CENTRE], mass=0.004, rgba=[0.85, 0.2, 0.2, 1],
                  friction=[0.3, 0.005, 0.0001], condim=4)
         add_scene_camera(spec, pos=[0.72, -0.30, 0.28], target=[0.50, 0.0, 0.11])
-
-    def tool_grasp_pose(self):
-        return np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]), CARD_THICKNESS
 
     # ---------------------------------------------------------------- reset
     def reset_task(self, rng: np.random.Generator) -> None:

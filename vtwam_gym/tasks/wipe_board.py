@@ -40,7 +40,15 @@ import numpy as np
 from vtwam_gym.disturbances import DisturbanceSet, PushSpec, ShiftSpec
 from vtwam_gym.env import DOWN, CoverageCells, SurfaceTaskEnv
 from vtwam_gym.experts import action_toward, axial_load, resample_path
-from vtwam_gym.scene import add_free_tool, add_geom, add_mocap_body, add_scene_camera, mocap_pose, pair_contacts
+from vtwam_gym.scene import (
+    add_free_tool,
+    add_geom,
+    add_mocap_body,
+    add_scene_camera,
+    add_stand_post,
+    mocap_pose,
+    pair_contacts,
+)
 
 N_U, N_V = 6, 3  # cells per stroke, strokes
 CELL_PITCH_U = 0.012  # along a stroke [m]
@@ -76,6 +84,7 @@ def _quat_from_roll_pitch(roll: float, pitch: float) -> np.ndarray:
 
 class WipeBoardEnv(SurfaceTaskEnv):
     task_name = "WipeBoard"
+    grasp_width = 2 * HANDLE_RADIUS
     instruction = "erase the marker strokes on the whiteboard with the eraser"
     max_episode_steps = 360
     surface_task = True
@@ -94,8 +103,7 @@ class WipeBoardEnv(SurfaceTaskEnv):
         board = add_mocap_body(spec, "board", [NOMINAL["x"], NOMINAL["y"], NOMINAL["top"]])
         add_geom(board, "board", type="box", size=list(BOARD_HALF), pos=[0, 0, -BOARD_HALF[2]],
                  rgba=[0.96, 0.96, 0.94, 1], friction=[0.35, 0.005, 0.0001], solref=[0.01, 1.0], condim=3)
-        add_geom(board, "board_post", type="cylinder", size=[0.02, 0.5], pos=[0, 0, -0.516],
-                 rgba=[0.3, 0.3, 0.32, 1], contype=0, conaffinity=0)
+        add_stand_post(board, "board_post")
         # Ink segments lie just above the surface (non-zero pos: see scene.py on "same frame" geoms); adjacent
         # cells touch, so each stroke reads as one continuous marker line.
         for i, (u, v, _) in enumerate(cell_centres()):
@@ -109,9 +117,6 @@ class WipeBoardEnv(SurfaceTaskEnv):
                  rgba=[0.35, 0.35, 0.38, 1], friction=[0.35, 0.005, 0.0001], condim=3,
                  solref=[0.012, 1.0], solimp=[0.7, 0.95, 0.004, 0.5, 2])
         add_scene_camera(spec, pos=[0.80, -0.40, 0.42], target=[0.50, 0.0, 0.17])
-
-    def tool_grasp_pose(self):
-        return np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]), 2 * HANDLE_RADIUS
 
     # ---------------------------------------------------------------- reset
     def reset_task(self, rng: np.random.Generator) -> None:

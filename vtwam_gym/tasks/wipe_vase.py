@@ -36,7 +36,15 @@ import numpy as np
 from vtwam_gym.disturbances import DisturbanceSet, ShiftSpec
 from vtwam_gym.env import DOWN, CoverageCells, SurfaceTaskEnv
 from vtwam_gym.experts import action_toward, axial_load, resample_path
-from vtwam_gym.scene import add_free_tool, add_geom, add_mocap_body, add_scene_camera, pair_contacts, set_geom_size
+from vtwam_gym.scene import (
+    add_free_tool,
+    add_geom,
+    add_mocap_body,
+    add_scene_camera,
+    add_stand_post,
+    pair_contacts,
+    set_geom_size,
+)
 
 N_AZ, N_EL = 5, 2
 BAND_AZ = (math.radians(150.0), math.radians(210.0))  # facing the robot (−x)
@@ -53,6 +61,7 @@ HANDLE_RADIUS, HANDLE_HALF_LENGTH = 0.012, 0.018  # round handle along the appro
 
 class WipeVaseEnv(SurfaceTaskEnv):
     task_name = "WipeVase"
+    grasp_width = 2 * HANDLE_RADIUS
     instruction = "wipe the band on the vase with the sponge"
     max_episode_steps = 300
     surface_task = True
@@ -69,8 +78,7 @@ class WipeVaseEnv(SurfaceTaskEnv):
         support = add_mocap_body(spec, "support", [NOMINAL["x"], NOMINAL["y"], NOMINAL["support_top"]])
         add_geom(support, "support_plate", type="box", size=[0.09, 0.09, 0.008], pos=[0, 0, -0.008],
                  rgba=[0.45, 0.35, 0.28, 1])
-        add_geom(support, "support_post", type="cylinder", size=[0.02, 0.5], pos=[0, 0, -0.516],
-                 rgba=[0.3, 0.3, 0.32, 1], contype=0, conaffinity=0)
+        add_stand_post(support, "support_post")
         # Compiled at its largest size: the body's bounding-volume tree is built at compile time and not
         # updated by set_geom_size, so a vase grown past it would lose contacts.
         largest = (NOMINAL["radius"] + SIZE_RANGE, NOMINAL["half_height"] + SIZE_RANGE)
@@ -90,9 +98,6 @@ class WipeVaseEnv(SurfaceTaskEnv):
                  mass=0.01, rgba=[0.95, 0.85, 0.35, 1], friction=[0.4, 0.005, 0.0001], condim=3,
                  solref=[0.012, 1.0], solimp=[0.7, 0.95, 0.004, 0.5, 2])
         add_scene_camera(spec, pos=[0.72, -0.33, 0.42], target=[0.48, 0.0, 0.24])
-
-    def tool_grasp_pose(self):
-        return np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]), 2 * HANDLE_RADIUS
 
     # ---------------------------------------------------------------- reset
     def reset_task(self, rng: np.random.Generator) -> None:
