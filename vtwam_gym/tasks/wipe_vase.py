@@ -21,8 +21,8 @@ hard.
 Expert (:class:`WipeVaseExpert`): knows the vase's position and shape (visible), assumes the nominal support
 height, and regulates the contact force it measures with the sensors: the vertical load on the tool shows
 up as signed shear along the fingers, ``F ≈ −k_taxel · Σ dx`` over both pads (tared before contact).  It
-descends until it feels contact, follows a serpentine over the band with force regulation, and when contact
-is lost (the support dropped) it stops and searches downward until it touches again.  With
+descends until it feels contact, follows one serpentine over the band without lifting off (along a row, up
+the vase, back along the next row) with force regulation, and when contact is lost (the support dropped) it stops and searches downward until it touches again.  With
 ``tactile_feedback=False`` it runs the same path open loop at the nominal height.
 """
 
@@ -180,8 +180,8 @@ def _quat_z_to(direction: np.ndarray) -> np.ndarray:
 class WipeVaseExpert:
     """Tactile-reactive wiping expert for :class:`WipeVaseEnv` (see the module docstring).
 
-    The plan is one stroke per band row; for each stroke the expert moves above its start, descends until
-    it feels contact, wipes along it under force regulation, and lifts off.  Call it with each observation;
+    The plan is one continuous in-contact stroke over both band rows; the expert moves above its start,
+    descends until it feels contact, wipes along it under force regulation, and lifts off at its end.  Call it with each observation;
     it notices a new episode from the environment's episode counter.
     """
 
@@ -215,19 +215,32 @@ class WipeVaseExpert:
         self.taxel_k = env.sensor_config.taxel_shear_stiffness
 
     def _plan_strokes(self, support: np.ndarray, radius: float, half_height: float) -> list[np.ndarray]:
-        """One array (N, 3) of TCP positions per band row, at which the head just touches the vase."""
+        """The wiping path: one array (N, 3) of TCP positions at which the head just touches the vase.
+
+        A single serpentine that stays on the surface: along the lower band row, up the vase's meridian
+        at the row's end, and back along the upper row.  Staying in contact between rows (instead of
+        lifting off and coming down again at the same spot) is how one wipes by hand, and it leaves no
+        stretch of the demonstration where a lift and a descent pass through the same poses in opposite
+        directions — a policy that sees positions but not velocities could not tell them apart.
+        """
         centre = support + np.array([0.0, 0.0, half_height * 0.97])
-        strokes = []
-        for row, el in enumerate(np.linspace(*BAND_EL, N_EL)):
-            az = np.linspace(BAND_AZ[0] - math.radians(14), BAND_AZ[1] + math.radians(14), 64)
-            az = az if row % 2 == 0 else az[::-1]
-            surface = centre + np.stack(
-                [radius * math.cos(el) * np.cos(az), radius * math.cos(el) * np.sin(az),
-                 np.full_like(az, half_height * math.sin(el))], axis=1)
-            normals = np.stack([_ellipsoid_normal(p - centre, radius, half_height) for p in surface])
-            tcp = surface + HEAD_RADIUS * normals + np.array([0.0, 0.0, HEAD_OFFSET])
-            strokes.append(resample_path(tcp, self.path_speed))
-        return strokes
+        az_sweep = np.linspace(BAND_AZ[0] - math.radians(14), BAND_AZ[1] + math.radians(14), 64)
+        elevations = np.linspace(*BAND_EL, N_EL)
+        az, el = [], []
+        for row, elevation in enumerate(elevations):
+            row_az = az_sweep if row % 2 == 0 else az_sweep[::-1]
+            if row > 0:  # climb the meridian from the previous row's end to this row's start
+                climb = np.linspace(elevations[row - 1], elevation, 16)[1:-1]
+                az.append(np.full_like(climb, row_az[0]))
+                el.append(climb)
+            az.append(row_az)
+            el.append(np.full_like(row_az, elevation))
+        az, el = np.concatenate(az), np.concatenate(el)
+        surface = centre + np.stack(
+            [radius * np.cos(el) * np.cos(az), radius * np.cos(el) * np.sin(az), half_height * np.sin(el)], axis=1)
+        normals = np.stack([_ellipsoid_normal(p - centre, radius, half_height) for p in surface])
+        tcp = surface + HEAD_RADIUS * normals + np.array([0.0, 0.0, HEAD_OFFSET])
+        return [resample_path(tcp, self.path_speed)]
 
     # ------------------------------------------------------------ feedback
     def measured_force(self, tactile: np.ndarray) -> float:

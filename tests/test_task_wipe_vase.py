@@ -1,0 +1,109 @@
+"""WipeVase: the coverage check (force threshold, wipe radius), the expert's in-contact serpentine, and the
+expert against the open-loop plan when the support drops (the paper's vase experiment)."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import vtwam_gym
+from vtwam_gym.tasks import wipe_vase
+from vtwam_gym.tasks.wipe_vase import HEAD_OFFSET, HEAD_RADIUS, MIN_WIPE_FORCE, WIPE_RADIUS, WipeVaseEnv
+
+
+@pytest.fixture(scope="module")
+def env():
+    env = WipeVaseEnv(camera=False)
+    env.reset(seed=0)
+    yield env
+    env.close()
+
+
+def _cells_world(env: WipeVaseEnv) -> np.ndarray:
+    return env.cells_local + env.privileged_state()["support_pos"]
+
+
+def _wipe_with(env: WipeVaseEnv, monkeypatch, contacts: list) -> None:
+    """Run the env's progress update as if the sponge touched the vase at ``contacts`` [(pos, force)]."""
+    contacts = [(np.asarray(pos), force, 0.001) for pos, force in contacts]
+    monkeypatch.setattr(env, "_head_vase_contacts", lambda: contacts)
+    env.update_progress()
+    monkeypatch.undo()
+
+
+def test_a_firm_touch_wipes_the_cells_within_reach_and_a_light_one_does_not(env, monkeypatch):
+    env.reset(seed=0)
+    cells = _cells_world(env)
+    _wipe_with(env, monkeypatch, [(cells[3], MIN_WIPE_FORCE - 0.2)])
+    assert not env.cells.done.any()
+    _wipe_with(env, monkeypatch, [(cells[3], MIN_WIPE_FORCE + 0.2)])
+    within = np.linalg.norm(cells - cells[3], axis=1) < WIPE_RADIUS  # the sponge spans neighbouring cells
+    assert np.array_equal(env.cells.done, within) and 1 < within.sum() < len(cells) // 2
+    alpha = env.model.geom_rgba[env.cells.markers, 3]
+    assert np.all(alpha[within] == 0.0) and np.all(alpha[~within] > 0.0)  # wiped dirt vanishes from the camera
+
+
+def test_wipe_radius(env, monkeypatch):
+    env.reset(seed=0)
+    cells = _cells_world(env)
+    outward = (cells[0] - cells[1]) / np.linalg.norm(cells[0] - cells[1])  # away from the row's other cells
+    _wipe_with(env, monkeypatch, [(cells[0] + (WIPE_RADIUS + 0.001) * outward, 3.0)])
+    assert not env.cells.done.any()
+    _wipe_with(env, monkeypatch, [(cells[0] + (WIPE_RADIUS - 0.001) * outward, 3.0)])
+    assert env.cells.done[0] and env.cells.done.sum() == 1
+
+
+def test_expert_plan_is_one_continuous_stroke_on_the_surface_over_every_cell(env):
+    env.reset(seed=3)
+    expert = env.make_expert()
+    expert._start_episode()
+    (path,) = expert.strokes
+    steps = np.linalg.norm(np.diff(path, axis=0), axis=1)
+    assert steps.max() <= expert.path_speed * 1.001  # no jump: the head never leaves the surface between rows
+    support = env.privileged_state()["support_pos"].copy()
+    support[2] = wipe_vase.NOMINAL["support_top"]  # the expert plans at the nominal (assumed) height
+    radius, half_height = env.vase_shape
+    head = path - np.array([0.0, 0.0, HEAD_OFFSET]) - (support + [0.0, 0.0, half_height * 0.97])
+    # The head centre lies one head radius off the ellipsoid: its scaled radius is 1 + HEAD_RADIUS / R ± curvature.
+    scaled = np.sqrt((head[:, 0] ** 2 + head[:, 1] ** 2) / radius**2 + head[:, 2] ** 2 / half_height**2)
+    assert np.all((scaled > 1.0 + 0.5 * HEAD_RADIUS / radius) & (scaled < 1.0 + 1.5 * HEAD_RADIUS / half_height))
+    cells = env.cells_local + support
+    surface_points = path - np.array([0.0, 0.0, HEAD_OFFSET])
+    nearest = np.min(np.linalg.norm(cells[:, None] - surface_points[None], axis=2), axis=1)
+    assert np.all(nearest < WIPE_RADIUS + HEAD_RADIUS)  # every cell is passed over
+
+
+def _run(env_id: str, seed: int, disturbance: bool, tactile_feedback: bool = True) -> tuple[dict, list[float]]:
+    env = gym.make(env_id, camera=False, disturbance=disturbance)
+    expert = env.unwrapped.make_expert(tactile_feedback=tactile_feedback)
+    obs, info = env.reset(seed=seed)
+    forces = []
+    for _ in range(env.spec.max_episode_steps):
+        obs, _, terminated, truncated, info = env.step(expert(obs))
+        forces.append(info["contact_force"])
+        if terminated or truncated:
+            break
+    env.close()
+    return info, forces
+
+
+def test_expert_wipes_the_band_without_lifting_off_between_rows():
+    info, forces = _run("VTWAM/WipeVase-v0", seed=1, disturbance=False)
+    assert info["score"] == 1.0 and info["is_success"] and not info["tool_dropped"]
+    touching = np.asarray(forces) > 0.3
+    first = int(np.argmax(touching))
+    # From the first touch to the last cell the sponge stays on the vase (a blip of a step or two at most).
+    gaps = np.diff(np.flatnonzero(touching[first:]))
+    assert gaps.max(initial=1) <= 3
+    assert max(forces) < wipe_vase.GENTLE_FORCE[1] * 1.5
+
+
+def test_support_drop_defeats_the_open_loop_plan_but_not_the_tactile_expert():
+    seed = 2
+    tactile, _ = _run("VTWAM/WipeVase-v0", seed=seed, disturbance=True)
+    drop = tactile["disturbance"]
+    assert drop["shift_started"] and drop["shift_offset"][2] < -0.01  # the support fell by more than 1 cm
+    assert tactile["score"] == 1.0
+    open_loop, _ = _run("VTWAM/WipeVase-v0", seed=seed, disturbance=True, tactile_feedback=False)
+    assert open_loop["score"] < 1.0
