@@ -7,7 +7,14 @@ import numpy as np
 import pytest
 
 import vtwam_gym
-from vtwam_gym.env import PROPRIO_DIM, TACTILE_SHAPE
+from vtwam_gym.env import (
+    CONTACT_BONUS_PER_EPISODE,
+    DROP_PENALTY,
+    FORCE_EXCESS_FULL_SCALE,
+    PROPRIO_DIM,
+    TACTILE_SHAPE,
+    VIOLATION_PENALTY_PER_EPISODE,
+)
 
 TASKS = list(vtwam_gym.TASKS)
 
@@ -161,6 +168,30 @@ def test_held_tool_survives_shaking(env):
         assert not info["tool_dropped"]
     end = u.data.xpos[u._tool] - u.data.site_xpos[u._tcp]
     assert np.linalg.norm(end - start) < 0.005
+
+
+def test_dropping_the_tool_ends_the_episode_with_the_drop_penalty(env):
+    env.reset(seed=0)
+    open_and_lift = np.array([0, 0, 1, 0, 0, 0, -1], np.float32)
+    for _ in range(60):
+        _, reward, terminated, truncated, info = env.step(open_and_lift)
+        if terminated or truncated:
+            break
+    assert terminated and info["tool_dropped"] and not info["is_success"]
+    assert reward <= -DROP_PENALTY + 0.05  # the penalty outweighs that step's progress and contact terms
+
+
+def test_contact_shaping_is_bounded_over_an_episode(env):
+    u = env.unwrapped
+    horizon = u.max_episode_steps
+    assert u.contact_shaping(True, 0.0) * horizon == pytest.approx(CONTACT_BONUS_PER_EPISODE)
+    assert u.contact_shaping(False, 3.0) * horizon == pytest.approx(-VIOLATION_PENALTY_PER_EPISODE)  # clipped
+    assert u.contact_shaping(True, 0.5) * horizon == pytest.approx(
+        CONTACT_BONUS_PER_EPISODE - 0.5 * VIOLATION_PENALTY_PER_EPISODE
+    )
+    assert u.force_violation(4.0, 5.0) == 0.0
+    assert u.force_violation(5.0 + FORCE_EXCESS_FULL_SCALE / 2, 5.0) == pytest.approx(0.5)
+    assert u.force_violation(100.0, 5.0) == 1.0
 
 
 def test_gymnasium_env_checker(env):

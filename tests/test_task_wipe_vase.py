@@ -7,7 +7,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-import vtwam_gym
+from vtwam_gym.env import CONTACT_BONUS_PER_EPISODE, SUCCESS_BONUS
 from vtwam_gym.tasks import wipe_vase
 from vtwam_gym.tasks.wipe_vase import HEAD_OFFSET, HEAD_RADIUS, MIN_WIPE_FORCE, WIPE_RADIUS, WipeVaseEnv
 
@@ -75,17 +75,19 @@ def test_expert_plan_is_one_continuous_stroke_on_the_surface_over_every_cell(env
 
 
 def _run(env_id: str, seed: int, disturbance: bool, tactile_feedback: bool = True) -> tuple[dict, list[float]]:
+    """One expert episode: its last info (with the episode's ``rewards`` added) and the contact force per step."""
     env = gym.make(env_id, camera=False, disturbance=disturbance)
     expert = env.unwrapped.make_expert(tactile_feedback=tactile_feedback)
     obs, info = env.reset(seed=seed)
-    forces = []
+    forces, rewards = [], []
     for _ in range(env.spec.max_episode_steps):
-        obs, _, terminated, truncated, info = env.step(expert(obs))
+        obs, reward, terminated, truncated, info = env.step(expert(obs))
         forces.append(info["contact_force"])
+        rewards.append(reward)
         if terminated or truncated:
             break
     env.close()
-    return info, forces
+    return {**info, "rewards": rewards}, forces
 
 
 def test_expert_wipes_the_band_without_lifting_off_between_rows():
@@ -97,6 +99,9 @@ def test_expert_wipes_the_band_without_lifting_off_between_rows():
     gaps = np.diff(np.flatnonzero(touching[first:]))
     assert gaps.max(initial=1) <= 3
     assert max(forces) < wipe_vase.GENTLE_FORCE[1] * 1.5
+    # The return ranks finishing first: full coverage (1) plus the success bonus, paid on the last step.
+    assert info["rewards"][-1] >= SUCCESS_BONUS
+    assert 1.0 + SUCCESS_BONUS <= sum(info["rewards"]) <= 1.0 + SUCCESS_BONUS + CONTACT_BONUS_PER_EPISODE
 
 
 def test_support_drop_defeats_the_open_loop_plan_but_not_the_tactile_expert():
@@ -107,3 +112,4 @@ def test_support_drop_defeats_the_open_loop_plan_but_not_the_tactile_expert():
     assert tactile["score"] == 1.0
     open_loop, _ = _run("VTWAM/WipeVase-v0", seed=seed, disturbance=True, tactile_feedback=False)
     assert open_loop["score"] < 1.0
+    assert sum(open_loop["rewards"]) < sum(tactile["rewards"]) - SUCCESS_BONUS  # however long it stays in contact

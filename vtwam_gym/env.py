@@ -62,6 +62,18 @@ _DIVERGENCE_WARNINGS = (
     mujoco.mjtWarning.mjWARN_BADQVEL,
     mujoco.mjtWarning.mjWARN_BADQACC,
 )
+# The dense reward's scale, shared by the tasks (each task documents its progress and contact terms).  Task
+# completion ranks first: an episode's progress terms sum to at most 1 and success adds SUCCESS_BONUS, while
+# contact quality can add at most CONTACT_BONUS_PER_EPISODE and cost at most VIOLATION_PENALTY_PER_EPISODE
+# over a whole episode.  So no amount of gentle contact pays more than finishing (the episode ends at
+# success), and no contact penalty is dodged profitably by lifting off (which forfeits the progress) or by
+# dropping the tool (which ends the episode with DROP_PENALTY).
+SUCCESS_BONUS = 1.0
+DROP_PENALTY = 1.0
+CONTACT_BONUS_PER_EPISODE = 0.25
+VIOLATION_PENALTY_PER_EPISODE = 0.5
+FORCE_EXCESS_FULL_SCALE = 10.0  # N above a task's force limit that counts as a full contact violation
+
 _NOMINAL_ARM_GUESS = np.array([0.0, -0.3, 0.0, 1.0, 0.0, 1.3, 3.14159])
 
 
@@ -179,7 +191,8 @@ class VTWAMEnv(gym.Env):
         raise NotImplementedError
 
     def reward(self) -> float:
-        """Dense reward of the last control step (documented per task)."""
+        """Dense reward of the last control step without the success and drop terms, which :meth:`step`
+        adds: the task's progress plus :meth:`contact_shaping` (documented per task)."""
         raise NotImplementedError
 
     def task_info(self) -> dict[str, Any]:
@@ -189,6 +202,24 @@ class VTWAMEnv(gym.Env):
     def make_expert(self, tactile_feedback: bool = True):
         """The task's scripted expert, a callable ``expert(obs) -> action``."""
         raise NotImplementedError
+
+    def contact_shaping(self, good_contact: bool, violation: float) -> float:
+        """The contact-quality term of the dense reward for one step.
+
+        ``good_contact``: the contact the task asks for (e.g. a normal force inside its band) earns
+        ``CONTACT_BONUS_PER_EPISODE / max_episode_steps``.  ``violation`` ∈ [0, 1] (clipped): how badly the
+        step breaks the task's contact limit (1 = as bad as it measures), costing up to
+        ``VIOLATION_PENALTY_PER_EPISODE / max_episode_steps``.
+        """
+        violation = min(max(float(violation), 0.0), 1.0)
+        return (CONTACT_BONUS_PER_EPISODE * bool(good_contact) - VIOLATION_PENALTY_PER_EPISODE * violation) / (
+            self.max_episode_steps
+        )
+
+    @staticmethod
+    def force_violation(force: float, limit: float) -> float:
+        """Violation ∈ [0, 1] of pressing ``force`` [N] against ``limit`` [N]; full FORCE_EXCESS_FULL_SCALE over it."""
+        return min(max(force - limit, 0.0) / FORCE_EXCESS_FULL_SCALE, 1.0)
 
     def contact_force(self) -> float:
         """Privileged: total normal force [N] between the tool and the task object (for plots and labels)."""
@@ -239,7 +270,7 @@ class VTWAMEnv(gym.Env):
         obs = self._observation()
         self._last_obs = obs
         info = self._info()
-        reward = float(self.reward())
+        reward = float(self.reward()) + SUCCESS_BONUS * info["is_success"] - DROP_PENALTY * info["tool_dropped"]
         terminated = bool(info["is_success"] or info["tool_dropped"])
         return obs, reward, terminated, False, info
 

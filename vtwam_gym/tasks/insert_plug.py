@@ -17,8 +17,10 @@ Score (the paper's binary metric): 1 when the plug is seated — the pin tip is 
 and at least ``SEATED_FRACTION`` (95 %) of ``SOCKET_DEPTH`` below the socket face — else 0.
 
 Dense reward per step: ``Δφ`` with the progress potential ``φ = depth/SOCKET_DEPTH − min(1, e/5 mm)`` (``e``
-the lateral distance of the pin axis from the hole axis), ``+ 0.02`` when the plug–socket normal force is in
-the gentle band [0.5, 15] N, ``− 0.01 × max(0, F − 15)`` for pressing too hard, and ``+ 1`` on the step it
+the lateral distance of the pin axis from the hole axis), a bonus while the plug–socket normal force is in the
+gentle band [0.5, 15] N and a penalty growing with ``F − 15 N`` for pressing too hard — the contact terms
+scaled by :meth:`~vtwam_gym.env.VTWAMEnv.contact_shaping` (a whole episode of good contact earns 0.25, of the
+worst violation costs 0.5), ``+ 1`` on success, ``− 1`` if the tool is dropped. Success is the step the plug
 becomes seated.
 
 Expert: :class:`vtwam_gym.experts.InsertionExpert` (shared with InsertTube) — descend over the planned hole
@@ -108,7 +110,6 @@ class InsertPlugEnv(VTWAMEnv):
         self._plug_geoms = np.array([self.model.geom(n).id for n in ("plug_handle", "plug_pin")])
         self._potential = None
         self._seated = False
-        self._newly_seated = False
 
     # ------------------------------------------------------------- progress
     def pin_tip(self) -> np.ndarray:
@@ -126,9 +127,7 @@ class InsertPlugEnv(VTWAMEnv):
 
     def update_progress(self) -> None:
         depth, lateral, inside = self.insertion_state()
-        was_seated = self._seated
         self._seated = inside and depth >= SEATED_FRACTION * SOCKET_DEPTH
-        self._newly_seated = self._seated and not was_seated
         potential = float(np.clip(depth / SOCKET_DEPTH, 0.0, 1.0)) - min(1.0, lateral / 0.005)
         self._delta_potential = 0.0 if self._potential is None else potential - self._potential
         self._potential = potential
@@ -142,8 +141,7 @@ class InsertPlugEnv(VTWAMEnv):
     def reward(self) -> float:
         force = self.contact_force()
         gentle = GENTLE_FORCE[0] <= force <= GENTLE_FORCE[1]
-        return (self._delta_potential + 0.02 * gentle - 0.01 * max(0.0, force - GENTLE_FORCE[1])
-                + 1.0 * self._newly_seated)
+        return self._delta_potential + self.contact_shaping(gentle, self.force_violation(force, GENTLE_FORCE[1]))
 
     def task_info(self) -> dict:
         depth, lateral, _ = self.insertion_state()

@@ -16,10 +16,12 @@ wrist camera nothing to align to at the 0.4 mm the hole needs; touch does it.
 Score (binary): 1 when the tube is fully seated in the target hole — its tip inside the hole's footprint and
 at least ``SEATED_FRACTION`` (95 %) of ``RACK_DEPTH`` below the rim — else 0.
 
-Dense reward per step: ``Δφ`` with ``φ = depth/RACK_DEPTH − min(1, e/5 mm)`` (``e`` the lateral distance of the
-tube tip from the target hole's axis), ``+ 0.02`` when the tube–rack normal force is in [0.5, 15] N,
-``− 0.01 × max(0, F − 15)``, ``− 0.02`` per degree of tube tilt beyond 2° while in the hole (a jam in the
-making), and ``+ 1`` on the step it becomes seated.
+Dense reward per step: ``Δφ`` with ``φ = depth/RACK_DEPTH − min(1, e/5 mm)`` (``e`` the lateral distance of
+the tube tip from the target hole's axis), a bonus while the tube–rack normal force is in [0.5, 15] N, and a
+penalty for the worse of pressing beyond 15 N and tilting the tube beyond 2° while in the hole (a jam in the
+making; full at 5° over) — the contact terms scaled by :meth:`~vtwam_gym.env.VTWAMEnv.contact_shaping` (a
+whole episode of good contact earns 0.25, of the worst violation costs 0.5), ``+ 1`` on success, ``− 1`` if
+the tool is dropped. Success is the step the tube becomes seated.
 
 Expert: the shared :class:`vtwam_gym.experts.InsertionExpert` (as InsertPlug): descend over the planned hole
 until the axial load shows contact with the rack, raster search under a light force-regulated press, detect
@@ -56,6 +58,7 @@ RACK_DEPTH = 0.02  # [m]
 RACK_HALF_X = 0.018  # [m]
 RACK_END_WALL = 0.008  # [m]
 SEATED_FRACTION = 0.95
+TILT_EXCESS_FULL_SCALE = 5.0  # degrees of tube tilt beyond 2° that count as a full contact violation
 POSITION_ERROR = 0.003  # hidden offset of the true rack from the planned one, per axis [m]
 NOMINAL = {"x": 0.50, "y": 0.0, "top": 0.08}
 PLAN_RANGE = 0.02  # the planned rack position varies by this much per axis [m]
@@ -105,7 +108,6 @@ class InsertTubeEnv(VTWAMEnv):
         self._tube_geoms = np.array([m.geom("tube").id])
         self._potential = None
         self._seated = False
-        self._newly_seated = False
 
     # ------------------------------------------------------------- progress
     def tube_tip(self) -> np.ndarray:
@@ -132,9 +134,7 @@ class InsertTubeEnv(VTWAMEnv):
 
     def update_progress(self) -> None:
         depth, lateral, inside = self.insertion_state()
-        was_seated = self._seated
         self._seated = inside and depth >= SEATED_FRACTION * RACK_DEPTH
-        self._newly_seated = self._seated and not was_seated
         self._in_hole = inside and depth > 0.0
         potential = float(np.clip(depth / RACK_DEPTH, 0.0, 1.0)) - min(1.0, lateral / 0.005)
         self._delta_potential = 0.0 if self._potential is None else potential - self._potential
@@ -150,8 +150,8 @@ class InsertTubeEnv(VTWAMEnv):
         force = self.contact_force()
         gentle = GENTLE_FORCE[0] <= force <= GENTLE_FORCE[1]
         tilt_excess = max(0.0, np.degrees(self.tube_tilt()) - 2.0) if self._in_hole else 0.0
-        return (self._delta_potential + 0.02 * gentle - 0.01 * max(0.0, force - GENTLE_FORCE[1])
-                - 0.02 * tilt_excess + 1.0 * self._newly_seated)
+        violation = max(self.force_violation(force, GENTLE_FORCE[1]), tilt_excess / TILT_EXCESS_FULL_SCALE)
+        return self._delta_potential + self.contact_shaping(gentle, violation)
 
     def task_info(self) -> dict:
         depth, lateral, _ = self.insertion_state()

@@ -22,8 +22,10 @@ acts on the peeler against its horizontal motion (a saturating viscous law, appl
 of mass through ``qfrc_applied``), and nothing is peeled; it is released once the blade is back inside the
 band.  Coverage = peeled fraction; score 1 if every cell is peeled, 0.5 if more than half, else 0.
 
-Dense reward per step: ``+1`` per newly peeled cell (normalised by the number of cells) ``+ 0.05`` while the
-depth is inside the band ``− 0.05`` while jammed.
+Dense reward per step: the newly peeled fraction of the cells, a bonus while the depth is inside the band and
+a full-violation penalty while jammed — the contact terms scaled by
+:meth:`~vtwam_gym.env.VTWAMEnv.contact_shaping` (a whole episode of good contact earns 0.25, of the worst
+violation costs 0.5), ``+ 1`` on success, ``− 1`` if the tool is dropped.
 
 Expert (:class:`PeelCucumberExpert`): plans along the visible axis at the nominal radius and height.  It
 descends slowly until the tactile axial load (tared) shows contact, then draws the blade along the strip while
@@ -196,7 +198,7 @@ class PeelCucumberEnv(SurfaceTaskEnv):
 
     def reward(self) -> float:
         in_band = DEPTH_BAND[0] <= self.depth <= DEPTH_BAND[1]
-        return self.cells.progress_reward + 0.05 * in_band - 0.05 * self.jammed
+        return self.cells.progress_reward + self.contact_shaping(in_band, float(self.jammed))
 
     def task_info(self) -> dict:
         return {**super().task_info(), "depth_mm": 1e3 * self.depth, "jammed": self.jammed}

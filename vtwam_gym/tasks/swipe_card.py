@@ -17,9 +17,10 @@ the card's edge is over it *inside the slot* — within the gap across it and no
 reads nothing.  Score 1 once every cell from one end of the slot to the other has been swiped, else 0
 (``info["swipe_progress"]`` is the swiped fraction, ``info["card_reading"]`` whether the card is reading).
 
-Dense reward per step: ``+1`` per newly swiped cell (normalised by the number of cells) ``+ 0.02`` while
-the card is reading ``− 0.01 × max(0, F − 10)`` for pressing harder than 10 N on the reader (``F``: card–
-reader normal force, N).
+Dense reward per step: the newly swiped fraction of the cells, a bonus while the card is reading and a penalty
+growing with ``F − 10 N`` for pressing harder than 10 N on the reader (``F``: card–reader normal force) — the
+contact terms scaled by :meth:`~vtwam_gym.env.VTWAMEnv.contact_shaping` (a whole episode of good contact earns
+0.25, of the worst violation costs 0.5), ``+ 1`` on success, ``− 1`` if the tool is dropped.
 
 Expert (:class:`SwipeCardExpert`): plans on the reader's nominal pose and finds the true one by touch.  The
 load on the card's edge shows up as signed shear along the fingers (``axial_load``, tared before contact);
@@ -180,7 +181,7 @@ class SwipeCardEnv(VTWAMEnv):
 
     def reward(self) -> float:
         force = self.contact_force()
-        return self._new_bins / N_BINS + 0.02 * self._in_slot - 0.01 * max(0.0, force - 10.0)
+        return self._new_bins / N_BINS + self.contact_shaping(self._in_slot, self.force_violation(force, 10.0))
 
     def task_info(self) -> dict:
         return {"swipe_progress": self.progress, "card_reading": self._in_slot}

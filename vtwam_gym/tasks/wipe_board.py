@@ -15,8 +15,10 @@ Score (the paper's metric): a stroke cell is wiped when an eraser–board contac
 ``WIPE_FORCE_BAND`` = [2, 9] N (lighter leaves the ink, harder smears it: a cell passed outside the band
 stays).  Coverage = wiped fraction; score 1 if every cell is wiped, 0.5 if more than half, else 0.
 
-Dense reward per step: ``+1`` per newly wiped cell (normalised by the number of cells) ``+ 0.05`` when the
-normal force is inside the band ``− 0.01 × max(0, F − 9 N)`` for pressing too hard.
+Dense reward per step: the newly wiped fraction of the cells, a bonus while the normal force is inside the
+band and a penalty growing with ``F − 9 N`` for pressing too hard — the contact terms scaled by
+:meth:`~vtwam_gym.env.VTWAMEnv.contact_shaping` (a whole episode of good contact earns 0.25, of the worst
+violation costs 0.5), ``+ 1`` on success, ``− 1`` if the tool is dropped.
 
 Expert (:class:`WipeBoardExpert`): knows where the board is (visible) but assumes its nominal height and a
 level surface.  Per stroke it moves above the stroke's start, descends until the tactile axial load (the
@@ -160,7 +162,8 @@ class WipeBoardEnv(SurfaceTaskEnv):
     def reward(self) -> float:
         force = self.contact_force()
         in_band = WIPE_FORCE_BAND[0] <= force <= WIPE_FORCE_BAND[1]
-        return self.cells.progress_reward + 0.05 * in_band - 0.01 * max(0.0, force - WIPE_FORCE_BAND[1])
+        violation = self.force_violation(force, WIPE_FORCE_BAND[1])
+        return self.cells.progress_reward + self.contact_shaping(in_band, violation)
 
     def privileged_state(self) -> dict[str, np.ndarray]:
         state = super().privileged_state()

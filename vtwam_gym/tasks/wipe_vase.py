@@ -14,16 +14,18 @@ Score (the paper's metric): a cell is wiped when the sponge head touches the vas
 ``WIPE_RADIUS`` of the cell's centre with a normal force of at least ``MIN_WIPE_FORCE``.  Coverage = wiped
 fraction; score 1 if every cell is wiped, 0.5 if more than half, else 0.
 
-Dense reward per step: ``+1`` per newly wiped cell (normalised by the number of cells) ``+ 0.05`` when the
-sponge–vase normal force is inside the gentle band [1, 12] N ``− 0.01 × max(0, F − 12)`` for pressing too
-hard.
+Dense reward per step: the newly wiped fraction of the cells (an episode's sum is its coverage), a bonus while
+the sponge–vase normal force is inside the gentle band [1, 12] N and a penalty growing with ``F − 12 N`` — the
+contact terms scaled by :meth:`~vtwam_gym.env.VTWAMEnv.contact_shaping` (a whole episode of good contact earns
+0.25, of the worst violation costs 0.5), ``+ 1`` on success, ``− 1`` if the tool is dropped.
 
 Expert (:class:`WipeVaseExpert`): knows the vase's position and shape (visible), assumes the nominal support
-height, and regulates the contact force it measures with the sensors: the vertical load on the tool shows
-up as signed shear along the fingers, ``F ≈ −k_taxel · Σ dx`` over both pads (tared before contact).  It
-descends until it feels contact, follows one serpentine over the band without lifting off (along a row, up
-the vase, back along the next row) with force regulation, and when contact is lost (the support dropped) it stops and searches downward until it touches again.  With
-``tactile_feedback=False`` it runs the same path open loop at the nominal height.
+height, and regulates the contact force it measures with the sensors: the vertical load on the tool shows up
+as signed shear along the fingers, ``F ≈ −k_taxel · Σ dx`` over both pads (tared before contact).  It descends
+until it feels contact, follows one serpentine over the band without lifting off (along a row, up the vase,
+back along the next row) with force regulation, and when contact is lost (the support dropped) it stops and
+searches downward until it touches again.  With ``tactile_feedback=False`` it runs the same path open loop at
+the nominal height.
 """
 
 from __future__ import annotations
@@ -152,7 +154,7 @@ class WipeVaseEnv(SurfaceTaskEnv):
     def reward(self) -> float:
         force = self.contact_force()
         gentle = GENTLE_FORCE[0] <= force <= GENTLE_FORCE[1]
-        return self.cells.progress_reward + 0.05 * gentle - 0.01 * max(0.0, force - GENTLE_FORCE[1])
+        return self.cells.progress_reward + self.contact_shaping(gentle, self.force_violation(force, GENTLE_FORCE[1]))
 
     def privileged_state(self) -> dict[str, np.ndarray]:
         state = super().privileged_state()
@@ -181,8 +183,8 @@ class WipeVaseExpert:
     """Tactile-reactive wiping expert for :class:`WipeVaseEnv` (see the module docstring).
 
     The plan is one continuous in-contact stroke over both band rows; the expert moves above its start,
-    descends until it feels contact, wipes along it under force regulation, and lifts off at its end.  Call it with each observation;
-    it notices a new episode from the environment's episode counter.
+    descends until it feels contact, wipes along it under force regulation, and lifts off at its end.  Call it
+    with each observation; it notices a new episode from the environment's episode counter.
     """
 
     target_force = 3.0  # N, vertical load on the tool while wiping
