@@ -52,7 +52,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     # Every default is None, so that an explicitly given flag can be told apart (on --resume).
     parser.add_argument("--task", default=None, help="task name, e.g. WipeVase (default WipeVase)")
     parser.add_argument("--variant", default=None, choices=list(VARIANTS), help="model variant (default vtwam)")
-    parser.add_argument("--demos", type=int, default=None, help="demonstrations to collect if missing (default 100)")
+    parser.add_argument("--demos", type=int, default=None,
+                        help="train on the first N demos of the data folder (collected if missing; default 100)")
     parser.add_argument("--data", default=None, help="dataset folder (default data/<task>, data/<task>-quick)")
     parser.add_argument("--steps", type=int, default=None, help=f"optimiser steps (default {TrainConfig.steps})")
     parser.add_argument(
@@ -109,16 +110,19 @@ def resolve_config(args: argparse.Namespace) -> tuple[TrainConfig, Path, int]:
     if args.resume:
         saved, _, _ = read_run_config(args.resume)
         given |= {"progress": not args.no_progress} | ({"data": args.data} if args.data else {})
+        if args.demos is not None:
+            given["demos"] = args.demos  # train() refuses a change of the training data on resume
         config = TrainConfig.from_dict(saved.to_dict() | given)
-        return config, Path(args.resume), args.demos or DEFAULTS["demos"]
+        return config, Path(args.resume), config.demos or DEFAULTS["demos"]
     task = given.get("task", "WipeVase")
     values = {k: v for k, v in preset.items() if k in TrainConfig.__dataclass_fields__} | given
     values["data"] = args.data or f"data/{task}{'-quick' if args.quick else ''}"
     values["progress"] = not args.no_progress
+    values["demos"] = args.demos or preset.get("demos", DEFAULTS["demos"])
     config = TrainConfig(**values)
     config.validate()
     default_out = f"runs/bc/{task}-{config.variant}{'-quick' if args.quick else ''}"
-    return config, Path(args.out or default_out), args.demos or preset.get("demos", DEFAULTS["demos"])
+    return config, Path(args.out or default_out), config.demos
 
 
 def ensure_dataset(config: TrainConfig, demos: int, is_main: bool) -> None:

@@ -6,6 +6,7 @@ The default tests train a few steps on a real one-episode WipeVase dataset (coll
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
 import signal
@@ -20,6 +21,7 @@ import pytest
 import torch
 from PIL import Image
 
+from vtwam_policy.data import DatasetError
 from vtwam_policy.evaluation import EVAL_KEYS, EVAL_SEED_BASE, evaluate_policy, read_eval, write_eval
 from vtwam_policy.model import VTWAM
 from vtwam_policy.rollout import ChunkExecutor
@@ -159,6 +161,32 @@ def test_training_refuses_bad_input(dataset, tmp_path):
         train(tiny_config(dataset.path, steps=3), tmp_path / "run", dataset=dataset, resume=True)
     with pytest.raises(ValueError, match="does not exist"):
         resolve_checkpoint(tmp_path / "missing")
+
+
+def _bc_cli():
+    """finetune/bc.py as a module (it is a script, not part of the package)."""
+    spec = importlib.util.spec_from_file_location("bc_cli", REPO / "finetune" / "bc.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_demos_flag_picks_the_training_subset(one_episode_dataset, tmp_path):
+    bc = _bc_cli()
+    assert bc.resolve_config(bc.parse_args([]))[0].demos == 100
+    assert bc.resolve_config(bc.parse_args(["--quick"]))[0].demos == 5
+    config, _, demos = bc.resolve_config(bc.parse_args(["--demos", "1", "--data", str(one_episode_dataset)]))
+    assert config.demos == demos == 1
+    config.steps, config.tactile_vae_steps, config.visual_vae_steps, config.tokenizer_windows = 1, 1, 1, 4
+    config.batch_size, config.progress = 2, False
+    train(config, tmp_path / "run")  # loads the first episode of the folder
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["train"]["demos"] == 1
+    resumed = bc.resolve_config(bc.parse_args(["--resume", str(tmp_path / "run"), "--demos", "2"]))[0]
+    with pytest.raises(ValueError, match="demos"):
+        train(resumed, tmp_path / "run", resume=True)  # a different training set is not a resume
+    too_many = tiny_config(one_episode_dataset, demos=2)
+    with pytest.raises(DatasetError, match="holds 1 episodes, 2 were asked for"):
+        train(too_many, tmp_path / "too_many")
 
 
 def _ddp_worker(rank: int, world_size: int, port: int, data: str, out: str) -> None:

@@ -335,6 +335,17 @@ def test_damaged_metadata_is_refused(dataset_dir, tmp_path, damage):
     assert str(named) in str(error.value)
 
 
+def test_a_subset_reads_the_first_episodes_only(dataset_dir, dataset):
+    subset = DemoDataset(dataset_dir, max_episodes=2, verify_checksums=False)
+    assert subset.num_episodes == 2
+    assert subset.num_windows == int(dataset.episode_lengths[:2].sum()) < dataset.num_windows
+    assert torch.equal(subset.episode(1)["tactile"], dataset.episode(1)["tactile"])
+    with pytest.raises(DatasetError, match="holds 3 episodes, 4 were asked for"):
+        DemoDataset(dataset_dir, max_episodes=4, verify_checksums=False)
+    with pytest.raises(ValueError, match="max_episodes"):
+        DemoDataset(dataset_dir, max_episodes=0, verify_checksums=False)
+
+
 def test_missing_dataset_is_refused(tmp_path):
     with pytest.raises(DatasetError, match="missing"):
         DemoDataset(tmp_path / "nothing")

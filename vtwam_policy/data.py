@@ -680,6 +680,8 @@ class DemoDataset:
         config: window shape (``visual_offsets``, ``tactile_offsets``, ``action_horizon``) and the
             instruction tokenizer's length/vocabulary; default ``VTWAMConfig.tiny()``.
         verify_checksums: check every data file's CRC32 on load (reads the whole dataset once).
+        max_episodes: read only the first ``max_episodes`` episodes (a subset for data-scaling runs);
+            ``None`` reads all. Normalisation statistics stay those of the whole folder.
 
     Loading refuses, with a :class:`DatasetError` naming the file, a missing or corrupted metadata,
     record or statistics file, a missing, truncated or corrupted data file, a format-version mismatch,
@@ -687,13 +689,24 @@ class DemoDataset:
     """
 
     def __init__(
-        self, path: str | os.PathLike, config: VTWAMConfig | None = None, verify_checksums: bool = True
+        self,
+        path: str | os.PathLike,
+        config: VTWAMConfig | None = None,
+        verify_checksums: bool = True,
+        max_episodes: int | None = None,
     ) -> None:
         self.path = Path(path)
         self.config = config or VTWAMConfig.tiny()
         self.metadata = self._read_metadata()
+        entries = self.metadata["episodes"]
+        if max_episodes is not None:
+            if not isinstance(max_episodes, int) or isinstance(max_episodes, bool) or max_episodes <= 0:
+                raise ValueError(f"max_episodes must be a positive int or None, got {max_episodes!r}")
+            if max_episodes > len(entries):
+                raise DatasetError(f"dataset {self.path} holds {len(entries)} episodes, {max_episodes} were asked for")
+            entries = entries[:max_episodes]
         self.episode_records: list[dict] = [
-            _validate_episode(self.path / entry["dir"], verify_checksums) for entry in self.metadata["episodes"]
+            _validate_episode(self.path / entry["dir"], verify_checksums) for entry in entries
         ]
         self._episodes = [self._open_episode(i) for i in range(self.num_episodes)]
         self.stats = _stats_from_json(self.path / STATS_FILE)

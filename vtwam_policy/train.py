@@ -77,6 +77,7 @@ class TrainConfig:
     task: str = "WipeVase"
     variant: str = "vtwam"
     data: str = "data/WipeVase"
+    demos: int | None = None  # train on the first ``demos`` episodes of ``data``; None: all of them
     steps: int = 3000
     batch_size: int = 16
     lr: float = 1e-4
@@ -95,7 +96,8 @@ class TrainConfig:
     def validate(self) -> None:
         if self.variant not in VARIANTS:
             raise ValueError(f"unknown variant {self.variant!r}; known: {', '.join(VARIANTS)}")
-        for name in ("steps", "batch_size", "checkpoint_every", "keep_checkpoints", "tokenizer_windows"):
+        positive = ("steps", "batch_size", "checkpoint_every", "keep_checkpoints", "tokenizer_windows")
+        for name in positive + (("demos",) if self.demos is not None else ()):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
                 raise ValueError(f"{name} must be a positive int, got {value!r}")
@@ -434,10 +436,12 @@ def train(
     config.validate()
     context = setup_distributed(config.device)
     run_dir = Path(out)
+    if resume:
+        _check_resumable(run_dir, config)  # before loading the data, which a changed config may not match
     if dataset is None:
         from vtwam_policy.data import DemoDataset
 
-        dataset = DemoDataset(config.data, VTWAMConfig.tiny(config.variant))
+        dataset = DemoDataset(config.data, VTWAMConfig.tiny(config.variant), max_episodes=config.demos)
     model_config = model_config_for(config, dataset.metadata["instruction"])
     checkpoint = _prepare_run_dir(run_dir, config, model_config, dataset, context, resume)
 
@@ -539,6 +543,14 @@ def train(
     return summary
 
 
+def _check_resumable(run_dir: Path, config: TrainConfig) -> None:
+    """Refuse to resume ``run_dir`` with a training config that computes something else."""
+    saved_train, _, _ = read_run_config(run_dir)
+    changed = saved_train.differences(config, ignore=RESUMABLE_CHANGES)
+    if changed:
+        raise ValueError(f"cannot resume {run_dir}: it was started with another config {changed} (saved, given)")
+
+
 def _prepare_run_dir(
     run_dir: Path,
     config: TrainConfig,
@@ -548,11 +560,8 @@ def _prepare_run_dir(
     resume: bool,
 ) -> Path | None:
     """Create or check the run folder; returns the checkpoint to resume from (None: a fresh run)."""
-    if resume:
-        saved_train, saved_model, _ = read_run_config(run_dir)
-        changed = saved_train.differences(config, ignore=RESUMABLE_CHANGES)
-        if changed:
-            raise ValueError(f"cannot resume {run_dir}: it was started with another config {changed} (saved, given)")
+    if resume:  # (the training config was checked by train() before it loaded the data)
+        _, saved_model, _ = read_run_config(run_dir)
         if saved_model != model_config:
             raise ValueError(
                 f"cannot resume {run_dir}: its model config differs {saved_model.differences(model_config)}"
