@@ -2,9 +2,10 @@
 
 With no arguments: WipeVase, the default bc.py run as base (runs/bc/WipeVase-vtwam; make it with
 ``python finetune/bc.py --task WipeVase``), PPO in torchrl over 2 collector workers, 60 000 frames with the
-standard contact disturbances, evaluation of base and base+residual on the same 20 disturbed seeds every
-20 000 frames, run folder runs/residual_rl/WipeVase-torchrl (eval.json, learning_curve.png, metrics.jsonl,
-curve.jsonl, tensorboard/, checkpoint/).
+standard contact disturbances, evaluation of base and base+residual on the same 20 disturbed validation seeds
+(200000+) every 20 000 frames, keeping the best residual, and at the end base and that residual on the 20
+disturbed test seeds (100000+); run folder runs/residual_rl/WipeVase-torchrl (eval.json, learning_curve.png,
+metrics.jsonl, curve.jsonl, tensorboard/, checkpoint/, best/).
 
     MUJOCO_GL=egl python finetune/residual_rl.py [--task WipeVase] [--base RUN_OR_CKPT] [--scale 0.1]
         [--backend torchrl|sb3] [--algo ppo|sac] [--total-frames N] [--frames-per-batch N] [--workers 2]
@@ -102,7 +103,9 @@ def main(argv: list[str] | None = None) -> dict:
         print("|---|---|---|---|---|---|---|")
         print(f"| {config.task} | {config.backend}-{config.algo} | {result['frames']} | {base['mean_score']:.3f} | "
               f"{residual['mean_score']:.3f} | {result['improvement']:+.3f} | {result['wall_s'] / 60:.1f} |")
-        print(f"scores: base {base['scores']}  residual {residual['scores']}")
+        print(f"test scores: base {base['scores']}  residual {residual['scores']}")
+        print(f"selected residual: frames {result['selected_frames']} (validation score "
+              f"{result['selected_validation_score']:.3f}; 0 frames = the base itself)")
     print(f"run folder: {run_dir} (this call: {(time.perf_counter() - started) / 60:.1f} min)")
     return result
 

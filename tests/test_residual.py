@@ -208,6 +208,23 @@ def test_residual_policy_and_critic_shapes_and_gradients():
         make_critic({k: d for k, d in dims.items() if k != "privileged"})
 
 
+def test_best_on_validation_starts_at_the_base_and_keeps_only_strict_improvements(tmp_path):
+    from vtwam_policy.residual import BestOnValidation
+
+    def writer(tag: str):
+        return lambda folder: (folder / "residual.txt").write_text(tag)
+
+    selection = BestOnValidation(tmp_path, 0.5, writer("zero residual"))
+    assert (selection.frames, selection.score) == (0, 0.5)
+    assert not selection.offer(2000, 0.5, writer("tie"))  # a tie keeps the base
+    assert not selection.offer(4000, 0.25, writer("worse"))
+    assert (selection.folder / "residual.txt").read_text() == "zero residual"
+    assert selection.offer(6000, 0.75, writer("better"))
+    resumed = BestOnValidation(tmp_path, 0.5, writer("must not overwrite"))  # e.g. after --resume
+    assert (resumed.frames, resumed.score) == (6000, 0.75)
+    assert (resumed.folder / "residual.txt").read_text() == "better"
+
+
 # ----------------------------------------------------------------------------- CLI
 
 
@@ -224,6 +241,12 @@ def _check_eval(run: Path, frames: int) -> dict:
         assert result[side]["disturbance"] is True and result[side]["seeds"] == [100_000 + i for i in range(
             result[side]["trials"])]
     assert (run / "learning_curve.png").stat().st_size > 1000
+    # Selection ran on the validation seeds, which the reported (test) evaluations never use.
+    validation = json.loads((run / "eval_base_validation.json").read_text())
+    assert validation["seeds"] == [200_000 + i for i in range(validation["trials"])]
+    assert result["curve"] and all("validation_score" in row for row in result["curve"])
+    assert result["selected_frames"] in [0] + [row["frames"] for row in result["curve"]]
+    assert (run / "best" / "state.json").is_file()
     return result
 
 

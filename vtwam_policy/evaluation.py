@@ -31,6 +31,7 @@ from vtwam_policy.model import VTWAM, _atomic_write
 from vtwam_policy.rollout import DEFAULT_EXECUTE_STEPS, ChunkExecutor
 
 EVAL_SEED_BASE = 100_000
+VALIDATION_SEED_BASE = 200_000  # model selection (residual RL) uses these, never the reported test seeds
 EVAL_FILE = "eval.json"
 EVAL_KEYS = ("task", "variant", "mode", "trials", "seeds", "scores", "mean_score", "disturbance", "checkpoint")
 VIDEO_FRAME_STRIDE = 2  # render every 2nd control step: a 15 fps GIF of a 30 Hz episode
@@ -42,11 +43,11 @@ def default_mode(variant: str) -> str:
     return "joint" if variant == "sym" else "visual_cache"
 
 
-def evaluation_seeds(trials: int) -> list[int]:
-    """The fixed seeds of an evaluation of ``trials`` trials."""
+def evaluation_seeds(trials: int, seed_base: int = EVAL_SEED_BASE) -> list[int]:
+    """The fixed seeds of an evaluation of ``trials`` trials (``seed_base``: the test seeds by default)."""
     if not isinstance(trials, int) or isinstance(trials, bool) or trials <= 0:
         raise ValueError(f"trials must be a positive int, got {trials!r}")
-    return [EVAL_SEED_BASE + i for i in range(trials)]
+    return [seed_base + i for i in range(trials)]
 
 
 def run_trial(env, executor: ChunkExecutor, seed: int, record_video: bool = False) -> tuple[dict, list]:

@@ -16,20 +16,28 @@ Two backends:
   of the SB3 actor is zeroed too, so both backends start exactly at the base policy.
 
 Evaluation (:func:`evaluate_residual`): the paper's protocol of :mod:`vtwam_policy.evaluation` with the
-disturbances on — trials from seeds ``100000 + i``, base noise seeded by the same number, deterministic
-residual. The base is frozen and deterministic per seed, so it is evaluated once per run and that result is
-reused at every evaluation.
+disturbances on — base noise seeded by the trial's seed, deterministic residual. The base is frozen and
+deterministic per seed, so it is evaluated once per run on each seed set and that result is reused.
+
+Model selection: PPO on a sparse, noisy score can get worse between evaluations, so the periodic evaluations
+run on *validation* seeds ``200000 + i`` and the run keeps the residual that scored best there
+(:class:`BestOnValidation`; the zero residual — the base itself — is the first candidate, so a run that finds
+nothing better reports the base). The reported result is that residual on the *test* seeds ``100000 + i``,
+the seeds every other evaluation in this project reports, which selection never sees.
 
 Run folder::
 
     config.json                   the ResidualConfig of the run
     metrics.jsonl                 one line per training batch (frames, wall_s, episode return / score, losses)
-    curve.jsonl                   one line per evaluation (frames, wall_s, mean score)
-    eval_base.json                the base's evaluation (DESIGN's eval form)
-    eval.json                     {"base", "residual", "frames", "wall_s", "curve"}
-    learning_curve.png            training score and evaluation score against frames, base as a line
+    curve.jsonl                   one line per validation evaluation (frames, wall_s, validation scores)
+    eval_base.json                the base on the test seeds (DESIGN's eval form)
+    eval_base_validation.json     the base on the validation seeds
+    eval.json                     {"base", "residual", "frames", "wall_s", "selected_frames", "curve"}: base
+                                  and the selected residual on the test seeds
+    learning_curve.png            training score and validation score against frames, base as a line
     tensorboard/                  the metrics for TensorBoard
     checkpoint/                   LATEST state (torchrl: state.pt; sb3: model.zip + state.json), atomic
+    best/                         the selected residual (torchrl: actor.pt; sb3: model.zip) + state.json
 """
 
 from __future__ import annotations
@@ -49,7 +57,15 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from vtwam_policy.evaluation import EVAL_KEYS, evaluation_seeds, read_eval, run_trial, write_eval
+from vtwam_policy.evaluation import (
+    EVAL_KEYS,
+    EVAL_SEED_BASE,
+    VALIDATION_SEED_BASE,
+    evaluation_seeds,
+    read_eval,
+    run_trial,
+    write_eval,
+)
 from vtwam_policy.model import VTWAM, _atomic_write
 from vtwam_policy.rollout import DEFAULT_EXECUTE_STEPS, ChunkExecutor
 
@@ -57,6 +73,8 @@ CONFIG_FILE = "config.json"
 METRICS_FILE = "metrics.jsonl"
 CURVE_FILE = "curve.jsonl"
 BASE_EVAL_FILE = "eval_base.json"
+BASE_VALIDATION_FILE = "eval_base_validation.json"
+BEST_DIR = "best"
 EVAL_FILE = "eval.json"
 PLOT_FILE = "learning_curve.png"
 CHECKPOINT_DIR = "checkpoint"
@@ -235,15 +253,16 @@ class _ResidualExecutor:
 
 
 def evaluate_residual(env, residual_fn, trials: int, label: str, checkpoint: str | None,
-                      progress: bool = False) -> dict[str, Any]:
-    """Evaluate base (``residual_fn=None``) or base + residual on ``trials`` disturbed seeds.
+                      progress: bool = False, seed_base: int = EVAL_SEED_BASE) -> dict[str, Any]:
+    """Evaluate base (``residual_fn=None``) or base + residual on ``trials`` disturbed seeds from ``seed_base``
+    (the test seeds by default; :data:`VALIDATION_SEED_BASE` for model selection).
 
     ``env``: a :class:`~vtwam_gym.wrappers.ResidualActionWrapper` around a ChunkExecutor base. Returns DESIGN's
     eval form plus ``per_trial`` and ``wall_s``.
     """
     from tqdm import tqdm
 
-    seeds = evaluation_seeds(trials)
+    seeds = evaluation_seeds(trials, seed_base)
     executor = _ResidualExecutor(env, residual_fn)
     env.reset(seed=0)  # a new env's first reset differs from later ones (see vtwam_policy/evaluation.py)
     started = time.perf_counter()
@@ -347,20 +366,57 @@ def read_run_config(run_dir: str | os.PathLike) -> ResidualConfig:
     return ResidualConfig.from_dict(values)
 
 
-def base_evaluation(env, config: ResidualConfig, run_dir: Path) -> dict[str, Any]:
-    """The base's evaluation, computed once per run (``eval_base.json``) and reused."""
-    path = run_dir / BASE_EVAL_FILE
+def base_evaluation(env, config: ResidualConfig, run_dir: Path, validation: bool = False) -> dict[str, Any]:
+    """The base's evaluation on the test (or validation) seeds, computed once per run and reused."""
+    path = run_dir / (BASE_VALIDATION_FILE if validation else BASE_EVAL_FILE)
     if path.is_file():
         result = read_eval(path)
         if result["trials"] == config.eval_trials:
             return result
-    result = evaluate_residual(env, None, config.eval_trials, "base", config.base, progress=config.progress)
+    result = evaluate_residual(env, None, config.eval_trials, "base (validation)" if validation else "base",
+                               config.base, progress=config.progress,
+                               seed_base=VALIDATION_SEED_BASE if validation else EVAL_SEED_BASE)
     write_eval(path, result)
     return result
 
 
-def finish_run(run_dir: Path, base_eval: dict, residual_eval: dict, frames: int, wall_s: float) -> dict[str, Any]:
-    """Write eval.json and the learning-curve plot; returns the eval.json payload."""
+class BestOnValidation:
+    """The residual with the best validation score so far, kept in ``run_dir/best/`` (survives ``--resume``).
+
+    The zero residual (the base itself, frames 0) is the first candidate with the base's validation score; a
+    later residual replaces it only by scoring strictly higher.
+    """
+
+    def __init__(self, run_dir: Path, base_validation_score: float, write_initial) -> None:
+        self.folder = run_dir / BEST_DIR
+        state = self.folder / "state.json"
+        if state.is_file():
+            saved = json.loads(state.read_text())
+            self.score, self.frames = float(saved["validation_score"]), int(saved["frames"])
+        else:
+            self.score, self.frames = float(base_validation_score), 0
+            self._save(write_initial)
+
+    def offer(self, frames: int, validation_score: float, write) -> bool:
+        """Keep the residual that ``write(folder)`` saves if it beats the best; returns whether it did."""
+        if validation_score <= self.score:
+            return False
+        self.score, self.frames = float(validation_score), int(frames)
+        self._save(write)
+        return True
+
+    def _save(self, write) -> None:
+        def write_all(folder: Path) -> None:
+            write(folder)
+            (folder / "state.json").write_text(json.dumps({"frames": self.frames, "validation_score": self.score}))
+
+        save_state(self.folder.parent, write_all, name=BEST_DIR)
+
+
+def finish_run(run_dir: Path, base_eval: dict, residual_eval: dict, frames: int, wall_s: float,
+               selection: BestOnValidation) -> dict[str, Any]:
+    """Write eval.json (base and the selected residual on the test seeds) and the learning-curve plot; returns
+    the eval.json payload."""
     missing = [k for k in EVAL_KEYS for e in (base_eval, residual_eval) if k not in e]
     if missing:
         raise ValueError(f"evaluation results lack {sorted(set(missing))}")
@@ -370,15 +426,18 @@ def finish_run(run_dir: Path, base_eval: dict, residual_eval: dict, frames: int,
         "frames": int(frames),
         "wall_s": float(wall_s),
         "improvement": residual_eval["mean_score"] - base_eval["mean_score"],
+        "selected_frames": selection.frames,
+        "selected_validation_score": selection.score,
         "curve": read_jsonl(run_dir / CURVE_FILE),
     }
     _atomic_write(run_dir / EVAL_FILE, lambda p: p.write_text(json.dumps(payload, indent=2)))
-    plot_learning_curve(run_dir, base_eval["mean_score"])
+    plot_learning_curve(run_dir, payload)
     return payload
 
 
-def plot_learning_curve(run_dir: Path, base_score: float) -> Path:
-    """Training-episode score (and return) and evaluation score against frames, with the base's score."""
+def plot_learning_curve(run_dir: Path, payload: dict[str, Any]) -> Path:
+    """Training-episode score (and return) and validation score against frames, the base's validation score as a
+    line, and the test scores of the base and the selected residual as markers."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -392,9 +451,12 @@ def plot_learning_curve(run_dir: Path, base_score: float) -> Path:
                       label="training episodes (stochastic)")
         ax_return.plot([r["frames"] for r in train_rows], [r["episode_return"] for r in train_rows])
     if curve:
-        ax_score.plot([r["frames"] for r in curve], [r["mean_score"] for r in curve], "o-",
-                      label="evaluation: base + residual")
-    ax_score.axhline(base_score, color="k", linestyle="--", label="evaluation: base")
+        ax_score.plot([r["frames"] for r in curve], [r["validation_score"] for r in curve], "o-",
+                      label="validation: base + residual")
+        ax_score.axhline(curve[0]["base_validation_score"], color="k", linestyle="--", label="validation: base")
+    ax_score.plot([0], [payload["base"]["mean_score"]], "ks", label="test: base")
+    ax_score.plot([payload["selected_frames"]], [payload["residual"]["mean_score"]], "r*", markersize=12,
+                  label="test: selected residual")
     ax_score.set(xlabel="frames", ylabel="score", title="score (disturbed)", ylim=(-0.05, 1.05))
     ax_score.legend(fontsize=8)
     ax_return.set(xlabel="frames", ylabel="return", title="training episode return")
@@ -405,11 +467,11 @@ def plot_learning_curve(run_dir: Path, base_score: float) -> Path:
     return path
 
 
-def save_state(run_dir: Path, write) -> Path:
-    """Write the checkpoint folder under a temporary name via ``write(folder)``, then swap it in."""
-    final = run_dir / CHECKPOINT_DIR
-    temporary = run_dir / f".tmp-{CHECKPOINT_DIR}-{os.getpid()}"
-    old = run_dir / f".old-{CHECKPOINT_DIR}-{os.getpid()}"
+def save_state(run_dir: Path, write, name: str = CHECKPOINT_DIR) -> Path:
+    """Write the folder ``run_dir/name`` under a temporary name via ``write(folder)``, then swap it in."""
+    final = run_dir / name
+    temporary = run_dir / f".tmp-{name}-{os.getpid()}"
+    old = run_dir / f".old-{name}-{os.getpid()}"
     shutil.rmtree(temporary, ignore_errors=True)
     temporary.mkdir(parents=True)
     write(temporary)
@@ -467,19 +529,19 @@ def train_torchrl(config: ResidualConfig, run_dir: Path, resume: bool = False) -
         return wall_before + time.perf_counter() - started
 
     log = RunLog(run_dir, frames, config.total_frames, config.progress)
-    base_eval = base_evaluation(eval_env, config, run_dir) if config.eval_trials else None
 
     def residual_fn(observation):
         return deterministic_residual(actor, observation)
 
+    def write_actor(folder: Path) -> None:
+        torch.save(actor.state_dict(), folder / "actor.pt")
+
+    validator = Validator(eval_env, config, run_dir, log, write_actor) if config.eval_trials else None
+
     def evaluate_now() -> dict | None:
-        if not config.eval_trials:
+        if validator is None:
             return None
-        result = evaluate_residual(eval_env, residual_fn, config.eval_trials, "base+residual",
-                                   str(run_dir / CHECKPOINT_DIR), progress=config.progress)
-        log.curve({"frames": frames, "wall_s": wall(), "mean_score": result["mean_score"],
-                   "base_mean_score": base_eval["mean_score"]})
-        return result
+        return validator.evaluate(residual_fn, frames, wall(), str(run_dir / CHECKPOINT_DIR))
 
     def checkpoint() -> None:
         def write(folder: Path) -> None:
@@ -490,7 +552,6 @@ def train_torchrl(config: ResidualConfig, run_dir: Path, resume: bool = False) -
         save_state(run_dir, write)
 
     remaining = config.total_frames - frames
-    result = None
     if remaining > 0:
         env_fn = functools.partial(make_torchrl_env, config)
         per_worker = config.frames_per_batch
@@ -509,18 +570,49 @@ def train_torchrl(config: ResidualConfig, run_dir: Path, resume: bool = False) -
                 log.metrics({"frames": frames, "wall_s": wall(), **stats, **losses,
                              "residual_std": float(actor.module[0].module.log_std.detach().exp().mean())})
                 if frames >= next_eval or frames >= config.total_frames:
-                    result = evaluate_now()
+                    evaluate_now()
                     next_eval = frames + config.eval_every
                 checkpoint()
         finally:
             collector.shutdown()
-    if result is None and config.eval_trials:
-        result = evaluate_now()
-    eval_env.close()
     log.close()
-    if not config.eval_trials:
+    if validator is None:
+        eval_env.close()
         return {"frames": frames, "wall_s": wall()}
-    return finish_run(run_dir, base_eval, result, frames, wall())
+    actor.load_state_dict(torch.load(validator.selection.folder / "actor.pt"))
+    payload = validator.finish(residual_fn, frames, wall())
+    eval_env.close()
+    return payload
+
+
+class Validator:
+    """Periodic validation-seed evaluations of a run with :class:`BestOnValidation` selection, and the final
+    test-seed evaluation of the selected residual (shared by both backends).
+
+    ``write_residual(folder)`` saves the current residual into ``folder`` (what the selection keeps).
+    """
+
+    def __init__(self, eval_env, config: ResidualConfig, run_dir: Path, log: RunLog, write_residual) -> None:
+        self.env, self.config, self.run_dir, self.log = eval_env, config, run_dir, log
+        self.base_validation = base_evaluation(eval_env, config, run_dir, validation=True)
+        self.selection = BestOnValidation(run_dir, self.base_validation["mean_score"], write_residual)
+        self.write_residual = write_residual
+
+    def evaluate(self, residual_fn, frames: int, wall_s: float, checkpoint: str) -> dict[str, Any]:
+        """Evaluate the current residual on the validation seeds, log it, offer it to the selection."""
+        result = evaluate_residual(self.env, residual_fn, self.config.eval_trials, "base+residual (validation)",
+                                   checkpoint, progress=self.config.progress, seed_base=VALIDATION_SEED_BASE)
+        selected = self.selection.offer(frames, result["mean_score"], self.write_residual)
+        self.log.curve({"frames": frames, "wall_s": wall_s, "validation_score": result["mean_score"],
+                        "base_validation_score": self.base_validation["mean_score"], "selected": selected})
+        return result
+
+    def finish(self, selected_residual_fn, frames: int, wall_s: float) -> dict[str, Any]:
+        """The base and the selected residual (``selected_residual_fn``) on the test seeds -> eval.json."""
+        base = base_evaluation(self.env, self.config, self.run_dir)
+        test = evaluate_residual(self.env, selected_residual_fn, self.config.eval_trials, "selected residual",
+                                 str(self.selection.folder), progress=self.config.progress)
+        return finish_run(self.run_dir, base, test, frames, wall_s, self.selection)
 
 
 def ppo_update(batch, advantage, loss_module, optimizer, config: ResidualConfig) -> dict[str, float]:
@@ -638,8 +730,11 @@ def train_sb3(config: ResidualConfig, run_dir: Path, resume: bool = False) -> di
         return wall_before + time.perf_counter() - started
 
     log = RunLog(run_dir, frames, config.total_frames, config.progress)
-    base_eval = base_evaluation(eval_env, config, run_dir) if config.eval_trials else None
-    result = None
+
+    def write_model(folder: Path) -> None:
+        model.save(folder / "model.zip")
+
+    validator = Validator(eval_env, config, run_dir, log, write_model) if config.eval_trials else None
     while frames < config.total_frames:
         chunk = min(config.eval_every, config.total_frames - frames)
         model.learn(total_timesteps=chunk, reset_num_timesteps=False)
@@ -648,26 +743,23 @@ def train_sb3(config: ResidualConfig, run_dir: Path, resume: bool = False) -> di
         log.metrics({"frames": frames, "wall_s": wall(),
                      "episode_return": float(np.mean(recent_returns)) if recent_returns else None,
                      "episode_score": float(np.mean(recent_scores)) if recent_scores else None})
-        if config.eval_trials:
-            result = evaluate_residual(eval_env, sb3_residual_fn(model), config.eval_trials, "base+residual",
-                                       str(folder / "model.zip"), progress=config.progress)
-            log.curve({"frames": frames, "wall_s": wall(), "mean_score": result["mean_score"],
-                       "base_mean_score": base_eval["mean_score"]})
+        if validator is not None:
+            validator.evaluate(sb3_residual_fn(model), frames, wall(), str(folder / "model.zip"))
 
         def write(target: Path, frames=frames) -> None:
             model.save(target / "model.zip")
             (target / "state.json").write_text(json.dumps({"frames": frames, "wall_s": wall(),
                                                            "config": config.to_dict()}))
         save_state(run_dir, write)
-    if result is None and config.eval_trials:
-        result = evaluate_residual(eval_env, sb3_residual_fn(model), config.eval_trials, "base+residual",
-                                   str(folder / "model.zip"), progress=config.progress)
-    eval_env.close()
     train_env.close()
     log.close()
-    if not config.eval_trials:
+    if validator is None:
+        eval_env.close()
         return {"frames": frames, "wall_s": wall()}
-    return finish_run(run_dir, base_eval, result, frames, wall())
+    selected = algo.load(validator.selection.folder / "model.zip", device="cpu")
+    payload = validator.finish(sb3_residual_fn(selected), frames, wall())
+    eval_env.close()
+    return payload
 
 
 def train_residual(config: ResidualConfig, run_dir: str | os.PathLike, resume: bool = False) -> dict[str, Any]:
