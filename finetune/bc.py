@@ -53,7 +53,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--task", default=None, help="task name, e.g. WipeVase (default WipeVase)")
     parser.add_argument("--variant", default=None, choices=list(VARIANTS), help="model variant (default vtwam)")
     parser.add_argument("--demos", type=int, default=None,
-                        help="train on the first N demos of the data folder (collected if missing; default 100)")
+                        help="train on the first N demos of the data folder (default: all of them; 100 are "
+                        "collected if the folder is missing)")
     parser.add_argument("--data", default=None, help="dataset folder (default data/<task>, data/<task>-quick)")
     parser.add_argument("--steps", type=int, default=None, help=f"optimiser steps (default {TrainConfig.steps})")
     parser.add_argument(
@@ -100,9 +101,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return args
 
 
-def resolve_config(args: argparse.Namespace) -> tuple[TrainConfig, Path, int]:
-    """Training config, run folder and demo count: defaults <- --quick <- explicit flags (or, with
-    --resume, the run's saved config <- explicit flags, which train() then checks for changes)."""
+def resolve_config(args: argparse.Namespace) -> tuple[TrainConfig, Path]:
+    """Training config and run folder: defaults <- --quick <- explicit flags (or, with --resume, the run's
+    saved config <- explicit flags, which train() then checks for changes)."""
     given = {name: getattr(args, name) for name in TRAIN_FLAGS if getattr(args, name) is not None}
     if args.tokenizer_steps is not None:
         given |= {"tactile_vae_steps": args.tokenizer_steps, "visual_vae_steps": args.tokenizer_steps}
@@ -113,26 +114,29 @@ def resolve_config(args: argparse.Namespace) -> tuple[TrainConfig, Path, int]:
         if args.demos is not None:
             given["demos"] = args.demos  # train() refuses a change of the training data on resume
         config = TrainConfig.from_dict(saved.to_dict() | given)
-        return config, Path(args.resume), config.demos or DEFAULTS["demos"]
+        return config, Path(args.resume)
     task = given.get("task", "WipeVase")
     values = {k: v for k, v in preset.items() if k in TrainConfig.__dataclass_fields__} | given
     values["data"] = args.data or f"data/{task}{'-quick' if args.quick else ''}"
     values["progress"] = not args.no_progress
-    values["demos"] = args.demos or preset.get("demos", DEFAULTS["demos"])
+    values["demos"] = args.demos or preset.get("demos")  # None: every episode of the folder
     config = TrainConfig(**values)
     config.validate()
     default_out = f"runs/bc/{task}-{config.variant}{'-quick' if args.quick else ''}"
-    return config, Path(args.out or default_out), config.demos
+    return config, Path(args.out or default_out)
 
 
-def ensure_dataset(config: TrainConfig, demos: int, is_main: bool) -> None:
-    """Collect ``demos`` demonstrations into ``config.data`` unless a complete dataset with that many is there."""
+def ensure_dataset(config: TrainConfig, is_main: bool) -> None:
+    """Make sure ``config.data`` holds the demonstrations to train on: a complete folder with at least
+    ``config.demos`` episodes (any number if ``demos`` is None), else collect up to ``config.demos`` (100 by
+    default) there — an interrupted or smaller collection is resumed, not overwritten."""
     from vtwam_policy.data import METADATA_FILE, collect_demonstrations
 
     metadata_path = Path(config.data) / METADATA_FILE
     metadata = json.loads(metadata_path.read_text()) if metadata_path.is_file() else {}
-    if metadata.get("complete") and metadata.get("num_episodes", 0) >= demos:
+    if metadata.get("complete") and metadata.get("num_episodes", 0) >= (config.demos or 1):
         return
+    demos = config.demos or DEFAULTS["demos"]
     if is_main:
         from tqdm import tqdm
 
@@ -176,9 +180,9 @@ def print_table(config: TrainConfig, result: dict | None, run_dir: Path, wall_s:
 def main(argv: list[str] | None = None) -> dict | None:
     started = time.perf_counter()
     args = parse_args(argv)
-    config, run_dir, demos = resolve_config(args)
+    config, run_dir = resolve_config(args)
     context = setup_distributed(config.device)
-    ensure_dataset(config, demos, context.is_main)
+    ensure_dataset(config, context.is_main)
 
     summary = train(config, run_dir, resume=args.resume is not None)
 

@@ -173,10 +173,15 @@ def _bc_cli():
 
 def test_demos_flag_picks_the_training_subset(one_episode_dataset, tmp_path):
     bc = _bc_cli()
-    assert bc.resolve_config(bc.parse_args([]))[0].demos == 100
+    assert bc.resolve_config(bc.parse_args([]))[0].demos is None  # every episode of the folder
     assert bc.resolve_config(bc.parse_args(["--quick"]))[0].demos == 5
-    config, _, demos = bc.resolve_config(bc.parse_args(["--demos", "1", "--data", str(one_episode_dataset)]))
-    assert config.demos == demos == 1
+    config, _ = bc.resolve_config(bc.parse_args(["--demos", "1", "--data", str(one_episode_dataset)]))
+    assert config.demos == 1
+    bc.ensure_dataset(config, is_main=True)  # the folder already holds it: nothing is collected
+    config.demos = None
+    bc.ensure_dataset(config, is_main=True)
+    assert json.loads((one_episode_dataset / "dataset.json").read_text())["num_episodes"] == 1
+    config.demos = 1
     config.steps, config.tactile_vae_steps, config.visual_vae_steps, config.tokenizer_windows = 1, 1, 1, 4
     config.batch_size, config.progress = 2, False
     train(config, tmp_path / "run")  # loads the first episode of the folder
