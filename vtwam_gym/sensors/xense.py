@@ -92,9 +92,6 @@ class XenseConfig:
         return replace(self, **changes)
 
 
-_NORMAL_AND_TANGENTS = np.arange(3)  # efc rows of an elliptic contact: normal, tangent 1, tangent 2
-
-
 @dataclass
 class XenseReading:
     """One frame of one pad: ``deformation`` (rows, cols, 3) mm, ``force`` (rows, cols, 3) N,
@@ -178,7 +175,6 @@ class XenseSensor:
             )
         self._order = self._taxel_order(model, f"{side}_pad_surface")
         self._filter = ElastomerFilter(cfg.rows, cfg.cols, cfg.spread_mm / cfg.pitch_mm)
-        self._shear_stiffness = cfg.taxel_shear_stiffness  # N/mm per taxel, used every step
         self._elliptic = model.opt.cone == mujoco.mjtCone.mjCONE_ELLIPTIC
         self._force6 = np.zeros(6)
         self.reset(np.random.default_rng(0))
@@ -253,8 +249,6 @@ class XenseSensor:
             # With elliptic cones efc_force holds the contact-frame forces directly: normal first.
             adr = data.contact.efc_address[contact_ids]
             dim = data.contact.dim[contact_ids]
-            if dim.min() >= 3:  # every contact has friction (the pads' condim): one gather
-                return data.efc_force[adr[:, None] + _NORMAL_AND_TANGENTS]
             out[:, 0] = data.efc_force[adr]
             has_friction = dim >= 3
             out[has_friction, 1] = data.efc_force[adr[has_friction] + 1]
@@ -278,21 +272,15 @@ class XenseSensor:
         wrench = self.pad_wrench(data)
         if not depth.any():
             return XenseReading.zeros(cfg.rows, cfg.cols)
-        gel = cfg.gel_thickness_mm
-        # Written into preallocated outputs (np.minimum/np.maximum for np.clip): the same arithmetic as the
-        # textbook form, without the temporaries that made this the env step's costliest Python.
-        dz = self._filter(depth)
-        np.minimum(np.maximum(dz, 0.0, out=dz), gel, out=dz)
-        deformation = np.empty((cfg.rows, cfg.cols, 3))
-        np.multiply(-cfg.poisson_ratio * gel, _central_gradient(dz, cfg.pitch_mm), out=deformation[..., :2])  # bulge
+        dz = np.clip(self._filter(depth), 0.0, cfg.gel_thickness_mm)
+        bulge = -cfg.poisson_ratio * cfg.gel_thickness_mm * _central_gradient(dz, cfg.pitch_mm)
         weights = dz / dz.sum()
-        force = np.empty((cfg.rows, cfg.cols, 3))
-        np.multiply(weights[..., None], wrench[:2], out=force[..., :2])
-        np.multiply(weights, max(wrench[2], 0.0), out=force[..., 2])
-        shear = force[..., :2] / self._shear_stiffness
-        np.minimum(np.maximum(shear, -gel, out=shear), gel, out=shear)
-        np.add(shear, deformation[..., :2], out=deformation[..., :2])
-        deformation[..., 2] = dz
+        normal_force = max(wrench[2], 0.0)
+        force = np.concatenate(
+            [weights[..., None] * wrench[None, None, :2], (weights * normal_force)[..., None]], axis=-1
+        )
+        shear = np.clip(force[..., :2] / cfg.taxel_shear_stiffness, -cfg.gel_thickness_mm, cfg.gel_thickness_mm)
+        deformation = np.concatenate([shear + bulge, dz[..., None]], axis=-1)
         return XenseReading(deformation, force, wrench)
 
     def read(self, data: mujoco.MjData) -> XenseReading:
