@@ -233,7 +233,10 @@ def robot_xml(cfg: RobotConfig | None = None) -> str:
   </default>
   <worldbody>
     <light name="top" pos="0.4 0 1.5" dir="0 0 -1" directional="true" castshadow="false"/>
-    <geom name="table" type="plane" size="1.2 1.2 0.05" material="table" contype="1" conaffinity="1"/>
+    <!-- A plane's third size is only its rendering grid. One cell (1.2 m) instead of 5 cm renders the wrist
+         image 0.3 ms faster on a software rasteriser and changes it by at most one intensity level on < 0.4 %
+         of the pixels (per-vertex specular; checked on all six tasks; WipeVase's and InsertPlug's identical). -->
+    <geom name="table" type="plane" size="1.2 1.2 1.2" material="table" contype="1" conaffinity="1"/>
     <body name="base" pos="0 0 0">
       <geom class="link" type="cylinder" pos="0 0 0.05" size="0.06 0.05" mass="3"/>
       {_arm_xml()}
