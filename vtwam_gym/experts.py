@@ -105,7 +105,29 @@ class InsertionGeometry:
     search_speed: float = 0.0008
 
 
-class InsertionExpert:
+class TaskExpert:
+    """Base of the scripted experts: holds the environment and starts a new plan whenever the environment
+    starts a new episode (it notices from ``env.episode_count``, so one expert serves a whole run).
+
+    Subclasses implement :meth:`_start_episode` (plan from the privileged state) and call
+    :meth:`_sync_episode` at the top of ``__call__(obs) -> action``.
+    """
+
+    def __init__(self, env, tactile_feedback: bool = True) -> None:
+        self.env = env.unwrapped
+        self.tactile_feedback = tactile_feedback
+        self._episode = -1
+
+    def _sync_episode(self) -> None:
+        if self._episode != self.env.episode_count:
+            self._episode = self.env.episode_count
+            self._start_episode()
+
+    def _start_episode(self) -> None:
+        raise NotImplementedError
+
+
+class InsertionExpert(TaskExpert):
     """Search-by-touch peg-in-hole expert shared by the insertion tasks.
 
     Privileged state it uses: ``hole_planned_pos`` (3,) — the *planned* centre of the hole's mouth [m], not the
@@ -144,18 +166,15 @@ class InsertionExpert:
 
     def __init__(self, env, geometry: InsertionGeometry, tactile_feedback: bool = True,
                  keep_upright: bool = False) -> None:
-        self.env = env.unwrapped
+        super().__init__(env, tactile_feedback)
         self.geometry = geometry
-        self.tactile_feedback = tactile_feedback
         self.keep_upright = keep_upright
         self.target_mat = DOWN
-        self._episode = -1
 
     # ------------------------------------------------------------ planning
     def _start_episode(self) -> None:
         env = self.env
         state = env.privileged_state()
-        self._episode = env.episode_count
         self.hole = state["hole_planned_pos"].copy()
         self.tip_offset = state["tool_tip"] - state["tcp_pos"]  # in-hand offset of the tip from the TCP
         self.taxel_k = env.sensor_config.taxel_shear_stiffness
@@ -183,8 +202,7 @@ class InsertionExpert:
     # ------------------------------------------------------------ feedback
     def __call__(self, obs) -> np.ndarray:
         env = self.env
-        if self._episode != env.episode_count:
-            self._start_episode()
+        self._sync_episode()
         tactile = obs["tactile"]
         raw = axial_load(tactile, self.taxel_k)
         if self.tare is None:

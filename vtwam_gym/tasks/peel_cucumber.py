@@ -48,7 +48,7 @@ import numpy as np
 
 from vtwam_gym.disturbances import DisturbanceSet, PushSpec, ShiftSpec
 from vtwam_gym.env import DOWN, CoverageCells, SurfaceTaskEnv
-from vtwam_gym.experts import action_toward, axial_load, resample_path, shear_load
+from vtwam_gym.experts import TaskExpert, action_toward, axial_load, resample_path, shear_load
 from vtwam_gym.scene import (
     add_free_tool,
     add_geom,
@@ -217,7 +217,7 @@ class PeelCucumberEnv(SurfaceTaskEnv):
         return PeelCucumberExpert(self, tactile_feedback=tactile_feedback)
 
 
-class PeelCucumberExpert:
+class PeelCucumberExpert(TaskExpert):
     """Tactile depth-regulating peeling expert for :class:`PeelCucumberEnv` (see the module docstring)."""
 
     target_force = 4.0  # N, initial axial-load target while peeling
@@ -237,14 +237,9 @@ class PeelCucumberExpert:
     descend_speed = 0.001  # m per step
     max_passes = 3
 
-    def __init__(self, env: PeelCucumberEnv, tactile_feedback: bool = True) -> None:
-        self.env = env.unwrapped
-        self.tactile_feedback = tactile_feedback
-        self._episode = -1
 
     def _start_episode(self) -> None:
         env = self.env
-        self._episode = env.episode_count
         state = env.privileged_state()
         fixture = state["fixture_pos"].copy()
         fixture[2] = NOMINAL["base"]  # the height and the radius are hidden: plan on the nominal skin
@@ -291,8 +286,7 @@ class PeelCucumberExpert:
 
     def __call__(self, obs) -> np.ndarray:
         env = self.env
-        if self._episode != env.episode_count:
-            self._start_episode()
+        self._sync_episode()
         tactile = obs["tactile"]
         axial = axial_load(tactile, self.taxel_k)
         shear = shear_load(tactile, self.taxel_k)[1]

@@ -49,7 +49,7 @@ import numpy as np
 
 from vtwam_gym.disturbances import DisturbanceSet, PushSpec, ShiftSpec
 from vtwam_gym.env import DOWN, VTWAMEnv
-from vtwam_gym.experts import action_toward, axial_load
+from vtwam_gym.experts import TaskExpert, action_toward, axial_load
 from vtwam_gym.scene import add_free_tool, add_geom, add_mocap_body, add_scene_camera
 
 # Card: a thin plastic key card standing on edge between the pads [m].
@@ -216,7 +216,7 @@ def card_tilt(tactile: np.ndarray) -> float:
     return float((left * rows).sum() / total_left - (right * rows).sum() / total_right)
 
 
-class SwipeCardExpert:
+class SwipeCardExpert(TaskExpert):
     """Tactile-reactive card-swiping expert for :class:`SwipeCardEnv` (see the module docstring).
 
     Plans in the reader's nominal frame (slot axis along world x, lateral along world y); the reader's true
@@ -240,14 +240,9 @@ class SwipeCardExpert:
     end_s = (SLOT_LENGTH - CARD_WIDTH) / 2 + HIDDEN["along"] + 0.002
     max_overrun = 0.015  # m the command may run past end_s to make up for a card slipping in the grip
 
-    def __init__(self, env: SwipeCardEnv, tactile_feedback: bool = True) -> None:
-        self.env = env.unwrapped
-        self.tactile_feedback = tactile_feedback
-        self._episode = -1
 
     def _start_episode(self) -> None:
         env = self.env
-        self._episode = env.episode_count
         self.origin = np.array([NOMINAL["x"], NOMINAL["y"], NOMINAL["top"]])
         self.axis = np.array([math.cos(NOMINAL["yaw"]), math.sin(NOMINAL["yaw"]), 0.0])
         self.across = np.array([-self.axis[1], self.axis[0], 0.0])
@@ -279,8 +274,7 @@ class SwipeCardExpert:
     # ------------------------------------------------------------ control
     def __call__(self, obs) -> np.ndarray:
         env = self.env
-        if self._episode != env.episode_count:
-            self._start_episode()
+        self._sync_episode()
         tactile = obs["tactile"]
         load = axial_load(tactile, self.taxel_k)
         if self.tare is None:

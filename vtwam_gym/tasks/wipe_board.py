@@ -41,7 +41,7 @@ import numpy as np
 
 from vtwam_gym.disturbances import DisturbanceSet, PushSpec, ShiftSpec
 from vtwam_gym.env import DOWN, CoverageCells, SurfaceTaskEnv
-from vtwam_gym.experts import action_toward, axial_load, resample_path
+from vtwam_gym.experts import TaskExpert, action_toward, axial_load, resample_path
 from vtwam_gym.scene import (
     add_free_tool,
     add_geom,
@@ -177,7 +177,7 @@ class WipeBoardEnv(SurfaceTaskEnv):
         return WipeBoardExpert(self, tactile_feedback=tactile_feedback)
 
 
-class WipeBoardExpert:
+class WipeBoardExpert(TaskExpert):
     """Tactile force-regulated erasing expert for :class:`WipeBoardEnv` (see the module docstring).
 
     One pass per stroke: transfer above its start, descend until contact, wipe along it with the axial load
@@ -199,15 +199,10 @@ class WipeBoardExpert:
     descend_speed = 0.001  # m per step toward the surface (slow: the arm's lag becomes force on contact)
     max_passes = 3
 
-    def __init__(self, env: WipeBoardEnv, tactile_feedback: bool = True) -> None:
-        self.env = env.unwrapped
-        self.tactile_feedback = tactile_feedback
-        self._episode = -1
 
     # ------------------------------------------------------------ planning
     def _start_episode(self) -> None:
         env = self.env
-        self._episode = env.episode_count
         board = env.privileged_state()["board_pos"].copy()
         board[2] = NOMINAL["top"]  # height and tilt are the hidden parameters: plan on a level nominal board
         self.board_plan = board
@@ -247,8 +242,7 @@ class WipeBoardExpert:
     # ------------------------------------------------------------ feedback
     def __call__(self, obs) -> np.ndarray:
         env = self.env
-        if self._episode != env.episode_count:
-            self._start_episode()
+        self._sync_episode()
         force_raw = axial_load(obs["tactile"], self.taxel_k)
         if self.tare is None:
             self.tare = force_raw  # the eraser's weight, felt before any contact

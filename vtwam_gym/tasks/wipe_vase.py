@@ -37,7 +37,7 @@ import numpy as np
 
 from vtwam_gym.disturbances import DisturbanceSet, ShiftSpec
 from vtwam_gym.env import DOWN, CoverageCells, SurfaceTaskEnv
-from vtwam_gym.experts import action_toward, axial_load, resample_path
+from vtwam_gym.experts import TaskExpert, action_toward, axial_load, resample_path
 from vtwam_gym.scene import (
     add_free_tool,
     add_geom,
@@ -179,7 +179,7 @@ def _quat_z_to(direction: np.ndarray) -> np.ndarray:
     return quat
 
 
-class WipeVaseExpert:
+class WipeVaseExpert(TaskExpert):
     """Tactile-reactive wiping expert for :class:`WipeVaseEnv` (see the module docstring).
 
     The plan is one continuous in-contact stroke over both band rows; the expert moves above its start,
@@ -196,15 +196,10 @@ class WipeVaseExpert:
     hover = 0.02  # m above the planned contact height when moving between strokes
     max_press_lead = 0.0015  # m the command may lead the arm into the surface at the moment of touch
 
-    def __init__(self, env: WipeVaseEnv, tactile_feedback: bool = True) -> None:
-        self.env = env.unwrapped
-        self.tactile_feedback = tactile_feedback
-        self._episode = -1
 
     # ------------------------------------------------------------ planning
     def _start_episode(self) -> None:
         env = self.env
-        self._episode = env.episode_count
         support = env.privileged_state()["support_pos"].copy()
         support[2] = NOMINAL["support_top"]  # the support height is the hidden parameter
         self.strokes = self._plan_strokes(support, *env.vase_shape)
@@ -251,8 +246,7 @@ class WipeVaseExpert:
 
     def __call__(self, obs) -> np.ndarray:
         env = self.env
-        if self._episode != env.episode_count:
-            self._start_episode()
+        self._sync_episode()
         force_raw = self.measured_force(obs["tactile"])
         if self.tare is None:
             self.tare = force_raw  # the tool's weight, felt before any contact
