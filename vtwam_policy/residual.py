@@ -576,13 +576,13 @@ def train_torchrl(config: ResidualConfig, run_dir: Path, resume: bool = False) -
         finally:
             collector.shutdown()
     log.close()
-    if validator is None:
+    try:
+        if validator is None:
+            return {"frames": frames, "wall_s": wall()}
+        actor.load_state_dict(torch.load(validator.selection.folder / "actor.pt"))
+        return validator.finish(residual_fn, frames, wall())
+    finally:
         eval_env.close()
-        return {"frames": frames, "wall_s": wall()}
-    actor.load_state_dict(torch.load(validator.selection.folder / "actor.pt"))
-    payload = validator.finish(residual_fn, frames, wall())
-    eval_env.close()
-    return payload
 
 
 class Validator:
@@ -753,13 +753,13 @@ def train_sb3(config: ResidualConfig, run_dir: Path, resume: bool = False) -> di
         save_state(run_dir, write)
     train_env.close()
     log.close()
-    if validator is None:
+    try:
+        if validator is None:
+            return {"frames": frames, "wall_s": wall()}
+        selected = algo.load(validator.selection.folder / "model.zip", device="cpu")
+        return validator.finish(sb3_residual_fn(selected), frames, wall())
+    finally:
         eval_env.close()
-        return {"frames": frames, "wall_s": wall()}
-    selected = algo.load(validator.selection.folder / "model.zip", device="cpu")
-    payload = validator.finish(sb3_residual_fn(selected), frames, wall())
-    eval_env.close()
-    return payload
 
 
 def train_residual(config: ResidualConfig, run_dir: str | os.PathLike, resume: bool = False) -> dict[str, Any]:
