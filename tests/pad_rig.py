@@ -6,7 +6,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
-from vtwam_gym.robot import RobotConfig
+from vtwam_gym.robot import RobotConfig, pad_contact_sensors_xml
 from vtwam_gym.sensors.xense import XenseConfig, XenseSensor
 
 
@@ -23,6 +23,11 @@ def _pad_xml(side: str, pos: str, quat: str, cfg: RobotConfig) -> str:
 
 
 def build_rig(indenter: str, two_pads: bool = False, friction: float = 1.0) -> mujoco.MjModel:
+    """The compiled rig of :func:`rig_xml`."""
+    return mujoco.MjModel.from_xml_string(rig_xml(indenter, two_pads, friction))
+
+
+def rig_xml(indenter: str, two_pads: bool = False, friction: float = 1.0) -> str:
     """Pad surface(s) and an indenter geom on x/y/z slide joints with motors ``fx, fy, fz``.
 
     Single pad: surface at z = 0 facing +z (the gel lies below, pad z = world −z... expressed through the
@@ -37,7 +42,7 @@ def build_rig(indenter: str, two_pads: bool = False, friction: float = 1.0) -> m
     if two_pads:
         pads += _pad_xml("right", "0 0 0.04", "1 0 0 0", cfg)
     z0 = 0.02
-    return mujoco.MjModel.from_xml_string(f"""
+    return f"""
 <mujoco>
   <option timestep="{cfg.timestep}" cone="elliptic" impratio="10" integrator="implicitfast" gravity="0 0 0"/>
   <asset><mesh name="plate" builtin="plate" params="{cfg.taxel_rows} {cfg.taxel_cols}" scale="{plate}"/></asset>
@@ -56,8 +61,9 @@ def build_rig(indenter: str, two_pads: bool = False, friction: float = 1.0) -> m
   <sensor>
     <tactile name="left_tactile" geom="left_pad_surface" mesh="plate"/>
     {'<tactile name="right_tactile" geom="right_pad_surface" mesh="plate"/>' if two_pads else ''}
+    {pad_contact_sensors_xml(("left", "right") if two_pads else ("left",))}
   </sensor>
-</mujoco>""")
+</mujoco>"""
 
 
 class Rig:

@@ -2,14 +2,16 @@
 
 from __future__ import annotations
 
+import re
 from collections import deque
 
+import mujoco
 import numpy as np
 import pytest
-from pad_rig import Rig
+from pad_rig import Rig, rig_xml
 
 from vtwam_gym.robot import RobotConfig
-from vtwam_gym.sensors.xense import ElastomerFilter, XenseConfig
+from vtwam_gym.sensors.xense import ElastomerFilter, XenseConfig, XensePads, XenseSensor, central_difference_matrix
 
 SPHERE = '<geom type="sphere" size="0.006" mass="0.05" friction="FRICTION"/>'
 PITCH_MM = XenseConfig().pitch_mm
@@ -160,3 +162,76 @@ def test_invalid_config_is_refused():
         XenseConfig(pitch_mm=0)
     with pytest.raises(ValueError, match="dead_taxel_fraction"):
         XenseConfig(dead_taxel_fraction=1.5)
+
+
+def _mujoco_pad_wrench(rig: Rig, side: str) -> np.ndarray:
+    """Reference: the wrench (6,) on pad ``side`` summed contact by contact from ``mj_contactForce`` (force and
+    frictional torque in each contact frame), about the pad centre, in the pad frame."""
+    model, data = rig.model, rig.data
+    pad = model.geom(f"{side}_pad").id
+    site = model.site(f"{side}_pad_frame").id
+    centre, frame = data.site_xpos[site], data.site_xmat[site].reshape(3, 3)
+    force, moment, f6 = np.zeros(3), np.zeros(3), np.zeros(6)
+    for c in range(data.ncon):
+        contact = data.contact[c]
+        if pad not in contact.geom or contact.efc_address < 0:
+            continue
+        mujoco.mj_contactForce(model, data, c, f6)
+        basis = contact.frame.reshape(3, 3)  # rows: normal, tangents (world); the wrench acts on geom2
+        sign = 1.0 if contact.geom[1] == pad else -1.0
+        f, tau = sign * basis.T @ f6[:3], sign * basis.T @ f6[3:]
+        force += f
+        moment += tau + np.cross(contact.pos - centre, f)
+    return np.concatenate([frame.T @ force, frame.T @ moment])
+
+
+def test_pad_wrench_is_the_sum_of_mujoco_contact_wrenches():
+    rig = Rig('<geom type="sphere" size="0.0205" mass="0.05" friction="FRICTION"/>', two_pads=True,
+              start=(0.0024, 0.0017, 0.0))
+    rig.settle([0.8, -0.5, 0.3], 0.3)  # squeezed, with a tangential load and a twist-free offset
+    assert rig.data.ncon >= 2
+    for sensor in (rig.left, rig.right):
+        reference = _mujoco_pad_wrench(rig, sensor.side)
+        assert abs(reference[2]) > 0.5  # a real squeeze
+        np.testing.assert_allclose(sensor.pad_wrench(rig.data), reference, atol=1e-9)
+
+
+def test_pads_read_together_equal_pads_read_one_by_one():
+    rig = Rig('<geom type="sphere" size="0.0205" mass="0.05" friction="FRICTION"/>', two_pads=True,
+              start=(0.0024, 0.0017, 0.0))
+    rig.settle([0.8, -0.5, 0.3], 0.3)
+    both = XensePads(rig.model, ("left", "right")).measure(rig.data)
+    for index, sensor in enumerate((rig.left, rig.right)):
+        alone = sensor.measure(rig.data)
+        assert alone.deformation[..., 2].max() > 0.1
+        for field in ("deformation", "force", "resultant"):
+            np.testing.assert_allclose(getattr(both.pad(index), field), getattr(alone, field), atol=1e-12)
+
+
+def test_pad_untouched_while_the_other_is_pressed_reads_exactly_zero():
+    rig = Rig(SPHERE, two_pads=True, start=(0.0, 0.0, -0.0135))  # the ball rests on the lower pad only
+    rig.settle([0, 0, -4.0])
+    reading = XensePads(rig.model, ("left", "right")).measure(rig.data)
+    assert reading.deformation[0, ..., 2].max() > 0.1
+    upper = reading.pad(1)
+    assert not upper.deformation.any() and not upper.force.any() and not upper.resultant.any()
+
+
+def test_elastomer_gradients_are_central_differences_of_the_smoothed_field():
+    rng = np.random.default_rng(0)
+    depth = np.zeros((2, 35, 20))
+    depth[:, 10:16, 5:9] = rng.uniform(0.0, 1.5, (2, 6, 4))
+    filt = ElastomerFilter(35, 20, spread_taxels=1.0, spacing=0.8)
+    smooth, d_row, d_col = filt.with_gradient(depth)
+    np.testing.assert_allclose(smooth, filt(depth), atol=1e-12)
+    np.testing.assert_allclose(d_row, central_difference_matrix(35, 0.8) @ smooth, atol=1e-12)
+    np.testing.assert_allclose(d_col, smooth @ central_difference_matrix(20, 0.8).T, atol=1e-12)
+    assert d_row[0, 12, 6] == pytest.approx((smooth[0, 13, 6] - smooth[0, 11, 6]) / 1.6)
+
+
+def test_model_without_pad_contact_sensor_is_refused():
+    xml = rig_xml(SPHERE)
+    without = re.sub(r"<contact name=\"left_pad_contact\"[^>]*/>", "", xml)
+    assert without != xml
+    with pytest.raises(ValueError, match="left_pad_contact"):
+        XenseSensor(mujoco.MjModel.from_xml_string(without), "left")

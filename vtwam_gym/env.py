@@ -40,7 +40,7 @@ from vtwam_gym.robot import (  # noqa: E402
     RobotConfig,
     build_robot_spec,
 )
-from vtwam_gym.sensors.xense import XenseConfig, XenseSensor, in_contact  # noqa: E402
+from vtwam_gym.sensors.xense import XenseConfig, XensePads, XenseReading, in_contact  # noqa: E402
 from vtwam_gym.viz import compose_view  # noqa: E402
 
 CONTROL_HZ = 30
@@ -143,10 +143,8 @@ class VTWAMEnv(gym.Env):
         self._tool_dofadr = self.model.jnt_dofadr[self.model.body_jntadr[self._tool]]
         self.controller.rest_qpos = _NOMINAL_ARM_GUESS.copy()
         self._home_q = home_joint_positions(self.controller, self.home_tcp_pos, DOWN, _NOMINAL_ARM_GUESS)
-        self.sensors = (
-            XenseSensor(self.model, "left", self.sensor_config),
-            XenseSensor(self.model, "right", self.sensor_config),
-        )
+        self.xense = XensePads(self.model, ("left", "right"), self.sensor_config)
+        self.tactile_reading = XenseReading.zeros(self.sensor_config.rows, self.sensor_config.cols, pads=2)
         self._renderer: mujoco.Renderer | None = None
         self._view_renderer: mujoco.Renderer | None = None
 
@@ -243,8 +241,7 @@ class VTWAMEnv(gym.Env):
         self.plan = draw_plan(self.disturbances, rng) if disturbance else DisturbancePlan()
         self._apply_episode_disturbances()
         self._place_robot_and_tool(rng)
-        for sensor in self.sensors:
-            sensor.reset(rng)
+        self.xense.reset(rng)
         if self.plan.sensor_noise_mm > 0:
             self._set_sensor_noise(self.plan.sensor_noise_mm)
         self._settle()
@@ -365,11 +362,10 @@ class VTWAMEnv(gym.Env):
         mujoco.mj_forward(model, data)
 
     def _read_tactile(self) -> None:
-        left, right = (sensor.read(self.data) for sensor in self.sensors)
-        self.readings = (left, right)
-        self._tactile = np.concatenate(
-            [left.deformation.transpose(2, 0, 1), right.deformation.transpose(2, 0, 1)]
-        ).astype(np.float32)
+        reading = self.xense.read(self.data)
+        self.tactile_reading = reading  # both pads (left, right): deformation, force, resultant
+        # (pad, row, col, [dx, dy, dz]) -> (pad·3 + channel, row, col)
+        self._tactile = reading.deformation.transpose(0, 3, 1, 2).reshape(TACTILE_SHAPE).astype(np.float32)
 
     def _observation(self) -> dict[str, np.ndarray]:
         obs = {"tactile": self._tactile.copy(), "proprio": self.proprio()}
@@ -434,8 +430,7 @@ class VTWAMEnv(gym.Env):
     def _restore_model(self) -> None:
         for name, value in self._nominal.items():
             getattr(self.model, name)[:] = value
-        for sensor in self.sensors:
-            sensor.config = self.sensor_config
+        self.xense.config = self.sensor_config
 
     def _apply_episode_disturbances(self) -> None:
         plan, spec = self.plan, self.disturbances
@@ -453,8 +448,7 @@ class VTWAMEnv(gym.Env):
 
     def _set_sensor_noise(self, noise_mm: float) -> None:
         noisy = self.sensor_config.with_imperfections(noise_std_mm=noise_mm, gain_std=0.05, bias_std_mm=0.2 * noise_mm)
-        for sensor in self.sensors:
-            sensor.config = noisy
+        self.xense.config = noisy
 
     def _apply_step_disturbances(self) -> None:
         plan, data = self.plan, self.data

@@ -63,7 +63,7 @@ def lateral_load_world(env, tactile: np.ndarray) -> np.ndarray:
     imbalance instead), so this is the load along the left pad's y axis, projected on the horizontal plane.
     """
     load_y = shear_load(tactile, env.sensor_config.taxel_shear_stiffness)[1]
-    pad_y = env.data.site_xmat[env.sensors[0].frame_site].reshape(3, 3)[:, 1]
+    pad_y = env.data.site_xmat[env.xense.frame_sites[0]].reshape(3, 3)[:, 1]
     return load_y * pad_y[:2]
 
 

@@ -260,8 +260,20 @@ def robot_xml(cfg: RobotConfig | None = None) -> str:
   <sensor>
     <tactile name="left_tactile" geom="left_pad_surface" mesh="taxel_plate"/>
     <tactile name="right_tactile" geom="right_pad_surface" mesh="taxel_plate"/>
+    {pad_contact_sensors_xml()}
   </sensor>
 </mujoco>"""
+
+
+def pad_contact_sensors_xml(sides: tuple[str, ...] = ("left", "right")) -> str:
+    """MJCF of each pad's contact sensor: the net contact wrench on geom ``{side}_pad`` (MuJoCo's
+    ``reduce="netforce"``: force and torque in the world frame, at the force-weighted contact centroid),
+    which the sim Xense sensor turns into the pad's resultant and shear."""
+    return "\n    ".join(
+        f'<contact name="{side}_pad_contact" geom1="{side}_pad" num="1" reduce="netforce" '
+        f'data="found force torque pos"/>'
+        for side in sides
+    )
 
 
 # Position-servo stiffness per joint [N·m/rad], critically damped (dampratio 1): stiff enough that a 1 cm

@@ -25,7 +25,8 @@ gives ``Fz > 0, dz > 0`` and an object dragged toward +x gives ``Fx > 0, dx > 0`
 
 Cost: the native sensor runs inside ``mj_step``; the environment disables sensors (``mjDSBL_SENSOR``) for
 all but the last physics substep of a control step, so the depth, the contact forces and the field are
-computed once per control step and describe the same instant.
+computed once per control step and describe the same instant.  :class:`XensePads` evaluates the model of
+both fingers in one vectorised pass (≈ 0.1 ms per control step for the two pads, vs ≈ 0.5 ms pad by pad).
 """
 
 from __future__ import annotations
@@ -94,48 +95,65 @@ class XenseConfig:
 
 @dataclass
 class XenseReading:
-    """One frame of one pad: ``deformation`` (rows, cols, 3) mm, ``force`` (rows, cols, 3) N,
-    ``resultant`` (6,) [N, N·m], all in the pad frame."""
+    """One frame of the sensor: ``deformation`` (..., rows, cols, 3) mm, ``force`` (..., rows, cols, 3) N,
+    ``resultant`` (..., 6) [N, N·m], all in each pad's frame.  :class:`XenseSensor` gives one pad (no leading
+    axis); :class:`XensePads` gives all its pads along a leading pad axis."""
 
     deformation: np.ndarray
     force: np.ndarray
     resultant: np.ndarray
 
     @classmethod
-    def zeros(cls, rows: int, cols: int) -> XenseReading:
-        return cls(np.zeros((rows, cols, 3)), np.zeros((rows, cols, 3)), np.zeros(6))
+    def zeros(cls, rows: int, cols: int, pads: int | None = None) -> XenseReading:
+        lead = () if pads is None else (pads,)
+        return cls(np.zeros(lead + (rows, cols, 3)), np.zeros(lead + (rows, cols, 3)), np.zeros(lead + (6,)))
+
+    def pad(self, index: int) -> XenseReading:
+        """The reading of one pad (views) out of a multi-pad reading."""
+        return XenseReading(self.deformation[index], self.force[index], self.resultant[index])
 
 
 class ElastomerFilter:
     """Exact solver of ``(I − ℓ²∇²) u = d`` on a (rows, cols) grid with zero Dirichlet border.
 
     The 5-point Dirichlet Laplacian is diagonal in the discrete sine basis, so the solve is
-    ``U_r (F ∘ (U_rᵀ d U_c)) U_cᵀ`` with a precomputed filter F.
+    ``U_r (F ∘ (U_rᵀ d U_c)) U_cᵀ`` with a precomputed filter F.  The operator is the inverse of an M-matrix:
+    non-negative, with row sums ≤ 1, so a depth field in [0, h] gives a smoothed field in [0, h].
+
+    Args:
+        rows, cols: grid shape.
+        spread_taxels: spread length ℓ in taxels.
+        spacing: grid spacing (e.g. mm) of the gradients that :meth:`with_gradient` returns.
     """
 
-    def __init__(self, rows: int, cols: int, spread_taxels: float) -> None:
+    def __init__(self, rows: int, cols: int, spread_taxels: float, spacing: float = 1.0) -> None:
         self.basis_r, eig_r = _dirichlet_sine_basis(rows)
         self.basis_c, eig_c = _dirichlet_sine_basis(cols)
         self.filter = 1.0 / (1.0 + spread_taxels**2 * (eig_r[:, None] + eig_c[None, :]))
+        self.shape = (rows, cols)
+        # The central-difference gradients of u are linear in the spectrum too (D_r U_r S U_cᵀ and
+        # U_r S (D_c U_c)ᵀ): stacking the synthesis matrices gives u and both gradients from one product.
+        self._synthesis_r = np.vstack([self.basis_r, central_difference_matrix(rows, spacing) @ self.basis_r])
+        self._synthesis_c = np.hstack([self.basis_c.T, (central_difference_matrix(cols, spacing) @ self.basis_c).T])
 
     def __call__(self, field: np.ndarray) -> np.ndarray:
-        """Smooth ``field`` (rows, cols) or (rows, cols, k); returns the same shape."""
-        if field.ndim == 3:
-            return np.stack([self(field[..., k]) for k in range(field.shape[-1])], axis=-1)
+        """Smooth ``field`` (..., rows, cols) over its last two axes; returns the same shape."""
         spectrum = self.basis_r.T @ field @ self.basis_c
         return self.basis_r @ (self.filter * spectrum) @ self.basis_c.T
 
+    def with_gradient(self, field: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The smoothed field ``u`` and its central-difference gradients ``∂u/∂row``, ``∂u/∂col`` (per
+        ``spacing``, zero beyond the border), each (..., rows, cols) (views of one stacked product)."""
+        rows, cols = self.shape
+        spectrum = self.filter * (self.basis_r.T @ field @ self.basis_c)
+        fields = self._synthesis_r @ spectrum @ self._synthesis_c  # (..., 2·rows, 2·cols)
+        return fields[..., :rows, :cols], fields[..., rows:, :cols], fields[..., :rows, cols:]
 
-def _central_gradient(field: np.ndarray, spacing: float) -> np.ndarray:
-    """Gradient (rows, cols, 2) of ``field`` (rows, cols) by central differences, zero beyond the border
-    (the gel is clamped there)."""
-    grad = np.zeros(field.shape + (2,))
-    grad[:-1, :, 0] += field[1:]
-    grad[1:, :, 0] -= field[:-1]
-    grad[:, :-1, 1] += field[:, 1:]
-    grad[:, 1:, 1] -= field[:, :-1]
-    grad /= 2.0 * spacing
-    return grad
+
+def central_difference_matrix(n: int, spacing: float) -> np.ndarray:
+    """(n, n) matrix ``D`` with ``(D f)[i] = (f[i+1] − f[i−1]) / (2·spacing)`` and ``f = 0`` beyond both ends
+    (the gel is clamped at its frame)."""
+    return (np.eye(n, k=1) - np.eye(n, k=-1)) / (2.0 * spacing)
 
 
 def _dirichlet_sine_basis(n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -147,8 +165,173 @@ def _dirichlet_sine_basis(n: int) -> tuple[np.ndarray, np.ndarray]:
     return basis, eig
 
 
+_LEVI_CIVITA = np.zeros((3, 3, 3))
+_LEVI_CIVITA[0, 1, 2] = _LEVI_CIVITA[1, 2, 0] = _LEVI_CIVITA[2, 0, 1] = 1.0
+_LEVI_CIVITA[0, 2, 1] = _LEVI_CIVITA[2, 1, 0] = _LEVI_CIVITA[1, 0, 2] = -1.0
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cross product of (n, 3) arrays (np.cross costs ten times more on a few rows)."""
+    return np.einsum("ijk,nj,nk->ni", _LEVI_CIVITA, a, b)
+
+
+class XensePads:
+    """The sim Xense sensors of several pads, evaluated together in one vectorised pass.
+
+    All arrays carry a leading pad axis in the order of ``sides``.  The environment reads both fingers with
+    one ``XensePads(model, ("left", "right"))``: each step of the model is one numpy call for all pads, not
+    one per pad.
+
+    Args:
+        model: compiled model with, for each side, geoms ``{side}_pad`` (collision) and ``{side}_pad_surface``
+            (taxel plate), site ``{side}_pad_frame`` and a tactile sensor ``{side}_tactile``.
+        sides: the pads, e.g. ``("left", "right")``.
+        config: sensor parameters, shared by the pads.
+    """
+
+    def __init__(self, model: mujoco.MjModel, sides: tuple[str, ...] = ("left", "right"),
+                 config: XenseConfig | None = None) -> None:
+        if not sides:
+            raise ValueError("XensePads needs at least one side")
+        self.model = model
+        self.sides = tuple(sides)
+        self.config = config or XenseConfig()
+        cfg = self.config
+        self.pad_geoms = np.array([model.geom(f"{side}_pad").id for side in self.sides])
+        self.frame_sites = np.array([model.site(f"{side}_pad_frame").id for side in self.sides])
+        n_taxel = cfg.rows * cfg.cols
+        depth_index, contact_index, xy = [], [], []
+        for side, site in zip(self.sides, self.frame_sites, strict=True):
+            sensor = model.sensor(f"{side}_tactile")
+            if int(sensor.dim[0]) != 3 * n_taxel:
+                raise ValueError(
+                    f"tactile sensor {side}_tactile has {sensor.dim[0] // 3} taxels, config expects "
+                    f"{cfg.rows}×{cfg.cols}"
+                )
+            order, taxel_xy_mm = _taxel_order(model, f"{side}_pad_surface", int(site), cfg)
+            # The native sensor's first n_taxel values are the depths, in the plate mesh's vertex order.
+            depth_index.append(int(sensor.adr[0]) + order)
+            contact_index.append(_pad_contact_sensor_address(model, side) + np.arange(_PAD_CONTACT_DIM))
+            xy.append(taxel_xy_mm)
+        self._depth_index = np.concatenate(depth_index)
+        self._contact_index = np.stack(contact_index)  # (P, 10) into sensordata
+        self.taxel_xy_mm = np.stack(xy)  # (P, rows, cols, 2), taxel centres in each pad's frame
+        self._filter = ElastomerFilter(cfg.rows, cfg.cols, cfg.spread_mm / cfg.pitch_mm, spacing=cfg.pitch_mm)
+        self.reset(np.random.default_rng(0))
+
+    @property
+    def n_pads(self) -> int:
+        return len(self.sides)
+
+    def reset(self, rng: np.random.Generator) -> None:
+        """Draw this episode's imperfections (gain, bias, dead taxels; pad after pad) and clear the latency
+        buffer."""
+        cfg = self.config
+        self._rng = rng
+        gains, biases, alive = [], [], []
+        for _ in self.sides:
+            gains.append(1.0 + cfg.gain_std * rng.standard_normal())
+            biases.append(cfg.bias_std_mm * rng.standard_normal(3))
+            alive.append(rng.random((cfg.rows, cfg.cols)) >= cfg.dead_taxel_fraction)
+        self._gain = np.array(gains)[:, None, None, None]
+        self._bias = np.stack(biases)[:, None, None, :]
+        self._alive = np.stack(alive)[..., None]
+        self._history: deque[XenseReading] = deque(maxlen=cfg.latency_frames + 1)
+
+    # ---------------------------------------------------------------- reading
+    def pad_wrenches(self, data: mujoco.MjData) -> np.ndarray:
+        """Total force and moment (P, 6) [N, N·m] that touching objects exert on each pad, in the pad's frame,
+        about its centre.
+
+        From each pad's contact sensor (``reduce="netforce"``, geom1 = the pad): the net force ``F`` and torque
+        ``T`` that the pad exerts on what it touches, in the world frame, at the force-weighted centroid ``p``
+        of the contacts.  The pad feels ``−F`` and, about its centre ``c``, ``−(T + (p − c) × F)``; torsional
+        friction is included.
+        """
+        sensed = data.sensordata[self._contact_index]  # (P, 10): found, force (3), torque (3), centroid (3)
+        force = sensed[:, 1:4]
+        lever = sensed[:, 7:10] - data.site_xpos[self.frame_sites]
+        force_moment = np.empty((self.n_pads, 2, 3))
+        np.negative(force, out=force_moment[:, 0])
+        np.negative(sensed[:, 4:7] + _cross(lever, force), out=force_moment[:, 1])
+        frame_mat = data.site_xmat[self.frame_sites].reshape(-1, 3, 3)
+        return (force_moment @ frame_mat).reshape(-1, 6)  # row vectors times R: into each pad's frame
+
+    def raw_depth_mm(self, data: mujoco.MjData) -> np.ndarray:
+        """MuJoCo's raw penetration depth (P, rows, cols) [mm], clipped at the gel thickness."""
+        cfg = self.config
+        depth = data.sensordata[self._depth_index].reshape(self.n_pads, cfg.rows, cfg.cols)
+        return np.minimum(depth * 1e3, cfg.gel_thickness_mm)
+
+    def measure(self, data: mujoco.MjData) -> XenseReading:
+        """The ideal (noise-free, latency-free) reading (leading pad axis) of the current simulation state.
+
+        A pad whose gel is not indented reads exactly zero, resultant included."""
+        cfg = self.config
+        depth = self.raw_depth_mm(data)
+        indented = depth.reshape(self.n_pads, -1).any(axis=1)
+        if not indented.any():
+            return XenseReading.zeros(cfg.rows, cfg.cols, self.n_pads)
+        wrench = self.pad_wrenches(data)
+        wrench[~indented] = 0.0
+        thickness = cfg.gel_thickness_mm
+        smooth, ddx, ddy = self._filter.with_gradient(depth)
+        dz = np.minimum(np.maximum(smooth, 0.0), thickness)  # a no-op up to rounding (see ElastomerFilter)
+        # Traction: each pad's contact force spread over its taxels in proportion to the local indentation.
+        traction = wrench[:, :3].copy()
+        traction[:, 2] = np.maximum(traction[:, 2], 0.0)
+        total = dz.sum(axis=(1, 2))
+        traction /= np.where(total > 0.0, total, 1.0)[:, None]
+        # Fields are built channel-first (P, 3, rows, cols), the layout of the observation, and returned as
+        # channel-last views.
+        force = traction[:, :, None, None] * dz[:, None]
+        deformation = np.empty_like(force)
+        # Shear: the tangential traction over the taxel's shear stiffness; bulge: −ν h ∇dz.
+        shear = deformation[:, :2]
+        np.multiply(force[:, :2], 1.0 / cfg.taxel_shear_stiffness, out=shear)
+        np.minimum(np.maximum(shear, -thickness, out=shear), thickness, out=shear)  # (np.clip: 3× slower)
+        bulge = -cfg.poisson_ratio * thickness
+        shear[:, 0] += bulge * ddx
+        shear[:, 1] += bulge * ddy
+        deformation[:, 2] = dz
+        return XenseReading(deformation.transpose(0, 2, 3, 1), force.transpose(0, 2, 3, 1), wrench)
+
+    def read(self, data: mujoco.MjData) -> XenseReading:
+        """The reading the sensor reports now: :meth:`measure` with imperfections and latency applied."""
+        cfg = self.config
+        self._history.append(self.measure(data))
+        reading = self._history[0]
+        if not (cfg.noise_std_mm or cfg.gain_std or cfg.bias_std_mm or cfg.dead_taxel_fraction):
+            return reading
+        deformation = self._gain * reading.deformation + self._bias
+        if cfg.noise_std_mm:
+            deformation = deformation + cfg.noise_std_mm * self._rng.standard_normal(deformation.shape)
+        deformation = deformation * self._alive
+        return XenseReading(deformation, reading.force * self._alive, reading.resultant)
+
+
+_PAD_CONTACT_DIM = 10  # found, force (3), torque (3), centroid (3)
+
+
+def _pad_contact_sensor_address(model: mujoco.MjModel, side: str) -> int:
+    """sensordata address of pad ``side``'s net-wrench contact sensor (see robot.pad_contact_sensors_xml)."""
+    name = f"{side}_pad_contact"
+    try:
+        sensor = model.sensor(name)
+    except KeyError as err:
+        raise ValueError(f"the model has no contact sensor {name!r}: add robot.pad_contact_sensors_xml() to its "
+                         f"<sensor> block") from err
+    pad = model.geom(f"{side}_pad").id
+    if (sensor.type[0] != mujoco.mjtSensor.mjSENS_CONTACT or int(sensor.dim[0]) != _PAD_CONTACT_DIM
+            or sensor.objid[0] != pad):
+        raise ValueError(f"sensor {name!r} must be a contact sensor on geom {side}_pad with "
+                         f'num="1" reduce="netforce" data="found force torque pos"')
+    return int(sensor.adr[0])
+
+
 class XenseSensor:
-    """The sim Xense sensor of one pad.
+    """The sim Xense sensor of one pad: :class:`XensePads` of that one side, with readings without the pad
+    axis.
 
     Args:
         model: compiled model with geoms ``{side}_pad`` (collision) and ``{side}_pad_surface`` (taxel plate),
@@ -158,144 +341,66 @@ class XenseSensor:
     """
 
     def __init__(self, model: mujoco.MjModel, side: str, config: XenseConfig | None = None) -> None:
-        self.model = model
         self.side = side
-        self.config = config or XenseConfig()
-        cfg = self.config
-        self.pad_geom = model.geom(f"{side}_pad").id
-        self.pad_body = model.geom_bodyid[self.pad_geom]
-        self.frame_site = model.site(f"{side}_pad_frame").id
-        sensor = model.sensor(f"{side}_tactile")
-        self._adr = int(sensor.adr[0])
-        self._ntaxel = cfg.rows * cfg.cols
-        if int(sensor.dim[0]) != 3 * self._ntaxel:
-            raise ValueError(
-                f"tactile sensor {side}_tactile has {sensor.dim[0] // 3} taxels, config expects "
-                f"{cfg.rows}×{cfg.cols}"
-            )
-        self._order = self._taxel_order(model, f"{side}_pad_surface")
-        self._filter = ElastomerFilter(cfg.rows, cfg.cols, cfg.spread_mm / cfg.pitch_mm)
-        self._elliptic = model.opt.cone == mujoco.mjtCone.mjCONE_ELLIPTIC
-        self._force6 = np.zeros(6)
-        self.reset(np.random.default_rng(0))
+        self._pads = XensePads(model, (side,), config)
+        self.pad_geom = int(self._pads.pad_geoms[0])
+        self.frame_site = int(self._pads.frame_sites[0])
+        self.taxel_xy_mm = self._pads.taxel_xy_mm[0]
 
-    # ------------------------------------------------------------------ setup
-    def _taxel_order(self, model: mujoco.MjModel, surface_geom: str) -> np.ndarray:
-        """Permutation from the mesh's vertex order to row-major (row along x, col along y) pad-frame order."""
-        cfg = self.config
-        data = mujoco.MjData(model)
-        mujoco.mj_kinematics(model, data)
-        gid = model.geom(surface_geom).id
-        mesh = model.geom_dataid[gid]
-        start, count = model.mesh_vertadr[mesh], model.mesh_vertnum[mesh]
-        verts = model.mesh_vert[start : start + count]
-        world = data.geom_xpos[gid] + verts @ data.geom_xmat[gid].reshape(3, 3).T
-        site_pos = data.site_xpos[self.frame_site]
-        site_mat = data.site_xmat[self.frame_site].reshape(3, 3)
-        local = (world - site_pos) @ site_mat
-        pitch = cfg.pitch_mm * 1e-3
-        row = np.rint(local[:, 0] / pitch + (cfg.rows - 1) / 2).astype(int)
-        col = np.rint(local[:, 1] / pitch + (cfg.cols - 1) / 2).astype(int)
-        flat = row * cfg.cols + col
-        if sorted(flat.tolist()) != list(range(cfg.rows * cfg.cols)) or np.abs(local[:, 2]).max() > 1e-4:
-            raise ValueError(f"taxel plate of {surface_geom} does not match a {cfg.rows}×{cfg.cols} grid "
-                             f"at {cfg.pitch_mm} mm pitch on the pad surface")
-        order = np.empty_like(flat)
-        order[flat] = np.arange(len(flat))
-        self.taxel_xy_mm = np.stack([local[order, 0], local[order, 1]], -1).reshape(cfg.rows, cfg.cols, 2) * 1e3
-        return order
+    @property
+    def config(self) -> XenseConfig:
+        return self._pads.config
+
+    @config.setter
+    def config(self, value: XenseConfig) -> None:
+        self._pads.config = value
 
     def reset(self, rng: np.random.Generator) -> None:
         """Draw this episode's imperfections (gain, bias, dead taxels) and clear the latency buffer."""
-        cfg = self.config
-        self._rng = rng
-        self._gain = 1.0 + cfg.gain_std * rng.standard_normal()
-        self._bias = cfg.bias_std_mm * rng.standard_normal(3)
-        self._alive = (rng.random((cfg.rows, cfg.cols)) >= cfg.dead_taxel_fraction)[..., None]
-        self._history: deque[XenseReading] = deque(maxlen=cfg.latency_frames + 1)
+        self._pads.reset(rng)
 
-    # ---------------------------------------------------------------- reading
     def pad_wrench(self, data: mujoco.MjData) -> np.ndarray:
         """Total force and moment (6,) [N, N·m] that touching objects exert on the pad, pad frame, about its centre."""
-        if data.ncon == 0:
-            return np.zeros(6)
-        contacts = data.contact
-        geom = contacts.geom
-        on_pad = np.flatnonzero((geom[:, 0] == self.pad_geom) | (geom[:, 1] == self.pad_geom))
-        on_pad = on_pad[contacts.efc_address[on_pad] >= 0]  # skip excluded / inactive contacts
-        if on_pad.size == 0:
-            return np.zeros(6)
-        local = self._contact_frame_forces(data, on_pad)
-        frames = contacts.frame[on_pad].reshape(-1, 3, 3)  # rows: normal, tangent1, tangent2 (world)
-        world = np.einsum("nij,ni->nj", frames, local)
-        # The contact normal points from geom1 to geom2 and the force acts on geom2 along +normal.
-        world *= np.where(geom[on_pad, 0] == self.pad_geom, -1.0, 1.0)[:, None]
-        frame_pos = data.site_xpos[self.frame_site]
-        frame_mat = data.site_xmat[self.frame_site].reshape(3, 3)
-        force = world.sum(axis=0)
-        lever = contacts.pos[on_pad] - frame_pos
-        # r × F written out: np.cross costs more than the whole rest of this function on a few contacts.
-        moment = np.array([
-            (lever[:, 1] * world[:, 2] - lever[:, 2] * world[:, 1]).sum(),
-            (lever[:, 2] * world[:, 0] - lever[:, 0] * world[:, 2]).sum(),
-            (lever[:, 0] * world[:, 1] - lever[:, 1] * world[:, 0]).sum(),
-        ])
-        return np.concatenate([frame_mat.T @ force, frame_mat.T @ moment])
-
-    def _contact_frame_forces(self, data: mujoco.MjData, contact_ids: np.ndarray) -> np.ndarray:
-        """Normal and two tangential forces (n, 3) [N] of the given contacts, in their contact frames."""
-        out = np.zeros((len(contact_ids), 3))
-        if self._elliptic:
-            # With elliptic cones efc_force holds the contact-frame forces directly: normal first.
-            adr = data.contact.efc_address[contact_ids]
-            dim = data.contact.dim[contact_ids]
-            out[:, 0] = data.efc_force[adr]
-            has_friction = dim >= 3
-            out[has_friction, 1] = data.efc_force[adr[has_friction] + 1]
-            out[has_friction, 2] = data.efc_force[adr[has_friction] + 2]
-            return out
-        for row, c in enumerate(contact_ids):
-            mujoco.mj_contactForce(self.model, data, int(c), self._force6)
-            out[row] = self._force6[:3]
-        return out
+        return self._pads.pad_wrenches(data)[0]
 
     def raw_depth_mm(self, data: mujoco.MjData) -> np.ndarray:
         """MuJoCo's raw penetration depth (rows, cols) [mm], clipped at the gel thickness."""
-        cfg = self.config
-        depth = data.sensordata[self._adr : self._adr + self._ntaxel][self._order]
-        return np.minimum(depth.reshape(cfg.rows, cfg.cols) * 1e3, cfg.gel_thickness_mm)
+        return self._pads.raw_depth_mm(data)[0]
 
     def measure(self, data: mujoco.MjData) -> XenseReading:
         """The ideal (noise-free, latency-free) reading of the current simulation state."""
-        cfg = self.config
-        depth = self.raw_depth_mm(data)
-        wrench = self.pad_wrench(data)
-        if not depth.any():
-            return XenseReading.zeros(cfg.rows, cfg.cols)
-        dz = np.clip(self._filter(depth), 0.0, cfg.gel_thickness_mm)
-        bulge = -cfg.poisson_ratio * cfg.gel_thickness_mm * _central_gradient(dz, cfg.pitch_mm)
-        weights = dz / dz.sum()
-        normal_force = max(wrench[2], 0.0)
-        force = np.concatenate(
-            [weights[..., None] * wrench[None, None, :2], (weights * normal_force)[..., None]], axis=-1
-        )
-        shear = np.clip(force[..., :2] / cfg.taxel_shear_stiffness, -cfg.gel_thickness_mm, cfg.gel_thickness_mm)
-        deformation = np.concatenate([shear + bulge, dz[..., None]], axis=-1)
-        return XenseReading(deformation, force, wrench)
+        return self._pads.measure(data).pad(0)
 
     def read(self, data: mujoco.MjData) -> XenseReading:
         """The reading the sensor reports now: :meth:`measure` with imperfections and latency applied."""
-        cfg = self.config
-        ideal = self.measure(data)
-        self._history.append(ideal)
-        reading = self._history[0]
-        if not (cfg.noise_std_mm or cfg.gain_std or cfg.bias_std_mm or cfg.dead_taxel_fraction):
-            return reading
-        deformation = self._gain * reading.deformation + self._bias
-        if cfg.noise_std_mm:
-            deformation = deformation + cfg.noise_std_mm * self._rng.standard_normal(deformation.shape)
-        deformation = deformation * self._alive
-        return XenseReading(deformation, reading.force * self._alive, reading.resultant)
+        return self._pads.read(data).pad(0)
+
+
+def _taxel_order(model: mujoco.MjModel, surface_geom: str, frame_site: int,
+                 cfg: XenseConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Permutation (rows·cols,) from the plate mesh's vertex order to row-major (row along x, col along y)
+    pad-frame order, and the taxel centres (rows, cols, 2) [mm] in the pad frame."""
+    data = mujoco.MjData(model)
+    mujoco.mj_kinematics(model, data)
+    gid = model.geom(surface_geom).id
+    mesh = model.geom_dataid[gid]
+    start, count = model.mesh_vertadr[mesh], model.mesh_vertnum[mesh]
+    verts = model.mesh_vert[start : start + count]
+    world = data.geom_xpos[gid] + verts @ data.geom_xmat[gid].reshape(3, 3).T
+    site_pos = data.site_xpos[frame_site]
+    site_mat = data.site_xmat[frame_site].reshape(3, 3)
+    local = (world - site_pos) @ site_mat
+    pitch = cfg.pitch_mm * 1e-3
+    row = np.rint(local[:, 0] / pitch + (cfg.rows - 1) / 2).astype(int)
+    col = np.rint(local[:, 1] / pitch + (cfg.cols - 1) / 2).astype(int)
+    flat = row * cfg.cols + col
+    if sorted(flat.tolist()) != list(range(cfg.rows * cfg.cols)) or np.abs(local[:, 2]).max() > 1e-4:
+        raise ValueError(f"taxel plate of {surface_geom} does not match a {cfg.rows}×{cfg.cols} grid "
+                         f"at {cfg.pitch_mm} mm pitch on the pad surface")
+    order = np.empty_like(flat)
+    order[flat] = np.arange(len(flat))
+    taxel_xy_mm = np.stack([local[order, 0], local[order, 1]], -1).reshape(cfg.rows, cfg.cols, 2) * 1e3
+    return order, taxel_xy_mm
 
 
 def in_contact(tactile: np.ndarray, threshold_mm: float = XenseConfig.contact_threshold_mm,
