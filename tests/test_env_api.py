@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import gymnasium as gym
+import mujoco
 import numpy as np
 import pytest
 
@@ -15,6 +16,7 @@ from vtwam_gym.env import (
     TACTILE_SHAPE,
     VIOLATION_PENALTY_PER_EPISODE,
 )
+from vtwam_gym.scene import ContactPair
 
 TASKS = list(vtwam_gym.TASKS)
 
@@ -204,3 +206,35 @@ def test_sb3_env_checker(env):
     from stable_baselines3.common.env_checker import check_env
 
     check_env(env.unwrapped, warn=True)
+
+
+def _reference_normal_forces(model, data, geoms_a, geoms_b) -> list[float]:
+    """Normal forces of the active a–b contacts, from mj_contactForce contact by contact."""
+    forces, f6 = [], np.zeros(6)
+    for c in range(data.ncon):
+        g1, g2 = data.contact.geom[c]
+        between = (g1 in geoms_a and g2 in geoms_b) or (g2 in geoms_a and g1 in geoms_b)
+        if between and data.contact.efc_address[c] >= 0:
+            mujoco.mj_contactForce(model, data, c, f6)
+            forces.append(f6[0])
+    return forces
+
+
+def test_contact_pair_reads_mujocos_contacts_once_per_step():
+    env = gym.make("VTWAM/InsertPlug-v0", camera=False).unwrapped
+    obs, _ = env.reset(seed=0)
+    expert = env.make_expert()
+    pair = env._plug_on_socket
+    touching = 0
+    for _ in range(120):
+        obs, *_ = env.step(expert(obs))
+        found = env.contacts(pair)
+        assert env.contacts(pair) is found  # read once per control step
+        reference = _reference_normal_forces(env.model, env.data, env._plug_geoms, env._socket_geoms)
+        np.testing.assert_allclose(np.sort(found.normal_forces), np.sort(reference), atol=1e-12)
+        assert found.positions.shape == (len(reference), 3)
+        touching += len(found) > 0
+    assert touching > 10  # the expert does touch the socket
+    with pytest.raises(ValueError, match="overlap"):
+        ContactPair(env.model, env._plug_geoms, env._plug_geoms[:1])
+    env.close()

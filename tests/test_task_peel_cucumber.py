@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 import vtwam_gym
+from vtwam_gym.scene import PairContacts
 from vtwam_gym.tasks import peel_cucumber
 from vtwam_gym.tasks.peel_cucumber import DEPTH_BAND, FLESH_RGBA, JAM_FORCE, N_CELLS, PeelCucumberEnv
 
@@ -22,7 +23,8 @@ def env():
 
 def _blade_at(env: PeelCucumberEnv, monkeypatch, pos: np.ndarray, depth: float) -> None:
     """Run the env's progress update as if the blade touched the skin at ``pos`` with penetration ``depth``."""
-    monkeypatch.setattr(env, "_blade_contacts", lambda: [(pos, 4.0, depth)])
+    contact = PairContacts(np.array([pos]), np.array([4.0]), np.array([depth]))
+    monkeypatch.setattr(env, "_blade_contacts", lambda: contact)
     env.update_progress()
     monkeypatch.undo()
 

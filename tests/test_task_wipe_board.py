@@ -10,6 +10,7 @@ import pytest
 import vtwam_gym
 from vtwam_gym.env import DOWN
 from vtwam_gym.experts import action_toward
+from vtwam_gym.scene import PairContacts
 from vtwam_gym.tasks import wipe_board
 from vtwam_gym.tasks.wipe_board import N_U, N_V, WIPE_FORCE_BAND, WIPE_RADIUS, WipeBoardEnv
 
@@ -24,7 +25,8 @@ def env():
 
 def _wipe_with(env: WipeBoardEnv, monkeypatch, contacts: list) -> None:
     """Run the env's progress update as if the eraser touched the board at ``contacts`` [(pos, force)]."""
-    contacts = [(pos, force, 0.001) for pos, force in contacts]
+    contacts = PairContacts(np.array([pos for pos, _ in contacts]).reshape(-1, 3),
+                            np.array([force for _, force in contacts]), np.full(len(contacts), 0.001))
     monkeypatch.setattr(env, "_felt_board_contacts", lambda: contacts)
     env.update_progress()
     monkeypatch.undo()

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from vtwam_gym.env import CONTACT_BONUS_PER_EPISODE, SUCCESS_BONUS
+from vtwam_gym.scene import PairContacts
 from vtwam_gym.tasks import wipe_vase
 from vtwam_gym.tasks.wipe_vase import HEAD_OFFSET, HEAD_RADIUS, MIN_WIPE_FORCE, WIPE_RADIUS, WipeVaseEnv
 
@@ -26,7 +27,8 @@ def _cells_world(env: WipeVaseEnv) -> np.ndarray:
 
 def _wipe_with(env: WipeVaseEnv, monkeypatch, contacts: list) -> None:
     """Run the env's progress update as if the sponge touched the vase at ``contacts`` [(pos, force)]."""
-    contacts = [(np.asarray(pos), force, 0.001) for pos, force in contacts]
+    contacts = PairContacts(np.array([pos for pos, _ in contacts]).reshape(-1, 3),
+                            np.array([force for _, force in contacts]), np.full(len(contacts), 0.001))
     monkeypatch.setattr(env, "_head_vase_contacts", lambda: contacts)
     env.update_progress()
     monkeypatch.undo()

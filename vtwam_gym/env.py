@@ -40,6 +40,7 @@ from vtwam_gym.robot import (  # noqa: E402
     RobotConfig,
     build_robot_spec,
 )
+from vtwam_gym.scene import ContactPair, PairContacts  # noqa: E402
 from vtwam_gym.sensors.xense import XenseConfig, XensePads, XenseReading, in_contact  # noqa: E402
 from vtwam_gym.viz import compose_view  # noqa: E402
 
@@ -163,6 +164,8 @@ class VTWAMEnv(gym.Env):
         self._tactile = np.zeros(TACTILE_SHAPE, np.float32)
         self._last_obs: dict[str, np.ndarray] | None = None
         self._unstable = False
+        self._contacts_now: dict[ContactPair, PairContacts] = {}
+        self._tool_reach = 0.0  # |tool origin − TCP| in the grasp [m], set at reset
 
     # ------------------------------------------------------------ task hooks
     def build_scene(self, spec: mujoco.MjSpec) -> None:
@@ -223,6 +226,14 @@ class VTWAMEnv(gym.Env):
         """Privileged: total normal force [N] between the tool and the task object (for plots and labels)."""
         return 0.0
 
+    def contacts(self, pair: ContactPair) -> PairContacts:
+        """The active contacts of ``pair`` in the current physics state.  Progress, reward and info all ask for
+        them; they are extracted once per control step."""
+        found = self._contacts_now.get(pair)
+        if found is None:
+            found = self._contacts_now[pair] = pair.read(self.data)
+        return found
+
     # ------------------------------------------------------------- gym API
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
@@ -233,6 +244,7 @@ class VTWAMEnv(gym.Env):
         rng = self.np_random
         self._restore_model()
         mujoco.mj_resetData(self.model, self.data)
+        self._contacts_now.clear()
         self.step_count = 0
         self.episode_count += 1
         self._unstable = False
@@ -241,6 +253,7 @@ class VTWAMEnv(gym.Env):
         self.plan = draw_plan(self.disturbances, rng) if disturbance else DisturbancePlan()
         self._apply_episode_disturbances()
         self._place_robot_and_tool(rng)
+        self._tool_reach = float(np.linalg.norm(self.tool_grasp_pose()[0]))  # the grasp is fixed per episode
         self.xense.reset(rng)
         if self.plan.sensor_noise_mm > 0:
             self._set_sensor_noise(self.plan.sensor_noise_mm)
@@ -318,6 +331,7 @@ class VTWAMEnv(gym.Env):
         mujoco.mj_step(model, data, self.n_substeps - 1)
         model.opt.disableflags &= ~int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
         mujoco.mj_step(model, data)
+        self._contacts_now.clear()
         finite = np.isfinite(data.qpos).all() and np.isfinite(data.qvel).all()
         if self._instability_warnings() > bad_before or not finite:
             self._unstable = True
@@ -334,6 +348,7 @@ class VTWAMEnv(gym.Env):
         mujoco.mj_step(model, data, max(1, int(seconds / model.opt.timestep)))
         model.opt.disableflags &= ~int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
         mujoco.mj_step(model, data)
+        self._contacts_now.clear()
         self.controller.reset(data.qpos[self._arm_qadr])
         self.controller.rest_qpos = self._home_q.copy()
         self.controller.q_target = data.ctrl[:7].copy()
@@ -406,12 +421,9 @@ class VTWAMEnv(gym.Env):
 
     def tool_dropped(self) -> bool:
         """Whether the tool has left the grasp (more than 4 cm from the TCP)."""
-        distance = np.linalg.norm(self.data.xpos[self._tool] - self.data.site_xpos[self._tcp])
-        return bool(distance > 0.04 + self._tool_reach)
-
-    @property
-    def _tool_reach(self) -> float:
-        return float(np.linalg.norm(self.tool_grasp_pose()[0]))
+        offset = self.data.xpos[self._tool] - self.data.site_xpos[self._tcp]
+        limit = 0.04 + self._tool_reach
+        return bool(float(offset @ offset) > limit * limit)
 
     # ----------------------------------------------------------- disturbances
     def _snapshot_model(self) -> dict[str, np.ndarray]:
@@ -505,14 +517,20 @@ class CoverageCells:
 
     def mark_near(self, centres_world: np.ndarray, points, radius: float) -> None:
         """Mark every cell whose centre (N, 3) [m] lies within ``radius`` [m] of one of ``points`` (k, 3)."""
-        before = int(self.done.sum())
-        for point in points:
-            self.done |= np.linalg.norm(centres_world - np.asarray(point), axis=1) < radius
-        self.newly_done = int(self.done.sum()) - before
-        if self.done_rgba is None:
-            self.model.geom_rgba[self.markers[self.done], 3] = 0.0
-        else:
-            self.model.geom_rgba[self.markers[self.done]] = self.done_rgba
+        self.newly_done = 0
+        points = np.asarray(points, dtype=float).reshape(-1, 3)
+        if len(points) == 0:
+            return
+        offsets = centres_world[None, :, :] - points[:, None, :]  # (k, N, 3)
+        near = (np.einsum("knd,knd->kn", offsets, offsets) < radius * radius).any(axis=0)
+        new = near & ~self.done
+        self.newly_done = int(np.count_nonzero(new))
+        if self.newly_done:
+            self.done |= new
+            if self.done_rgba is None:
+                self.model.geom_rgba[self.markers[new], 3] = 0.0
+            else:
+                self.model.geom_rgba[self.markers[new]] = self.done_rgba
 
     @property
     def fraction(self) -> float:

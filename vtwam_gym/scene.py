@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import mujoco
 import numpy as np
 
@@ -91,21 +93,69 @@ def set_geom_size(model: mujoco.MjModel, geom_id: int, size) -> None:
     model.geom_rbound[geom_id] = float(rbound)
 
 
-def pair_contacts(model: mujoco.MjModel, data: mujoco.MjData, geom_a: int, geom_b: int) -> list:
-    """``(world position (3,) [m], normal force [N], penetration [m])`` of each active contact between geoms
-    ``geom_a`` and ``geom_b``; the penetration is ``−dist``, the overlap that MuJoCo's soft contact allows."""
-    if data.ncon == 0:
-        return []
-    geoms = data.contact.geom
-    hits = np.flatnonzero(
-        ((geoms[:, 0] == geom_a) & (geoms[:, 1] == geom_b)) | ((geoms[:, 1] == geom_a) & (geoms[:, 0] == geom_b))
-    )
-    out = []
-    for c in hits:
-        adr = data.contact.efc_address[c]
-        if adr >= 0:  # with elliptic cones the first efc row of a contact is its normal force
-            out.append((data.contact.pos[c].copy(), float(data.efc_force[adr]), float(-data.contact.dist[c])))
-    return out
+@dataclass(frozen=True)
+class PairContacts:
+    """The active contacts between two geom sets in one physics state.
+
+    Attributes:
+        positions: (n, 3) contact points [m], world frame.
+        normal_forces: (n,) normal contact forces [N].
+        penetrations: (n,) overlaps [m] (``−dist``, what MuJoCo's soft contact allows).
+    """
+
+    positions: np.ndarray
+    normal_forces: np.ndarray
+    penetrations: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.normal_forces)
+
+    @property
+    def normal_force(self) -> float:
+        """Total normal force [N] (0 without contact)."""
+        return float(self.normal_forces.sum())
+
+
+_NO_CONTACTS = PairContacts(np.zeros((0, 3)), np.zeros(0), np.zeros(0))
+
+
+class ContactPair:
+    """Selects the contacts between two disjoint geom sets ``geoms_a`` and ``geoms_b`` (ids) from
+    ``mjData.contact``: one table lookup per contact instead of set tests, because tasks read them every step
+    (through :meth:`vtwam_gym.env.VTWAMEnv.contacts`, which reads each pair once per control step)."""
+
+    def __init__(self, model: mujoco.MjModel, geoms_a, geoms_b) -> None:
+        geoms_a, geoms_b = np.atleast_1d(geoms_a).astype(int), np.atleast_1d(geoms_b).astype(int)
+        if np.intersect1d(geoms_a, geoms_b).size:
+            raise ValueError(f"ContactPair: geom sets overlap: {np.intersect1d(geoms_a, geoms_b).tolist()}")
+        self.model = model
+        self._side = np.zeros(model.ngeom, np.int8)  # bit 1: in set a, bit 2: in set b
+        self._side[geoms_a] = 1
+        self._side[geoms_b] = 2
+        # With elliptic cones the first efc row of a contact is its normal force; otherwise ask MuJoCo.
+        self._elliptic = model.opt.cone == mujoco.mjtCone.mjCONE_ELLIPTIC
+        self._force6 = np.zeros(6)
+
+    def read(self, data: mujoco.MjData) -> PairContacts:
+        """The active contacts (excluded / inactive ones skipped) between the two sets now."""
+        if data.ncon == 0:
+            return _NO_CONTACTS
+        contacts = data.contact
+        side = self._side[contacts.geom]
+        hits = np.flatnonzero((side[:, 0] | side[:, 1]) == 3)
+        if hits.size == 0:
+            return _NO_CONTACTS
+        adr = contacts.efc_address[hits]
+        if adr.min() < 0:
+            hits, adr = hits[adr >= 0], adr[adr >= 0]
+        if self._elliptic:
+            normal = data.efc_force[adr]
+        else:
+            normal = np.empty(len(hits))
+            for row, c in enumerate(hits):
+                mujoco.mj_contactForce(self.model, data, int(c), self._force6)
+                normal[row] = self._force6[0]
+        return PairContacts(contacts.pos[hits], normal, -contacts.dist[hits])
 
 
 def mocap_pose(data: mujoco.MjData, mocap_id: int) -> tuple[np.ndarray, np.ndarray]:

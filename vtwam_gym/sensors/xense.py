@@ -410,5 +410,5 @@ def in_contact(tactile: np.ndarray, threshold_mm: float = XenseConfig.contact_th
     Contact = at least ``min_taxels`` taxels of one pad with ``dz`` above ``threshold_mm``.  The same rule
     labels contact phases for AVTAG.
     """
-    dz = tactile[[2, 5]]
-    return bool(((dz > threshold_mm).sum(axis=(1, 2)) >= min_taxels).any())
+    touching = tactile[2::3] > threshold_mm  # dz of each pad (a view, no copy)
+    return bool((np.count_nonzero(touching.reshape(len(touching), -1), axis=1) >= min_taxels).any())

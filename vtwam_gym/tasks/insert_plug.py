@@ -44,7 +44,7 @@ import numpy as np
 from vtwam_gym.disturbances import DisturbanceSet, PushSpec, ShiftSpec
 from vtwam_gym.env import VTWAMEnv
 from vtwam_gym.experts import InsertionExpert, InsertionGeometry
-from vtwam_gym.scene import add_free_tool, add_geom, add_mocap_body, add_scene_camera
+from vtwam_gym.scene import ContactPair, add_free_tool, add_geom, add_mocap_body, add_scene_camera
 
 # The plug body: a flat box between the pads (half sizes along world x, the closing direction y, the approach
 # axis).  Its face contact resists turning about the pad normal far better than a round handle's line contact,
@@ -108,6 +108,7 @@ class InsertPlugEnv(VTWAMEnv):
         self.data.mocap_pos[self._socket_mocap] = planned + self.socket_offset
         self._socket_geoms = np.array([self.model.geom(n).id for n in SOCKET_GEOMS])
         self._plug_geoms = np.array([self.model.geom(n).id for n in ("plug_handle", "plug_pin")])
+        self._plug_on_socket = ContactPair(self.model, self._plug_geoms, self._socket_geoms)
         self._potential = None
         self._seated = False
 
@@ -136,7 +137,7 @@ class InsertPlugEnv(VTWAMEnv):
         return 1.0 if self._seated else 0.0
 
     def contact_force(self) -> float:
-        return normal_force_between(self.model, self.data, self._plug_geoms, self._socket_geoms)
+        return self.contacts(self._plug_on_socket).normal_force
 
     def reward(self) -> float:
         force = self.contact_force()
@@ -179,15 +180,3 @@ def _add_socket_geoms(body, hole_half, depth: float, half_width: float, rgba, pr
     add_geom(body, f"{prefix}_floor", type="box", size=[half_width, half_width, 0.005], pos=[0, 0, -depth - 0.005],
              rgba=[0.2, 0.2, 0.22, 1], **material)
 
-
-def normal_force_between(model: mujoco.MjModel, data: mujoco.MjData, geoms_a: np.ndarray,
-                          geoms_b: np.ndarray) -> float:
-    """Total normal contact force [N] between any geom of ``geoms_a`` and any of ``geoms_b``."""
-    if data.ncon == 0:
-        return 0.0
-    g = data.contact.geom
-    hits = np.flatnonzero((np.isin(g[:, 0], geoms_a) & np.isin(g[:, 1], geoms_b))
-                          | (np.isin(g[:, 1], geoms_a) & np.isin(g[:, 0], geoms_b)))
-    adr = data.contact.efc_address[hits]
-    adr = adr[adr >= 0]
-    return float(data.efc_force[adr].sum()) if adr.size else 0.0

@@ -44,8 +44,8 @@ import numpy as np
 from vtwam_gym.disturbances import DisturbanceSet, PushSpec, ShiftSpec
 from vtwam_gym.env import VTWAMEnv
 from vtwam_gym.experts import InsertionExpert, InsertionGeometry
-from vtwam_gym.scene import add_free_tool, add_geom, add_mocap_body, add_scene_camera
-from vtwam_gym.tasks.insert_plug import RIGID_PLASTIC, normal_force_between
+from vtwam_gym.scene import ContactPair, add_free_tool, add_geom, add_mocap_body, add_scene_camera
+from vtwam_gym.tasks.insert_plug import RIGID_PLASTIC
 
 TUBE_RADIUS = 0.004  # [m]
 TUBE_TOP, TUBE_TIP = -0.025, 0.075  # tube extent along the approach axis, from the TCP [m]
@@ -106,6 +106,7 @@ class InsertTubeEnv(VTWAMEnv):
         m.geom_pos[marker, 1] = _hole_y(self.target_hole)
         self._rack_geoms = np.array([m.geom(n).id for n in RACK_GEOMS])
         self._tube_geoms = np.array([m.geom("tube").id])
+        self._tube_on_rack = ContactPair(m, self._tube_geoms, self._rack_geoms)
         self._potential = None
         self._seated = False
 
@@ -144,7 +145,7 @@ class InsertTubeEnv(VTWAMEnv):
         return 1.0 if self._seated else 0.0
 
     def contact_force(self) -> float:
-        return normal_force_between(self.model, self.data, self._tube_geoms, self._rack_geoms)
+        return self.contacts(self._tube_on_rack).normal_force
 
     def reward(self) -> float:
         force = self.contact_force()

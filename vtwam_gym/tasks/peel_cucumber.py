@@ -50,13 +50,14 @@ from vtwam_gym.disturbances import DisturbanceSet, PushSpec, ShiftSpec
 from vtwam_gym.env import DOWN, CoverageCells, SurfaceTaskEnv
 from vtwam_gym.experts import TaskExpert, action_toward, axial_load, resample_path, shear_load
 from vtwam_gym.scene import (
+    ContactPair,
+    PairContacts,
     add_free_tool,
     add_geom,
     add_mocap_body,
     add_scene_camera,
     add_stand_post,
     mocap_pose,
-    pair_contacts,
     set_geom_size,
 )
 
@@ -146,6 +147,7 @@ class PeelCucumberEnv(SurfaceTaskEnv):
         self.yaw = float(yaw)
         self._cucumber = m.geom("cucumber").id
         self._blade = m.geom("blade").id
+        self._blade_on_cucumber = ContactPair(m, self._blade, self._cucumber)
         set_geom_size(m, self._cucumber, [radius, NOMINAL["half_length"]])
         m.geom_pos[self._cucumber] = [0.0, 0.0, radius]
         self._skin = np.array([m.geom(f"skin{i}").id for i in range(N_CELLS)])
@@ -168,18 +170,18 @@ class PeelCucumberEnv(SurfaceTaskEnv):
         return pos + self.cells_local @ mat.T
 
     # ------------------------------------------------------------- progress
-    def _blade_contacts(self) -> list:
-        return pair_contacts(self.model, self.data, self._blade, self._cucumber)
+    def _blade_contacts(self) -> PairContacts:
+        return self.contacts(self._blade_on_cucumber)
 
     def contact_force(self) -> float:
-        return sum(c[1] for c in self._blade_contacts())
+        return self._blade_contacts().normal_force
 
     def update_progress(self) -> None:
         contacts = self._blade_contacts()
-        self.depth = max((c[2] for c in contacts), default=0.0)
+        self.depth = float(contacts.penetrations.max(initial=0.0))
         self.jammed = self.depth > DEPTH_BAND[1]
-        in_band = bool(contacts) and DEPTH_BAND[0] <= self.depth <= DEPTH_BAND[1]
-        self.cells.mark_near(self.cells_world(), [c[0] for c in contacts] if in_band else [], PEEL_RADIUS)
+        in_band = len(contacts) > 0 and DEPTH_BAND[0] <= self.depth <= DEPTH_BAND[1]
+        self.cells.mark_near(self.cells_world(), contacts.positions if in_band else [], PEEL_RADIUS)
         self._apply_jam()
 
     def _apply_jam(self) -> None:

@@ -50,7 +50,7 @@ import numpy as np
 from vtwam_gym.disturbances import DisturbanceSet, PushSpec, ShiftSpec
 from vtwam_gym.env import DOWN, VTWAMEnv
 from vtwam_gym.experts import TaskExpert, action_toward, axial_load
-from vtwam_gym.scene import add_free_tool, add_geom, add_mocap_body, add_scene_camera
+from vtwam_gym.scene import ContactPair, add_free_tool, add_geom, add_mocap_body, add_scene_camera
 
 # Card: a thin plastic key card standing on edge between the pads [m].
 CARD_WIDTH = 0.030  # along the slot (tool x)
@@ -122,6 +122,7 @@ class SwipeCardEnv(VTWAMEnv):
         self.data.mocap_quat[self._reader_mocap] = [math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]
         self._card = self.model.geom("card").id
         self._reader_geoms = np.array([self.model.geom(n).id for n in ("wall_left", "wall_right", "slot_floor")])
+        self._card_on_reader = ContactPair(self.model, self._card, self._reader_geoms)
         self.swiped = np.zeros(N_BINS, bool)
         self._new_bins = 0
         self._in_slot = False
@@ -164,20 +165,8 @@ class SwipeCardEnv(VTWAMEnv):
     def score(self) -> float:
         return 1.0 if self.swiped.all() else 0.0
 
-    def _card_reader_contacts(self) -> float:
-        data = self.data
-        if data.ncon == 0:
-            return 0.0
-        geoms = data.contact.geom
-        hits = np.flatnonzero(
-            ((geoms[:, 0] == self._card) & np.isin(geoms[:, 1], self._reader_geoms))
-            | ((geoms[:, 1] == self._card) & np.isin(geoms[:, 0], self._reader_geoms))
-        )
-        adr = data.contact.efc_address[hits]
-        return float(data.efc_force[adr[adr >= 0]].sum())
-
     def contact_force(self) -> float:
-        return self._card_reader_contacts()
+        return self.contacts(self._card_on_reader).normal_force
 
     def reward(self) -> float:
         force = self.contact_force()

@@ -43,13 +43,14 @@ from vtwam_gym.disturbances import DisturbanceSet, PushSpec, ShiftSpec
 from vtwam_gym.env import DOWN, CoverageCells, SurfaceTaskEnv
 from vtwam_gym.experts import TaskExpert, action_toward, axial_load, resample_path
 from vtwam_gym.scene import (
+    ContactPair,
+    PairContacts,
     add_free_tool,
     add_geom,
     add_mocap_body,
     add_scene_camera,
     add_stand_post,
     mocap_pose,
-    pair_contacts,
 )
 
 N_U, N_V = 6, 3  # cells per stroke, strokes
@@ -136,6 +137,7 @@ class WipeBoardEnv(SurfaceTaskEnv):
         self.cells = CoverageCells(m, self._ink)
         self._board = m.geom("board").id
         self._felt = m.geom("felt").id
+        self._felt_on_board = ContactPair(m, self._felt, self._board)
 
     def board_pose(self) -> tuple[np.ndarray, np.ndarray]:
         """Current board-frame origin (3,) [m] and rotation matrix (3, 3) in the world."""
@@ -147,17 +149,17 @@ class WipeBoardEnv(SurfaceTaskEnv):
         return pos + self.cells_local @ mat.T
 
     # ------------------------------------------------------------- progress
-    def _felt_board_contacts(self) -> list:
-        return pair_contacts(self.model, self.data, self._felt, self._board)
+    def _felt_board_contacts(self) -> PairContacts:
+        return self.contacts(self._felt_on_board)
 
     def contact_force(self) -> float:
-        return sum(c[1] for c in self._felt_board_contacts())
+        return self._felt_board_contacts().normal_force
 
     def update_progress(self) -> None:
         contacts = self._felt_board_contacts()
-        force = sum(c[1] for c in contacts)
-        in_band = bool(contacts) and WIPE_FORCE_BAND[0] <= force <= WIPE_FORCE_BAND[1]
-        self.cells.mark_near(self.cells_world(), [c[0] for c in contacts] if in_band else [], WIPE_RADIUS)
+        force = contacts.normal_force
+        in_band = len(contacts) > 0 and WIPE_FORCE_BAND[0] <= force <= WIPE_FORCE_BAND[1]
+        self.cells.mark_near(self.cells_world(), contacts.positions if in_band else [], WIPE_RADIUS)
 
     def reward(self) -> float:
         force = self.contact_force()

@@ -39,12 +39,13 @@ from vtwam_gym.disturbances import DisturbanceSet, ShiftSpec
 from vtwam_gym.env import DOWN, CoverageCells, SurfaceTaskEnv
 from vtwam_gym.experts import TaskExpert, action_toward, axial_load, resample_path
 from vtwam_gym.scene import (
+    ContactPair,
+    PairContacts,
     add_free_tool,
     add_geom,
     add_mocap_body,
     add_scene_camera,
     add_stand_post,
-    pair_contacts,
     set_geom_size,
 )
 
@@ -125,6 +126,7 @@ class WipeVaseEnv(SurfaceTaskEnv):
         self.cells = CoverageCells(m, [m.geom(f"dirt{i}").id for i in range(N_AZ * N_EL)])
         self._vase = vase
         self._head = m.geom("sponge_head").id
+        self._head_on_vase = ContactPair(m, self._head, self._vase)
 
     def _cell_centres(self, radius: float, half_height: float) -> np.ndarray:
         """Cell centres (N, 3) in the support frame, on the ellipsoid surface."""
@@ -140,16 +142,16 @@ class WipeVaseEnv(SurfaceTaskEnv):
         return np.array(pts)
 
     # ------------------------------------------------------------- progress
-    def _head_vase_contacts(self) -> list:
-        return pair_contacts(self.model, self.data, self._head, self._vase)
+    def _head_vase_contacts(self) -> PairContacts:
+        return self.contacts(self._head_on_vase)
 
     def contact_force(self) -> float:
-        return sum(c[1] for c in self._head_vase_contacts())
+        return self._head_vase_contacts().normal_force
 
     def update_progress(self) -> None:
         cells_world = self.cells_local + self.data.mocap_pos[self._support_mocap]
-        firm = [c[0] for c in self._head_vase_contacts() if c[1] >= MIN_WIPE_FORCE]
-        self.cells.mark_near(cells_world, firm, WIPE_RADIUS)
+        contacts = self._head_vase_contacts()
+        self.cells.mark_near(cells_world, contacts.positions[contacts.normal_forces >= MIN_WIPE_FORCE], WIPE_RADIUS)
 
     def reward(self) -> float:
         force = self.contact_force()
