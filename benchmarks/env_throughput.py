@@ -34,27 +34,28 @@ import vtwam_gym  # noqa: E402
 def _interleaved(env: gym.Env, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per-step seconds of ``env.step`` and of the floor, measured alternately step by step.
 
-    The floor is one control step's unavoidable work on the same model: ``n_substeps`` × ``mj_step`` on a
-    second ``MjData`` with the sensors switched off (the tactile sensor's evaluation is the environment's
-    work, not the floor's) plus one wrist render with the env's own renderer (one GL context per process,
-    as in the env).  Alternating the two at every step puts them under the same machine load, so their
-    ratio holds on a shared, noisy machine.
+    The floor is one control step's unavoidable work on the same model and state: ``n_substeps`` × ``mj_step``
+    from the state the environment stepped from, with the controls it applied and the sensors switched off (the
+    tactile sensor's evaluation is the environment's work, not the floor's), plus one wrist render with the
+    env's own renderer (one GL context per process, as in the env).  Alternating the two at every step puts
+    them under the same machine load, so their ratio holds on a shared, noisy machine.
     """
     u = env.unwrapped
     env.reset(seed=0)
     u.render_wrist()
     renderer = u._renderer
     floor_data = mujoco.MjData(u.model)
-    floor_data.qpos[:] = u.data.qpos
-    floor_data.mocap_pos[:] = u.data.mocap_pos
-    floor_data.ctrl[:] = u.data.ctrl
-    mujoco.mj_forward(u.model, floor_data)
     sensors_off = int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
     env_s, floor_s = [], []
     for action in actions:
+        mujoco.mj_copyData(floor_data, u.model, u.data)  # the state this step starts from (not timed)
         start = time.perf_counter()
         _, _, terminated, truncated, _ = env.step(action)
         middle = time.perf_counter()
+        floor_data.ctrl[:] = u.data.ctrl  # the joint targets the env's controller computed this step
+        floor_data.mocap_pos[:] = u.data.mocap_pos  # and any disturbance of the scene
+        floor_data.xfrc_applied[:] = u.data.xfrc_applied
+        restart = time.perf_counter()
         u.model.opt.disableflags |= sensors_off
         mujoco.mj_step(u.model, floor_data, u.n_substeps)
         u.model.opt.disableflags &= ~sensors_off
@@ -63,7 +64,7 @@ def _interleaved(env: gym.Env, actions: np.ndarray) -> tuple[np.ndarray, np.ndar
         renderer.render()
         end = time.perf_counter()
         env_s.append(middle - start)
-        floor_s.append(end - middle)
+        floor_s.append(end - restart)
         if terminated or truncated:
             env.reset()
     return np.array(env_s), np.array(floor_s)

@@ -9,6 +9,12 @@ from __future__ import annotations
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
+# Mesa's software rasteriser (llvmpipe, where there is no GPU) rasterises in the calling thread: a 128×128 frame
+# is too small to gain from llvmpipe's worker threads, whose hand-offs cost more than they save (camera
+# steps/s +10–17 % in benchmarks/env_throughput.py A/B runs), and one environment then uses one core, so
+# vector envs in several processes do not oversubscribe the machine.  Only read when the first GL context is
+# made; set LP_NUM_THREADS yourself to override.
+os.environ.setdefault("LP_NUM_THREADS", "0")
 
 import gymnasium as gym  # noqa: E402
 

@@ -411,4 +411,4 @@ def in_contact(tactile: np.ndarray, threshold_mm: float = XenseConfig.contact_th
     labels contact phases for AVTAG.
     """
     touching = tactile[2::3] > threshold_mm  # dz of each pad (a view, no copy)
-    return bool((np.count_nonzero(touching.reshape(len(touching), -1), axis=1) >= min_taxels).any())
+    return bool((touching.reshape(len(touching), -1).sum(axis=1) >= min_taxels).any())

@@ -127,7 +127,8 @@ class InsertPlugEnv(VTWAMEnv):
         return float(socket[2] - tip[2]), float(np.linalg.norm(lateral)), inside
 
     def update_progress(self) -> None:
-        depth, lateral, inside = self.insertion_state()
+        self._insertion = self.insertion_state()  # this control step's; task_info reports it too
+        depth, lateral, inside = self._insertion
         self._seated = inside and depth >= SEATED_FRACTION * SOCKET_DEPTH
         potential = float(np.clip(depth / SOCKET_DEPTH, 0.0, 1.0)) - min(1.0, lateral / 0.005)
         self._delta_potential = 0.0 if self._potential is None else potential - self._potential
@@ -145,7 +146,7 @@ class InsertPlugEnv(VTWAMEnv):
         return self._delta_potential + self.contact_shaping(gentle, self.force_violation(force, GENTLE_FORCE[1]))
 
     def task_info(self) -> dict:
-        depth, lateral, _ = self.insertion_state()
+        depth, lateral, _ = self._insertion
         return {"insertion_depth": depth, "lateral_error": lateral}
 
     def privileged_state(self) -> dict[str, np.ndarray]:

@@ -134,7 +134,8 @@ class InsertTubeEnv(VTWAMEnv):
         return float(hole[2] - tip[2]), float(np.linalg.norm(lateral)), inside
 
     def update_progress(self) -> None:
-        depth, lateral, inside = self.insertion_state()
+        self._insertion = self.insertion_state()  # this control step's; task_info reports it too
+        depth, lateral, inside = self._insertion
         self._seated = inside and depth >= SEATED_FRACTION * RACK_DEPTH
         self._in_hole = inside and depth > 0.0
         potential = float(np.clip(depth / RACK_DEPTH, 0.0, 1.0)) - min(1.0, lateral / 0.005)
@@ -155,7 +156,7 @@ class InsertTubeEnv(VTWAMEnv):
         return self._delta_potential + self.contact_shaping(gentle, violation)
 
     def task_info(self) -> dict:
-        depth, lateral, _ = self.insertion_state()
+        depth, lateral, _ = self._insertion
         tilt_deg = float(np.degrees(self.tube_tilt()))
         return {"insertion_depth": depth, "lateral_error": lateral, "tube_tilt_deg": tilt_deg}
 

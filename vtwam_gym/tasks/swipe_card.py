@@ -42,6 +42,7 @@ and contact-softness changes of the card and the reader, and tactile noise.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import mujoco
@@ -69,6 +70,15 @@ HIDDEN = {"lateral": 0.003, "along": 0.003, "top": 0.004, "yaw": math.radians(3.
 READ_BAND = 0.0015  # the stripe passes the read head only while the card's edge is this close to the floor
 N_BINS = 50  # swipe progress cells along the slot (2 mm each)
 
+
+
+@functools.lru_cache(maxsize=4)
+def _card_edge_points(n: int) -> np.ndarray:
+    """``n`` points (n, 3) along the card's entering edge in the card's frame [m] (read-only, shared)."""
+    u = np.linspace(-CARD_WIDTH / 2, CARD_WIDTH / 2, n)
+    points = np.stack([u, np.zeros(n), np.full(n, CARD_HEIGHT / 2)], axis=1)
+    points.flags.writeable = False
+    return points
 
 class SwipeCardEnv(VTWAMEnv):
     task_name = "SwipeCard"
@@ -140,9 +150,7 @@ class SwipeCardEnv(VTWAMEnv):
         d = self.data
         centre = d.geom_xpos[self._card]
         mat = d.geom_xmat[self._card].reshape(3, 3)
-        u = np.linspace(-CARD_WIDTH / 2, CARD_WIDTH / 2, n)
-        local = np.stack([u, np.zeros(n), np.full(n, CARD_HEIGHT / 2)], axis=1)
-        world = centre + local @ mat.T
+        world = centre + _card_edge_points(n) @ mat.T
         origin, rot = self.reader_pose()
         return (world - origin) @ rot
 
@@ -160,7 +168,7 @@ class SwipeCardEnv(VTWAMEnv):
 
     @property
     def progress(self) -> float:
-        return float(self.swiped.mean())
+        return np.count_nonzero(self.swiped) / len(self.swiped)
 
     def score(self) -> float:
         return 1.0 if self.swiped.all() else 0.0
