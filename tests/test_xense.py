@@ -227,6 +227,9 @@ def test_elastomer_gradients_are_central_differences_of_the_smoothed_field():
     np.testing.assert_allclose(d_row, central_difference_matrix(35, 0.8) @ smooth, atol=1e-12)
     np.testing.assert_allclose(d_col, smooth @ central_difference_matrix(20, 0.8).T, atol=1e-12)
     assert d_row[0, 12, 6] == pytest.approx((smooth[0, 13, 6] - smooth[0, 11, 6]) / 1.6)
+    _, bulge_row, bulge_col = ElastomerFilter(35, 20, 1.0, spacing=0.8, gradient_gain=-0.5).with_gradient(depth)
+    np.testing.assert_allclose(bulge_row, -0.5 * d_row, atol=1e-12)
+    np.testing.assert_allclose(bulge_col, -0.5 * d_col, atol=1e-12)
 
 
 def test_model_without_pad_contact_sensor_is_refused():

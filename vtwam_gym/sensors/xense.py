@@ -124,17 +124,21 @@ class ElastomerFilter:
         rows, cols: grid shape.
         spread_taxels: spread length ℓ in taxels.
         spacing: grid spacing (e.g. mm) of the gradients that :meth:`with_gradient` returns.
+        gradient_gain: factor on those gradients (the sensor uses −ν h: the bulge displacement itself).
     """
 
-    def __init__(self, rows: int, cols: int, spread_taxels: float, spacing: float = 1.0) -> None:
+    def __init__(self, rows: int, cols: int, spread_taxels: float, spacing: float = 1.0,
+                 gradient_gain: float = 1.0) -> None:
         self.basis_r, eig_r = _dirichlet_sine_basis(rows)
         self.basis_c, eig_c = _dirichlet_sine_basis(cols)
         self.filter = 1.0 / (1.0 + spread_taxels**2 * (eig_r[:, None] + eig_c[None, :]))
         self.shape = (rows, cols)
         # The central-difference gradients of u are linear in the spectrum too (D_r U_r S U_cᵀ and
         # U_r S (D_c U_c)ᵀ): stacking the synthesis matrices gives u and both gradients from one product.
-        self._synthesis_r = np.vstack([self.basis_r, central_difference_matrix(rows, spacing) @ self.basis_r])
-        self._synthesis_c = np.hstack([self.basis_c.T, (central_difference_matrix(cols, spacing) @ self.basis_c).T])
+        d_rows = gradient_gain * central_difference_matrix(rows, spacing)
+        d_cols = gradient_gain * central_difference_matrix(cols, spacing)
+        self._synthesis_r = np.vstack([self.basis_r, d_rows @ self.basis_r])
+        self._synthesis_c = np.hstack([self.basis_c.T, (d_cols @ self.basis_c).T])
 
     def __call__(self, field: np.ndarray) -> np.ndarray:
         """Smooth ``field`` (..., rows, cols) over its last two axes; returns the same shape."""
@@ -143,7 +147,8 @@ class ElastomerFilter:
 
     def with_gradient(self, field: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The smoothed field ``u`` and its central-difference gradients ``∂u/∂row``, ``∂u/∂col`` (per
-        ``spacing``, zero beyond the border), each (..., rows, cols) (views of one stacked product)."""
+        ``spacing``, zero beyond the border, times ``gradient_gain``), each (..., rows, cols) (views of one
+        stacked product)."""
         rows, cols = self.shape
         spectrum = self.filter * (self.basis_r.T @ field @ self.basis_c)
         fields = self._synthesis_r @ spectrum @ self._synthesis_c  # (..., 2·rows, 2·cols)
@@ -216,7 +221,9 @@ class XensePads:
         self._depth_index = np.concatenate(depth_index)
         self._contact_index = np.stack(contact_index)  # (P, 10) into sensordata
         self.taxel_xy_mm = np.stack(xy)  # (P, rows, cols, 2), taxel centres in each pad's frame
-        self._filter = ElastomerFilter(cfg.rows, cfg.cols, cfg.spread_mm / cfg.pitch_mm, spacing=cfg.pitch_mm)
+        # The filter's gradients come out as the bulge displacement −ν h ∇dz [mm].
+        self._filter = ElastomerFilter(cfg.rows, cfg.cols, cfg.spread_mm / cfg.pitch_mm, spacing=cfg.pitch_mm,
+                                       gradient_gain=-cfg.poisson_ratio * cfg.gel_thickness_mm)
         self.reset(np.random.default_rng(0))
 
     @property
@@ -275,24 +282,24 @@ class XensePads:
         wrench = self.pad_wrenches(data)
         wrench[~indented] = 0.0
         thickness = cfg.gel_thickness_mm
-        smooth, ddx, ddy = self._filter.with_gradient(depth)
-        dz = np.minimum(np.maximum(smooth, 0.0), thickness)  # a no-op up to rounding (see ElastomerFilter)
-        # Traction: each pad's contact force spread over its taxels in proportion to the local indentation.
-        traction = wrench[:, :3].copy()
-        traction[:, 2] = np.maximum(traction[:, 2], 0.0)
+        smooth, bulge_x, bulge_y = self._filter.with_gradient(depth)
+        dz = np.maximum(smooth, 0.0)  # ≤ thickness and ≥ 0 already, up to rounding (see ElastomerFilter)
+        # Traction: each pad's contact force spread over its taxels in proportion to the local indentation:
+        # traction = dz · (Fx, Fy, max(Fz, 0)) / Σdz, per pad.
         total = dz.sum(axis=(1, 2))
-        traction /= np.where(total > 0.0, total, 1.0)[:, None]
+        per_dz = wrench[:, :3] / np.where(total > 0.0, total, 1.0)[:, None]
+        per_dz[:, 2] = np.maximum(per_dz[:, 2], 0.0)
         # Fields are built channel-first (P, 3, rows, cols), the layout of the observation, and returned as
         # channel-last views.
-        force = traction[:, :, None, None] * dz[:, None]
+        force = dz[:, None] * per_dz[:, :, None, None]
         deformation = np.empty_like(force)
-        # Shear: the tangential traction over the taxel's shear stiffness; bulge: −ν h ∇dz.
+        # Shear: the tangential traction over the taxel's shear stiffness, clipped at the gel thickness; plus
+        # the bulge −ν h ∇dz.
         shear = deformation[:, :2]
         np.multiply(force[:, :2], 1.0 / cfg.taxel_shear_stiffness, out=shear)
         np.minimum(np.maximum(shear, -thickness, out=shear), thickness, out=shear)  # (np.clip: 3× slower)
-        bulge = -cfg.poisson_ratio * thickness
-        shear[:, 0] += bulge * ddx
-        shear[:, 1] += bulge * ddy
+        shear[:, 0] += bulge_x
+        shear[:, 1] += bulge_y
         deformation[:, 2] = dz
         return XenseReading(deformation.transpose(0, 2, 3, 1), force.transpose(0, 2, 3, 1), wrench)
 
