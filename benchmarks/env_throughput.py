@@ -31,43 +31,57 @@ import numpy as np  # noqa: E402
 import vtwam_gym  # noqa: E402
 
 
-def _interleaved(env: gym.Env, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _interleaved(env: gym.Env, actions: np.ndarray) -> dict[str, np.ndarray]:
     """Per-step seconds of ``env.step`` and of the floor, measured alternately step by step.
 
     The floor is one control step's unavoidable work on the same model and state: ``n_substeps`` × ``mj_step``
     from the state the environment stepped from, with the controls it applied and the sensors switched off (the
-    tactile sensor's evaluation is the environment's work, not the floor's), plus one wrist render with the
-    env's own renderer (one GL context per process, as in the env).  Alternating the two at every step puts
-    them under the same machine load, so their ratio holds on a shared, noisy machine.
+    tactile sensors' evaluation is counted as the environment's work, not the floor's), plus one wrist render
+    with the env's own renderer (one GL context per process, as in the env).  Alternating the two at every
+    step puts them under the same machine load, so their ratio holds on a shared, noisy machine.
+
+    Also returned: ``floor_native_sensors``, the same floor with MuJoCo's own sensor evaluation (the native
+    tactile and contact sensors in the last substep, as the env runs them) included, so the ratio to it is the
+    Python side of the environment alone.
     """
     u = env.unwrapped
+    model = u.model
     env.reset(seed=0)
     u.render_wrist()
     renderer = u._renderer
-    floor_data = mujoco.MjData(u.model)
+    floor_data, last_substep = mujoco.MjData(model), mujoco.MjData(model)
     sensors_off = int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
-    env_s, floor_s = [], []
+    times: dict[str, list[float]] = {"env": [], "floor": [], "floor_native_sensors": []}
     for action in actions:
-        mujoco.mj_copyData(floor_data, u.model, u.data)  # the state this step starts from (not timed)
+        mujoco.mj_copyData(floor_data, model, u.data)  # the state this step starts from (not timed)
         start = time.perf_counter()
         _, _, terminated, truncated, _ = env.step(action)
-        middle = time.perf_counter()
+        times["env"].append(time.perf_counter() - start)
         floor_data.ctrl[:] = u.data.ctrl  # the joint targets the env's controller computed this step
         floor_data.mocap_pos[:] = u.data.mocap_pos  # and any disturbance of the scene
         floor_data.xfrc_applied[:] = u.data.xfrc_applied
-        restart = time.perf_counter()
-        u.model.opt.disableflags |= sensors_off
-        mujoco.mj_step(u.model, floor_data, u.n_substeps)
-        u.model.opt.disableflags &= ~sensors_off
+        model.opt.disableflags |= sensors_off
+        start = time.perf_counter()
+        mujoco.mj_step(model, floor_data, u.n_substeps - 1)
+        physics = time.perf_counter() - start
+        mujoco.mj_copyData(last_substep, model, floor_data)  # (not timed)
+        start = time.perf_counter()
+        mujoco.mj_step(model, floor_data)
+        last_off = time.perf_counter() - start
+        model.opt.disableflags &= ~sensors_off
+        start = time.perf_counter()
+        mujoco.mj_step(model, last_substep)  # the last substep again, sensors on
+        last_on = time.perf_counter() - start
+        start = time.perf_counter()
         # Render the environment's own current state: the same view, so the same fill cost.
         renderer.update_scene(u.data, camera="wrist")
         renderer.render()
-        end = time.perf_counter()
-        env_s.append(middle - start)
-        floor_s.append(end - restart)
+        render = time.perf_counter() - start
+        times["floor"].append(physics + last_off + render)
+        times["floor_native_sensors"].append(physics + last_on + render)
         if terminated or truncated:
             env.reset()
-    return np.array(env_s), np.array(floor_s)
+    return {name: np.array(values) for name, values in times.items()}
 
 
 def _time_env_steps(env: gym.Env, actions: np.ndarray) -> np.ndarray:
@@ -95,9 +109,11 @@ def measure_task(env_id: str, steps: int) -> dict:
     cam_env = gym.make(env_id, camera=True)
     nocam_env = gym.make(env_id, camera=False)
     actions = _random_actions(cam_env, steps)
-    cam, floor = _interleaved(cam_env, actions)
+    timed = _interleaved(cam_env, actions)
     nocam = _time_env_steps(nocam_env, actions)
-    cam_ms, floor_ms, nocam_ms = (1e3 * float(np.median(x)) for x in (cam, floor, nocam))
+    cam_ms, floor_ms, native_ms, nocam_ms = (
+        1e3 * float(np.median(x)) for x in (timed["env"], timed["floor"], timed["floor_native_sensors"], nocam)
+    )
     result = {
         "task": env_id,
         "steps": steps,
@@ -105,9 +121,11 @@ def measure_task(env_id: str, steps: int) -> dict:
         "no_camera_steps_per_s": 1e3 / nocam_ms,
         "floor_steps_per_s": 1e3 / floor_ms,
         "camera_over_floor": cam_ms / floor_ms,
+        "camera_over_floor_with_native_sensors": cam_ms / native_ms,
         "step_ms_camera_median": cam_ms,
         "step_ms_no_camera_median": nocam_ms,
         "floor_ms_median": floor_ms,
+        "floor_with_native_sensors_ms_median": native_ms,
         "n_substeps": cam_env.unwrapped.n_substeps,
     }
     cam_env.close()
@@ -132,6 +150,7 @@ def main() -> None:
         "load_average_1min_before_after": [load_before, os.getloadavg()[0]],
         "mujoco": mujoco.__version__,
         "mujoco_gl": os.environ.get("MUJOCO_GL"),
+        "lp_num_threads": os.environ.get("LP_NUM_THREADS"),
         "targets": {"camera_steps_per_s": ">= 500", "camera_over_floor": "<= 1.3"},
         "results": results,
     }

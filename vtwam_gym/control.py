@@ -17,7 +17,6 @@ Per-step limits (one 30 Hz control step, action component = ±1):
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import mujoco
@@ -60,18 +59,12 @@ class CartesianController:
         self._kin = mujoco.MjData(self.model)
         self._site_id = self.model.site(self.site).id
         self._qadr = np.array([self.model.joint(n).qposadr[0] for n in JOINT_NAMES])
-        dofadr = np.array([self.model.joint(n).dofadr[0] for n in JOINT_NAMES])
-        # A slice when the arm's dofs are contiguous (they are: the arm is built first), so the Jacobian's arm
-        # columns are a view, not a copy, at every step.
-        contiguous = np.array_equal(dofadr, np.arange(dofadr[0], dofadr[0] + len(dofadr)))
-        self._dofs = slice(int(dofadr[0]), int(dofadr[0]) + len(dofadr)) if contiguous else dofadr
+        self._dofadr = np.array([self.model.joint(n).dofadr[0] for n in JOINT_NAMES])
         self._qlow = np.array([self.model.joint(n).range[0] for n in JOINT_NAMES])
         self._qhigh = np.array([self.model.joint(n).range[1] for n in JOINT_NAMES])
-        self._workspace_low = np.array(self.limits.workspace_low, dtype=float)
-        self._workspace_high = np.array(self.limits.workspace_high, dtype=float)
-        self._jac = np.zeros((6, self.model.nv))  # rows: translational (3), rotational (3)
+        self._jacp = np.zeros((3, self.model.nv))
+        self._jacr = np.zeros((3, self.model.nv))
         self._damp_eye = self.damping**2 * np.eye(6)
-        self._err = np.zeros(6)
         self.rest_qpos = np.zeros(7)
         self.q_target = np.zeros(7)
         self.target_pos = np.zeros(3)
@@ -86,15 +79,10 @@ class CartesianController:
 
     def forward(self, arm_qpos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """TCP position (3,) [m] and rotation matrix (3, 3) for arm joint positions (7,) [rad]."""
-        pos, mat = self._forward_views(arm_qpos)
-        return pos.copy(), mat.copy()
-
-    def _forward_views(self, arm_qpos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`forward` as views into the private kinematics data (valid until its next update)."""
         self._kin.qpos[self._qadr] = arm_qpos
         mujoco.mj_kinematics(self.model, self._kin)
         mujoco.mj_comPos(self.model, self._kin)  # the Jacobians need cdof
-        return self._kin.site_xpos[self._site_id], self._kin.site_xmat[self._site_id].reshape(3, 3)
+        return self._kin.site_xpos[self._site_id].copy(), self._kin.site_xmat[self._site_id].reshape(3, 3).copy()
 
     # ---------------------------------------------------------------- control
     def command(self, delta_pos: np.ndarray, delta_rot: np.ndarray, measured_pos: np.ndarray) -> np.ndarray:
@@ -106,52 +94,43 @@ class CartesianController:
             measured_pos: (3,) current measured TCP position [m] (bounds how far the command may lead).
         """
         lim = self.limits
-        # np.minimum/np.maximum instead of np.clip: the same result at a third of the call overhead, which
-        # matters at every control step.
-        dp = np.minimum(np.maximum(delta_pos, -lim.max_delta_pos), lim.max_delta_pos)
-        dr = np.minimum(np.maximum(delta_rot, -lim.max_delta_rot), lim.max_delta_rot)
+        dp = np.clip(delta_pos, -lim.max_delta_pos, lim.max_delta_pos)
+        dr = np.clip(delta_rot, -lim.max_delta_rot, lim.max_delta_rot)
         pos = self.target_pos + dp
         lead = pos - measured_pos
-        lead_norm = math.sqrt(float(lead @ lead))
+        lead_norm = np.linalg.norm(lead)
         if lead_norm > lim.max_lead:
             pos = measured_pos + lead * (lim.max_lead / lead_norm)
-        self.target_pos = np.minimum(np.maximum(pos, self._workspace_low), self._workspace_high)
-        if dr.any():
-            self.target_mat = _axis_angle_to_mat(dr) @ self.target_mat
+        self.target_pos = np.clip(pos, lim.workspace_low, lim.workspace_high)
+        self.target_mat = _axis_angle_to_mat(dr) @ self.target_mat
         self.q_target = self.solve_ik(self.target_pos, self.target_mat, self.q_target)
         return self.q_target
 
     def solve_ik(self, pos: np.ndarray, mat: np.ndarray, q_init: np.ndarray) -> np.ndarray:
         """Damped-least-squares IK for TCP pose (``pos`` (3,) m, ``mat`` (3, 3)) from ``q_init`` (7,)."""
         q = np.asarray(q_init, dtype=float).copy()
-        err, jac_all = self._err, self._jac
+        damp = self._damp_eye
         for _ in range(self.iterations):
-            cur_pos, cur_mat = self._forward_views(q)
-            np.subtract(pos, cur_pos, out=err[:3])
-            err[3:] = _rotation_error(mat, cur_mat)
-            mujoco.mj_jacSite(self.model, self._kin, jac_all[:3], jac_all[3:], self._site_id)
-            jac = jac_all[:, self._dofs]
-            # dq = Jᵀ (J Jᵀ + λ² I)⁻¹ (e − J p) + p, with p the null-space pull toward the rest posture (the pull
-            # projected out of the task space).  A Cholesky solve of the 6×6 system: J Jᵀ + λ² I is SPD.
+            cur_pos, cur_mat = self.forward(q)
+            err = np.concatenate([pos - cur_pos, _rotation_error(mat, cur_mat)])
+            mujoco.mj_jacSite(self.model, self._kin, self._jacp, self._jacr, self._site_id)
+            jac = np.vstack([self._jacp[:, self._dofadr], self._jacr[:, self._dofadr]])
+            pinv = jac.T @ np.linalg.inv(jac @ jac.T + damp)
+            # Null-space posture term: the pull toward the rest posture, projected out of the task space.
             posture = self.nullspace_gain * (self.rest_qpos - q)
-            system = jac @ jac.T + self._damp_eye
-            rhs = err - jac @ posture
-            mujoco.mju_cholFactor(system, 0.0)
-            solution = np.empty(6)
-            mujoco.mju_cholSolve(solution, system, rhs)
-            q += jac.T @ solution + posture
-            np.minimum(np.maximum(q, self._qlow, out=q), self._qhigh, out=q)
+            dq = pinv @ (err - jac @ posture) + posture
+            q = np.clip(q + dq, self._qlow, self._qhigh)
         return q
 
 
 def _axis_angle_to_mat(rotvec: np.ndarray) -> np.ndarray:
     """Rotation matrix (3, 3) of an axis-angle vector (3,) [rad]."""
-    angle = math.sqrt(float(rotvec @ rotvec))
+    angle = float(np.linalg.norm(rotvec))
     if angle < 1e-12:
         return np.eye(3)
-    quat = np.empty(4)
+    quat = np.zeros(4)
     mujoco.mju_axisAngle2Quat(quat, rotvec / angle, angle)
-    mat = np.empty(9)
+    mat = np.zeros(9)
     mujoco.mju_quat2Mat(mat, quat)
     return mat.reshape(3, 3)
 
@@ -159,11 +138,11 @@ def _axis_angle_to_mat(rotvec: np.ndarray) -> np.ndarray:
 def _rotation_error(target: np.ndarray, current: np.ndarray) -> np.ndarray:
     """World-frame axis-angle vector (3,) rotating ``current`` onto ``target`` (both (3, 3))."""
     rel = target @ current.T
-    quat = np.empty(4)
+    quat = np.zeros(4)
     mujoco.mju_mat2Quat(quat, rel.reshape(-1))
     if quat[0] < 0:
-        np.negative(quat, out=quat)
-    vel = np.empty(3)
+        quat = -quat
+    vel = np.zeros(3)
     mujoco.mju_quat2Vel(vel, quat, 1.0)
     return vel
 
