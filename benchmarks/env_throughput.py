@@ -8,9 +8,10 @@ step by step, and compared by their medians.
 
 Usage::
 
-    MUJOCO_GL=egl python benchmarks/env_throughput.py [--tasks WipeVase ...] [--steps 300] [--out FILE]
+    MUJOCO_GL=egl python benchmarks/env_throughput.py [--tasks WipeVase ...] [--steps 300] [--out FILE] [--breakdown]
 
-Runs on one core (``taskset`` is not needed: MuJoCo and numpy are single-threaded here).
+Runs on one core (``taskset`` is not needed: MuJoCo and numpy are single-threaded here, and ``vtwam_gym`` sets
+``LP_NUM_THREADS=0`` so Mesa's llvmpipe rasterises in the calling thread unless you set it yourself).
 """
 
 from __future__ import annotations
@@ -133,11 +134,53 @@ def measure_task(env_id: str, steps: int) -> dict:
     return result
 
 
+# The parts of VTWAMEnv.step that --breakdown times, in the order step() runs them.
+STEP_PARTS = ("_validate_action", "_apply_action", "_simulate", "_read_tactile", "update_progress", "_info",
+              "reward", "render_wrist")
+
+
+def breakdown_task(env_id: str, steps: int) -> dict:
+    """Median milliseconds of each part of a camera ``env.step`` (timers around the methods in STEP_PARTS,
+    in the same interleaved loop as the main measurement; the timers add a little to each part, so this runs
+    as a separate pass and its total is reported next to the untimed step)."""
+    env = gym.make(env_id, camera=True)
+    u = env.unwrapped
+    parts: dict[str, list[float]] = {name: [] for name in STEP_PARTS}
+
+    def timed(name):
+        method = getattr(u, name)
+
+        def call(*args, **kwargs):
+            start = time.perf_counter()
+            out = method(*args, **kwargs)
+            parts[name].append(time.perf_counter() - start)
+            return out
+
+        return call
+
+    for name in STEP_PARTS:
+        setattr(u, name, timed(name))
+    timed_steps = _interleaved(env, _random_actions(env, steps))
+    env.close()
+    medians = {name: 1e3 * float(np.median(values[-steps:])) for name, values in parts.items()}
+    step_ms = 1e3 * float(np.median(timed_steps["env"]))
+    return {
+        "task": env_id,
+        "part_ms_median": medians,
+        "step_ms_median": step_ms,
+        "rest_ms": step_ms - sum(medians.values()),
+        "floor_ms_median": 1e3 * float(np.median(timed_steps["floor"])),
+        "floor_with_native_sensors_ms_median": 1e3 * float(np.median(timed_steps["floor_native_sensors"])),
+    }
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--tasks", nargs="*", default=[t.split("/")[1][:-3] for t in vtwam_gym.TASKS])
     parser.add_argument("--steps", type=int, default=300)
     parser.add_argument("--out", default=None, help="also write the JSON here")
+    parser.add_argument("--breakdown", action="store_true",
+                        help="also time each part of a camera step (a separate pass, after the main one)")
     args = parser.parse_args()
     load_before = os.getloadavg()[0]  # the machine may be shared: the ratio is what the target is about
     results = [measure_task(vtwam_gym.task_id(t), args.steps) for t in args.tasks]
@@ -154,6 +197,8 @@ def main() -> None:
         "targets": {"camera_steps_per_s": ">= 500", "camera_over_floor": "<= 1.3"},
         "results": results,
     }
+    if args.breakdown:
+        report["breakdown"] = [breakdown_task(vtwam_gym.task_id(t), args.steps) for t in args.tasks]
     text = json.dumps(report, indent=2)
     print(text)
     if args.out:

@@ -25,3 +25,11 @@ def test_env_throughput_reports_env_floor_and_native_sensor_floor():
     # The ratio is the same two medians divided: floors and the camera step are on one time base.
     assert math.isclose(result["camera_over_floor"], result["step_ms_camera_median"] / result["floor_ms_median"])
     assert result["n_substeps"] == 17
+
+
+def test_env_throughput_breakdown_times_every_part_of_a_step():
+    benchmark = _load_benchmark()
+    result = benchmark.breakdown_task("VTWAM/WipeVase-v0", steps=6)
+    assert set(result["part_ms_median"]) == set(benchmark.STEP_PARTS)
+    assert all(ms > 0 for ms in result["part_ms_median"].values())
+    assert result["step_ms_median"] > max(result["part_ms_median"].values())

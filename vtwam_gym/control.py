@@ -17,6 +17,7 @@ Per-step limits (one 30 Hz control step, action component = ±1):
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import mujoco
@@ -65,6 +66,8 @@ class CartesianController:
         self._jacp = np.zeros((3, self.model.nv))
         self._jacr = np.zeros((3, self.model.nv))
         self._damp_eye = self.damping**2 * np.eye(6)
+        self._workspace_low = np.array(self.limits.workspace_low, dtype=float)
+        self._workspace_high = np.array(self.limits.workspace_high, dtype=float)
         self.rest_qpos = np.zeros(7)
         self.q_target = np.zeros(7)
         self.target_pos = np.zeros(3)
@@ -94,15 +97,18 @@ class CartesianController:
             measured_pos: (3,) current measured TCP position [m] (bounds how far the command may lead).
         """
         lim = self.limits
-        dp = np.clip(delta_pos, -lim.max_delta_pos, lim.max_delta_pos)
-        dr = np.clip(delta_rot, -lim.max_delta_rot, lim.max_delta_rot)
+        # np.minimum/np.maximum and math.sqrt give the same numbers as np.clip and np.linalg.norm at a third
+        # of the call overhead, which every control step pays.
+        dp = np.minimum(np.maximum(delta_pos, -lim.max_delta_pos), lim.max_delta_pos)
+        dr = np.minimum(np.maximum(delta_rot, -lim.max_delta_rot), lim.max_delta_rot)
         pos = self.target_pos + dp
         lead = pos - measured_pos
-        lead_norm = np.linalg.norm(lead)
+        lead_norm = math.sqrt(lead @ lead)
         if lead_norm > lim.max_lead:
             pos = measured_pos + lead * (lim.max_lead / lead_norm)
-        self.target_pos = np.clip(pos, lim.workspace_low, lim.workspace_high)
-        self.target_mat = _axis_angle_to_mat(dr) @ self.target_mat
+        self.target_pos = np.minimum(np.maximum(pos, self._workspace_low), self._workspace_high)
+        if dr.any():  # (a zero rotation leaves the commanded orientation exactly as it is)
+            self.target_mat = _axis_angle_to_mat(dr) @ self.target_mat
         self.q_target = self.solve_ik(self.target_pos, self.target_mat, self.q_target)
         return self.q_target
 
@@ -119,7 +125,7 @@ class CartesianController:
             # Null-space posture term: the pull toward the rest posture, projected out of the task space.
             posture = self.nullspace_gain * (self.rest_qpos - q)
             dq = pinv @ (err - jac @ posture) + posture
-            q = np.clip(q + dq, self._qlow, self._qhigh)
+            q = np.minimum(np.maximum(q + dq, self._qlow), self._qhigh)
         return q
 
 
