@@ -63,8 +63,7 @@ class CartesianController:
         self._dofadr = np.array([self.model.joint(n).dofadr[0] for n in JOINT_NAMES])
         self._qlow = np.array([self.model.joint(n).range[0] for n in JOINT_NAMES])
         self._qhigh = np.array([self.model.joint(n).range[1] for n in JOINT_NAMES])
-        self._jacp = np.zeros((3, self.model.nv))
-        self._jacr = np.zeros((3, self.model.nv))
+        self._jac = np.zeros((6, self.model.nv))  # rows: translational (3), rotational (3)
         self._damp_eye = self.damping**2 * np.eye(6)
         self._workspace_low = np.array(self.limits.workspace_low, dtype=float)
         self._workspace_high = np.array(self.limits.workspace_high, dtype=float)
@@ -119,8 +118,8 @@ class CartesianController:
         for _ in range(self.iterations):
             cur_pos, cur_mat = self.forward(q)
             err = np.concatenate([pos - cur_pos, _rotation_error(mat, cur_mat)])
-            mujoco.mj_jacSite(self.model, self._kin, self._jacp, self._jacr, self._site_id)
-            jac = np.vstack([self._jacp[:, self._dofadr], self._jacr[:, self._dofadr]])
+            mujoco.mj_jacSite(self.model, self._kin, self._jac[:3], self._jac[3:], self._site_id)
+            jac = self._jac[:, self._dofadr]  # the arm's columns (6, 7), a contiguous copy
             pinv = jac.T @ np.linalg.inv(jac @ jac.T + damp)
             # Null-space posture term: the pull toward the rest posture, projected out of the task space.
             posture = self.nullspace_gain * (self.rest_qpos - q)
@@ -131,7 +130,7 @@ class CartesianController:
 
 def _axis_angle_to_mat(rotvec: np.ndarray) -> np.ndarray:
     """Rotation matrix (3, 3) of an axis-angle vector (3,) [rad]."""
-    angle = float(np.linalg.norm(rotvec))
+    angle = math.sqrt(rotvec @ rotvec)
     if angle < 1e-12:
         return np.eye(3)
     quat = np.zeros(4)
