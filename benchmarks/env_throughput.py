@@ -161,14 +161,23 @@ def breakdown_task(env_id: str, steps: int) -> dict:
     for name in STEP_PARTS:
         setattr(u, name, timed(name))
     timed_steps = _interleaved(env, _random_actions(env, steps))
-    env.close()
     medians = {name: 1e3 * float(np.median(values[-steps:])) for name, values in parts.items()}
+    # The same sensor model back to back on the last state, caches warm: what it costs outside the step.
+    for name in STEP_PARTS:
+        delattr(u, name)
+    warm = []
+    for _ in range(steps):
+        start = time.perf_counter()
+        u._read_tactile()
+        warm.append(time.perf_counter() - start)
+    env.close()
     step_ms = 1e3 * float(np.median(timed_steps["env"]))
     return {
         "task": env_id,
         "part_ms_median": medians,
         "step_ms_median": step_ms,
         "rest_ms": step_ms - sum(medians.values()),
+        "read_tactile_warm_ms_median": 1e3 * float(np.median(warm)),
         "floor_ms_median": 1e3 * float(np.median(timed_steps["floor"])),
         "floor_with_native_sensors_ms_median": 1e3 * float(np.median(timed_steps["floor_native_sensors"])),
     }

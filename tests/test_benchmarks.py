@@ -33,3 +33,4 @@ def test_env_throughput_breakdown_times_every_part_of_a_step():
     assert set(result["part_ms_median"]) == set(benchmark.STEP_PARTS)
     assert all(ms > 0 for ms in result["part_ms_median"].values())
     assert result["step_ms_median"] > max(result["part_ms_median"].values())
+    assert result["read_tactile_warm_ms_median"] > 0
