@@ -23,7 +23,7 @@ def env():
 
 def _blade_at(env: PeelCucumberEnv, monkeypatch, pos: np.ndarray, depth: float) -> None:
     """Run the env's progress update as if the blade touched the skin at ``pos`` with penetration ``depth``."""
-    contact = PairContacts(np.array([pos]), np.array([4.0]), np.array([depth]))
+    contact = PairContacts.from_touches([(pos, 4.0)], penetration=depth)
     monkeypatch.setattr(env, "_blade_contacts", lambda: contact)
     env.update_progress()
     monkeypatch.undo()

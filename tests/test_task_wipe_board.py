@@ -25,9 +25,8 @@ def env():
 
 def _wipe_with(env: WipeBoardEnv, monkeypatch, contacts: list) -> None:
     """Run the env's progress update as if the eraser touched the board at ``contacts`` [(pos, force)]."""
-    contacts = PairContacts(np.array([pos for pos, _ in contacts]).reshape(-1, 3),
-                            np.array([force for _, force in contacts]), np.full(len(contacts), 0.001))
-    monkeypatch.setattr(env, "_felt_board_contacts", lambda: contacts)
+    touching = PairContacts.from_touches(contacts, penetration=0.001)
+    monkeypatch.setattr(env, "_felt_board_contacts", lambda: touching)
     env.update_progress()
     monkeypatch.undo()
 

@@ -27,9 +27,8 @@ def _cells_world(env: WipeVaseEnv) -> np.ndarray:
 
 def _wipe_with(env: WipeVaseEnv, monkeypatch, contacts: list) -> None:
     """Run the env's progress update as if the sponge touched the vase at ``contacts`` [(pos, force)]."""
-    contacts = PairContacts(np.array([pos for pos, _ in contacts]).reshape(-1, 3),
-                            np.array([force for _, force in contacts]), np.full(len(contacts), 0.001))
-    monkeypatch.setattr(env, "_head_vase_contacts", lambda: contacts)
+    touching = PairContacts.from_touches(contacts, penetration=0.001)
+    monkeypatch.setattr(env, "_head_vase_contacts", lambda: touching)
     env.update_progress()
     monkeypatch.undo()
 

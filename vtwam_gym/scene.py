@@ -110,6 +110,14 @@ class PairContacts:
     def __len__(self) -> int:
         return len(self.normal_forces)
 
+    @classmethod
+    def from_touches(cls, touches, penetration: float = 0.0) -> PairContacts:
+        """Contacts from ``[(position (3,) [m], normal force [N]), ...]``, all with overlap ``penetration`` [m]
+        (for scripted probes and tests of a task's progress rule)."""
+        positions = np.array([pos for pos, _ in touches], dtype=float).reshape(-1, 3)
+        forces = np.array([force for _, force in touches], dtype=float)
+        return cls(positions, forces, np.full(len(forces), float(penetration)))
+
     @property
     def normal_force(self) -> float:
         """Total normal force [N] (0 without contact)."""
