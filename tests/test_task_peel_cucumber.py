@@ -6,9 +6,9 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 import pytest
+from task_probes import update_progress_touching
 
 import vtwam_gym
-from vtwam_gym.scene import PairContacts
 from vtwam_gym.tasks import peel_cucumber
 from vtwam_gym.tasks.peel_cucumber import DEPTH_BAND, FLESH_RGBA, JAM_FORCE, N_CELLS, PeelCucumberEnv
 
@@ -23,10 +23,7 @@ def env():
 
 def _blade_at(env: PeelCucumberEnv, monkeypatch, pos: np.ndarray, depth: float) -> None:
     """Run the env's progress update as if the blade touched the skin at ``pos`` with penetration ``depth``."""
-    contact = PairContacts.from_touches([(pos, 4.0)], penetration=depth)
-    monkeypatch.setattr(env, "_blade_contacts", lambda: contact)
-    env.update_progress()
-    monkeypatch.undo()
+    update_progress_touching(env, monkeypatch, "_blade_contacts", [(pos, 4.0)], penetration=depth)
 
 
 def test_depth_inside_band_peels_the_cell_under_the_blade(env, monkeypatch):

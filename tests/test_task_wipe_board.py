@@ -6,11 +6,11 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 import pytest
+from task_probes import update_progress_touching
 
 import vtwam_gym
 from vtwam_gym.env import DOWN
 from vtwam_gym.experts import action_toward
-from vtwam_gym.scene import PairContacts
 from vtwam_gym.tasks import wipe_board
 from vtwam_gym.tasks.wipe_board import N_U, N_V, WIPE_FORCE_BAND, WIPE_RADIUS, WipeBoardEnv
 
@@ -25,10 +25,7 @@ def env():
 
 def _wipe_with(env: WipeBoardEnv, monkeypatch, contacts: list) -> None:
     """Run the env's progress update as if the eraser touched the board at ``contacts`` [(pos, force)]."""
-    touching = PairContacts.from_touches(contacts, penetration=0.001)
-    monkeypatch.setattr(env, "_felt_board_contacts", lambda: touching)
-    env.update_progress()
-    monkeypatch.undo()
+    update_progress_touching(env, monkeypatch, "_felt_board_contacts", contacts)
 
 
 def test_force_inside_band_wipes_the_cell_under_the_contact(env, monkeypatch):

@@ -6,9 +6,9 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 import pytest
+from task_probes import update_progress_touching
 
 from vtwam_gym.env import CONTACT_BONUS_PER_EPISODE, SUCCESS_BONUS
-from vtwam_gym.scene import PairContacts
 from vtwam_gym.tasks import wipe_vase
 from vtwam_gym.tasks.wipe_vase import HEAD_OFFSET, HEAD_RADIUS, MIN_WIPE_FORCE, WIPE_RADIUS, WipeVaseEnv
 
@@ -27,10 +27,7 @@ def _cells_world(env: WipeVaseEnv) -> np.ndarray:
 
 def _wipe_with(env: WipeVaseEnv, monkeypatch, contacts: list) -> None:
     """Run the env's progress update as if the sponge touched the vase at ``contacts`` [(pos, force)]."""
-    touching = PairContacts.from_touches(contacts, penetration=0.001)
-    monkeypatch.setattr(env, "_head_vase_contacts", lambda: touching)
-    env.update_progress()
-    monkeypatch.undo()
+    update_progress_touching(env, monkeypatch, "_head_vase_contacts", contacts)
 
 
 def test_a_firm_touch_wipes_the_cells_within_reach_and_a_light_one_does_not(env, monkeypatch):
