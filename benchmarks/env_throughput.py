@@ -38,7 +38,7 @@ def _interleaved(env: gym.Env, actions: np.ndarray) -> dict[str, np.ndarray]:
     The floor is one control step's unavoidable work on the same model and state: ``n_substeps`` × ``mj_step``
     from the state the environment stepped from, with the controls it applied and the sensors switched off (the
     tactile sensors' evaluation is counted as the environment's work, not the floor's), plus one wrist render
-    with the env's own renderer (one GL context per process, as in the env).  Alternating the two at every
+    by the env's own renderer (one GL context per process, as in the env).  Alternating the two at every
     step puts them under the same machine load, so their ratio holds on a shared, noisy machine.
 
     Also returned: ``floor_native_sensors``, the same floor with MuJoCo's own sensor evaluation (the native
@@ -48,8 +48,6 @@ def _interleaved(env: gym.Env, actions: np.ndarray) -> dict[str, np.ndarray]:
     u = env.unwrapped
     model = u.model
     env.reset(seed=0)
-    u.render_wrist()
-    renderer = u._renderer
     floor_data, last_substep = mujoco.MjData(model), mujoco.MjData(model)
     sensors_off = int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
     times: dict[str, list[float]] = {"env": [], "floor": [], "floor_native_sensors": []}
@@ -74,9 +72,7 @@ def _interleaved(env: gym.Env, actions: np.ndarray) -> dict[str, np.ndarray]:
         mujoco.mj_step(model, last_substep)  # the last substep again, sensors on
         last_on = time.perf_counter() - start
         start = time.perf_counter()
-        # Render the environment's own current state: the same view, so the same fill cost.
-        renderer.update_scene(u.data, camera="wrist")
-        renderer.render()
+        u.render_wrist()  # the environment's own render of its current state: the same view and fill cost
         render = time.perf_counter() - start
         times["floor"].append(physics + last_off + render)
         times["floor_native_sensors"].append(physics + last_on + render)

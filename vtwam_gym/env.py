@@ -30,6 +30,7 @@ from gymnasium import spaces
 os.environ.setdefault("MUJOCO_GL", "egl")
 import mujoco  # noqa: E402  (MUJOCO_GL must be set before the first import)
 
+from vtwam_gym.camera import FixedCameraRenderer  # noqa: E402
 from vtwam_gym.control import CartesianController, home_joint_positions, rotation_6d  # noqa: E402
 from vtwam_gym.disturbances import DisturbancePlan, DisturbanceSet, draw_plan  # noqa: E402
 from vtwam_gym.robot import (  # noqa: E402
@@ -146,7 +147,7 @@ class VTWAMEnv(gym.Env):
         self._home_q = home_joint_positions(self.controller, self.home_tcp_pos, DOWN, _NOMINAL_ARM_GUESS)
         self.xense = XensePads(self.model, ("left", "right"), self.sensor_config)
         self.tactile_reading = XenseReading.zeros(self.sensor_config.rows, self.sensor_config.cols, pads=2)
-        self._renderer: mujoco.Renderer | None = None
+        self._renderer: FixedCameraRenderer | None = None  # the wrist camera, created at the first frame
         self._view_renderer: mujoco.Renderer | None = None
 
         obs_spaces = {
@@ -401,9 +402,8 @@ class VTWAMEnv(gym.Env):
     def render_wrist(self) -> np.ndarray:
         """The 128×128 wrist-camera image, uint8 (128, 128, 3)."""
         if self._renderer is None:
-            self._renderer = mujoco.Renderer(self.model, IMAGE_SIZE, IMAGE_SIZE)
-        self._renderer.update_scene(self.data, camera=WRIST_CAMERA)
-        return self._renderer.render()  # a new array at every call (mujoco.Renderer allocates it)
+            self._renderer = FixedCameraRenderer(self.model, WRIST_CAMERA, IMAGE_SIZE, IMAGE_SIZE)
+        return self._renderer.render(self.data)  # a new array at every call
 
     def _info(self) -> dict[str, Any]:
         score = float(self.score())

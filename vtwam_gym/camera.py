@@ -1,0 +1,94 @@
+"""Offscreen rendering of one of the model's fixed cameras, with the least Python per frame.
+
+:class:`mujoco.Renderer` is general (free cameras, depth and segmentation modes, any output array): every frame
+it builds a camera object, copies and restores the render flags, allocates the image and flips it in place.
+A control step of the environment renders the same camera at every step, so :class:`FixedCameraRenderer` sets
+all of that up once and a frame is four MuJoCo calls and one copy.  The pixels are the same as
+``mujoco.Renderer``'s (same scene, options and GL calls; ``tests/test_camera.py`` checks them bit for bit).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import mujoco
+import numpy as np
+
+
+class FixedCameraRenderer:
+    """Renders the model camera ``camera`` into uint8 RGB images (height, width, 3), top row first.
+
+    Args:
+        model: compiled model; its offscreen buffer (``<visual><global offwidth/offheight>``) must be at least
+            ``width`` × ``height`` (a larger buffer works but renders slower).
+        camera: name of a camera in ``model``.
+        height, width: image size [pixels].
+
+    The OpenGL context is created here, in the calling process (create the renderer inside each worker
+    process, not before forking).  Call :meth:`close` to free it.
+    """
+
+    def __init__(self, model: mujoco.MjModel, camera: str, height: int, width: int) -> None:
+        self._gl_context = self._mjr_context = None  # (close() is safe if the constructor fails below)
+        camera_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
+        if camera_id < 0:
+            raise ValueError(f"the model has no camera {camera!r}")
+        buffer = (model.vis.global_.offheight, model.vis.global_.offwidth)
+        if height > buffer[0] or width > buffer[1]:
+            raise ValueError(f"image {height}×{width} does not fit the model's offscreen buffer "
+                             f"{buffer[0]}×{buffer[1]} (<visual><global offwidth=... offheight=.../>)")
+        self.model = model
+        self.height, self.width = height, width
+        self._camera = mujoco.MjvCamera()
+        self._camera.type = mujoco.mjtCamera.mjCAMERA_FIXED
+        self._camera.fixedcamid = camera_id
+        self._option = mujoco.MjvOption()
+        self._scene = mujoco.MjvScene(model, maxgeom=10000)
+        self._rect = mujoco.MjrRect(0, 0, width, height)
+        self._pixels = np.empty((height, width, 3), np.uint8)  # OpenGL's rows, bottom row first
+        self._gl_context = _renderer_owned(mujoco.GLContext)(width, height)
+        self._gl_context.make_current()
+        self._mjr_context = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150)
+        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._mjr_context)
+
+    @property
+    def scene(self) -> mujoco.MjvScene:
+        """The scene of the last frame (geoms, lights, camera)."""
+        return self._scene
+
+    def render(self, data: mujoco.MjData) -> np.ndarray:
+        """A new (height, width, 3) uint8 image of ``data``'s current state."""
+        if self._mjr_context is None:
+            raise RuntimeError("FixedCameraRenderer.render called after close()")
+        # Another renderer in this process (the env's scene view, a user's) may have made its context current.
+        self._gl_context.make_current()
+        mujoco.mjv_updateScene(self.model, data, self._option, None, self._camera, mujoco.mjtCatBit.mjCAT_ALL,
+                               self._scene)
+        mujoco.mjr_render(self._rect, self._scene, self._mjr_context)
+        mujoco.mjr_readPixels(self._pixels, None, self._rect, self._mjr_context)
+        return self._pixels[::-1].copy()
+
+    def close(self) -> None:
+        """Free the GL resources (safe to call twice)."""
+        if self._gl_context is None:
+            return
+        if self._mjr_context is not None:
+            with self._gl_context.as_current():
+                self._mjr_context.free()
+            self._mjr_context = None
+        self._gl_context.free()
+        self._gl_context = None
+
+    def __del__(self) -> None:
+        try:
+            self.close()
+        except Exception:  # noqa: BLE001  (at interpreter exit the GL library may already be unloaded)
+            pass
+
+
+@functools.cache
+def _renderer_owned(context_class: type) -> type:
+    """The GL context class without its own ``__del__``: when a renderer and its context are collected together,
+    the context must not free itself before the renderer has freed its ``MjrContext`` inside it, so the renderer
+    frees both, in that order."""
+    return type(f"_RendererOwned{context_class.__name__}", (context_class,), {"__del__": lambda self: None})
