@@ -25,6 +25,17 @@ import numpy as np
 
 from vtwam_gym.robot import JOINT_NAMES
 
+try:
+    # numpy.linalg.inv's own kernel without its Python wrapper, whose dtype checks and errstate context cost
+    # tens of µs per control step once the render has left the caches cold.  Same LAPACK call, same numbers.
+    # (The wrapper's singular-matrix error cannot occur here: J Jᵀ + λ² I is positive definite.)
+    from numpy.linalg import _umath_linalg
+
+    def _inverse(matrix: np.ndarray) -> np.ndarray:
+        return _umath_linalg.inv(matrix, signature="d->d")
+except ImportError:  # a numpy without the private module: the public function computes the same
+    _inverse = np.linalg.inv
+
 
 @dataclass(frozen=True)
 class ControllerLimits:
@@ -64,6 +75,7 @@ class CartesianController:
         self._qlow = np.array([self.model.joint(n).range[0] for n in JOINT_NAMES])
         self._qhigh = np.array([self.model.joint(n).range[1] for n in JOINT_NAMES])
         self._jac = np.zeros((6, self.model.nv))  # rows: translational (3), rotational (3)
+        self._err = np.zeros(6)  # task-space error: position (3) [m], rotation (3) [rad]
         self._damp_eye = self.damping**2 * np.eye(6)
         self._workspace_low = np.array(self.limits.workspace_low, dtype=float)
         self._workspace_high = np.array(self.limits.workspace_high, dtype=float)
@@ -81,10 +93,15 @@ class CartesianController:
 
     def forward(self, arm_qpos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """TCP position (3,) [m] and rotation matrix (3, 3) for arm joint positions (7,) [rad]."""
+        pos, mat = self._forward_views(arm_qpos)
+        return pos.copy(), mat.copy()
+
+    def _forward_views(self, arm_qpos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`forward` as views into the private MjData (valid until its next kinematics call)."""
         self._kin.qpos[self._qadr] = arm_qpos
         mujoco.mj_kinematics(self.model, self._kin)
         mujoco.mj_comPos(self.model, self._kin)  # the Jacobians need cdof
-        return self._kin.site_xpos[self._site_id].copy(), self._kin.site_xmat[self._site_id].reshape(3, 3).copy()
+        return self._kin.site_xpos[self._site_id], self._kin.site_xmat[self._site_id].reshape(3, 3)
 
     # ---------------------------------------------------------------- control
     def command(self, delta_pos: np.ndarray, delta_rot: np.ndarray, measured_pos: np.ndarray) -> np.ndarray:
@@ -106,21 +123,23 @@ class CartesianController:
         if lead_norm > lim.max_lead:
             pos = measured_pos + lead * (lim.max_lead / lead_norm)
         self.target_pos = np.minimum(np.maximum(pos, self._workspace_low), self._workspace_high)
-        if dr.any():  # (a zero rotation leaves the commanded orientation exactly as it is)
-            self.target_mat = _axis_angle_to_mat(dr) @ self.target_mat
+        angle = math.sqrt(dr @ dr)
+        if angle >= _MIN_ROTATION:  # (a smaller rotation leaves the commanded orientation exactly as it is)
+            self.target_mat = _axis_angle_to_mat(dr, angle) @ self.target_mat
         self.q_target = self.solve_ik(self.target_pos, self.target_mat, self.q_target)
         return self.q_target
 
     def solve_ik(self, pos: np.ndarray, mat: np.ndarray, q_init: np.ndarray) -> np.ndarray:
         """Damped-least-squares IK for TCP pose (``pos`` (3,) m, ``mat`` (3, 3)) from ``q_init`` (7,)."""
         q = np.asarray(q_init, dtype=float).copy()
-        damp = self._damp_eye
+        damp, err = self._damp_eye, self._err
         for _ in range(self.iterations):
-            cur_pos, cur_mat = self.forward(q)
-            err = np.concatenate([pos - cur_pos, _rotation_error(mat, cur_mat)])
+            cur_pos, cur_mat = self._forward_views(q)
+            np.subtract(pos, cur_pos, out=err[:3])
+            _rotation_error(mat, cur_mat, out=err[3:])
             mujoco.mj_jacSite(self.model, self._kin, self._jac[:3], self._jac[3:], self._site_id)
             jac = self._jac[:, self._dofadr]  # the arm's columns (6, 7), a contiguous copy
-            pinv = jac.T @ np.linalg.inv(jac @ jac.T + damp)
+            pinv = jac.T @ _inverse(jac @ jac.T + damp)
             # Null-space posture term: the pull toward the rest posture, projected out of the task space.
             posture = self.nullspace_gain * (self.rest_qpos - q)
             dq = pinv @ (err - jac @ posture) + posture
@@ -128,10 +147,14 @@ class CartesianController:
         return q
 
 
-def _axis_angle_to_mat(rotvec: np.ndarray) -> np.ndarray:
-    """Rotation matrix (3, 3) of an axis-angle vector (3,) [rad]."""
-    angle = math.sqrt(rotvec @ rotvec)
-    if angle < 1e-12:
+_MIN_ROTATION = 1e-12  # [rad]; below it an axis-angle vector is the identity
+
+
+def _axis_angle_to_mat(rotvec: np.ndarray, angle: float | None = None) -> np.ndarray:
+    """Rotation matrix (3, 3) of an axis-angle vector (3,) [rad] (``angle``: its norm, if known)."""
+    if angle is None:
+        angle = math.sqrt(rotvec @ rotvec)
+    if angle < _MIN_ROTATION:
         return np.eye(3)
     quat = np.zeros(4)
     mujoco.mju_axisAngle2Quat(quat, rotvec / angle, angle)
@@ -140,14 +163,14 @@ def _axis_angle_to_mat(rotvec: np.ndarray) -> np.ndarray:
     return mat.reshape(3, 3)
 
 
-def _rotation_error(target: np.ndarray, current: np.ndarray) -> np.ndarray:
-    """World-frame axis-angle vector (3,) rotating ``current`` onto ``target`` (both (3, 3))."""
+def _rotation_error(target: np.ndarray, current: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """World-frame axis-angle vector (3,) rotating ``current`` onto ``target`` (both (3, 3)), into ``out``."""
     rel = target @ current.T
-    quat = np.zeros(4)
+    quat = np.empty(4)
     mujoco.mju_mat2Quat(quat, rel.reshape(-1))
     if quat[0] < 0:
-        quat = -quat
-    vel = np.zeros(3)
+        np.negative(quat, out=quat)
+    vel = np.empty(3) if out is None else out
     mujoco.mju_quat2Vel(vel, quat, 1.0)
     return vel
 

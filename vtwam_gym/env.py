@@ -20,6 +20,7 @@ expert hooks (the ``# --- task hooks`` section).
 
 from __future__ import annotations
 
+import math
 import os
 from typing import Any, ClassVar
 
@@ -311,7 +312,9 @@ class VTWAMEnv(gym.Env):
         arr = np.asarray(action, dtype=np.float64)
         if arr.shape != (ACTION_DIM,):
             raise ValueError(f"action must have shape ({ACTION_DIM},), got {arr.shape}")
-        if not np.isfinite(arr).all():
+        # A finite sum of squares proves every entry finite with one dot product (a code path the controller
+        # keeps warm); only an overflow or a NaN/inf takes the full check.
+        if not math.isfinite(arr @ arr) and not np.isfinite(arr).all():
             raise ValueError(f"action must be finite, got {arr.tolist()}")
         return np.minimum(np.maximum(arr, -1.0), 1.0)  # np.clip: the same at three times the call cost
 

@@ -170,14 +170,13 @@ def _dirichlet_sine_basis(n: int) -> tuple[np.ndarray, np.ndarray]:
     return basis, eig
 
 
-_LEVI_CIVITA = np.zeros((3, 3, 3))
-_LEVI_CIVITA[0, 1, 2] = _LEVI_CIVITA[1, 2, 0] = _LEVI_CIVITA[2, 0, 1] = 1.0
-_LEVI_CIVITA[0, 2, 1] = _LEVI_CIVITA[2, 1, 0] = _LEVI_CIVITA[1, 0, 2] = -1.0
+_NEXT_AXIS, _PREVIOUS_AXIS = np.array([1, 2, 0]), np.array([2, 0, 1])
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Row-wise cross product of (n, 3) arrays (np.cross costs ten times more on a few rows)."""
-    return np.einsum("ijk,nj,nk->ni", _LEVI_CIVITA, a, b)
+    """Row-wise cross product of (n, 3) arrays, ``a[y] b[z] − a[z] b[y]`` and its cyclic shifts (np.cross costs
+    ten times more on a few rows, and an einsum over the Levi-Civita symbol a third more)."""
+    return a[:, _NEXT_AXIS] * b[:, _PREVIOUS_AXIS] - a[:, _PREVIOUS_AXIS] * b[:, _NEXT_AXIS]
 
 
 class XensePads:
@@ -267,8 +266,9 @@ class XensePads:
     def raw_depth_mm(self, data: mujoco.MjData) -> np.ndarray:
         """MuJoCo's raw penetration depth (P, rows, cols) [mm], clipped at the gel thickness."""
         cfg = self.config
-        depth = data.sensordata[self._depth_index].reshape(self.n_pads, cfg.rows, cfg.cols)
-        return np.minimum(depth * 1e3, cfg.gel_thickness_mm)
+        depth = data.sensordata[self._depth_index].reshape(self.n_pads, cfg.rows, cfg.cols)  # (a copy)
+        np.multiply(depth, 1e3, out=depth)
+        return np.minimum(depth, cfg.gel_thickness_mm, out=depth)
 
     def measure(self, data: mujoco.MjData) -> XenseReading:
         """The ideal (noise-free, latency-free) reading (leading pad axis) of the current simulation state.
@@ -276,23 +276,22 @@ class XensePads:
         A pad whose gel is not indented reads exactly zero, resultant included."""
         cfg = self.config
         depth = self.raw_depth_mm(data)
-        indented = depth.reshape(self.n_pads, -1).any(axis=1)
-        if not indented.any():
+        if not depth.any():
             return XenseReading.zeros(cfg.rows, cfg.cols, self.n_pads)
-        wrench = self.pad_wrenches(data)
-        wrench[~indented] = 0.0
         thickness = cfg.gel_thickness_mm
         smooth, bulge_x, bulge_y = self._filter.with_gradient(depth)
-        dz = np.maximum(smooth, 0.0)  # ≤ thickness and ≥ 0 already, up to rounding (see ElastomerFilter)
-        # Traction: each pad's contact force spread over its taxels in proportion to the local indentation:
-        # traction = dz · (Fx, Fy, max(Fz, 0)) / Σdz, per pad.
-        total = dz.sum(axis=(1, 2))
-        per_dz = wrench[:, :3] / np.where(total > 0.0, total, 1.0)[:, None]
-        per_dz[:, 2] = np.maximum(per_dz[:, 2], 0.0)
         # Fields are built channel-first (P, 3, rows, cols), the layout of the observation, and returned as
         # channel-last views.
+        deformation = np.empty((self.n_pads, 3, cfg.rows, cfg.cols))
+        dz = np.maximum(smooth, 0.0, out=deformation[:, 2])  # ≤ thickness and ≥ 0 already, up to rounding
+        total = dz.sum(axis=(1, 2))  # (P,); zero exactly where a pad's gel is not indented (dz ≡ 0 there)
+        wrench = self.pad_wrenches(data)
+        np.multiply(wrench, (total > 0.0)[:, None], out=wrench)  # an untouched pad reads zero, resultant too
+        # Traction: each pad's contact force spread over its taxels in proportion to the local indentation:
+        # traction = dz · (Fx, Fy, max(Fz, 0)) / Σdz, per pad (an untouched pad: 0 / tiny = 0).
+        per_dz = wrench[:, :3] / np.maximum(total, _TINY)[:, None]
+        np.maximum(per_dz[:, 2], 0.0, out=per_dz[:, 2])
         force = dz[:, None] * per_dz[:, :, None, None]
-        deformation = np.empty_like(force)
         # Shear: the tangential traction over the taxel's shear stiffness, clipped at the gel thickness; plus
         # the bulge −ν h ∇dz.
         shear = deformation[:, :2]
@@ -300,7 +299,6 @@ class XensePads:
         np.minimum(np.maximum(shear, -thickness, out=shear), thickness, out=shear)  # (np.clip: 3× slower)
         shear[:, 0] += bulge_x
         shear[:, 1] += bulge_y
-        deformation[:, 2] = dz
         return XenseReading(deformation.transpose(0, 2, 3, 1), force.transpose(0, 2, 3, 1), wrench)
 
     def read(self, data: mujoco.MjData) -> XenseReading:
@@ -318,6 +316,7 @@ class XensePads:
 
 
 _PAD_CONTACT_DIM = 10  # found, force (3), torque (3), centroid (3)
+_TINY = np.finfo(float).tiny  # the smallest normal float: a divisor that is never zero
 
 
 def _pad_contact_sensor_address(model: mujoco.MjModel, side: str) -> int:
