@@ -60,11 +60,8 @@ ACTION_DIM = 7
 # The home orientation: approach axis pointing down, fingers closing along world y, the wrist camera on the
 # robot side of the gripper looking forward and down.
 DOWN = np.array([[-1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0]])
-_DIVERGENCE_WARNINGS = np.array([
-    int(mujoco.mjtWarning.mjWARN_BADQPOS),
-    int(mujoco.mjtWarning.mjWARN_BADQVEL),
-    int(mujoco.mjtWarning.mjWARN_BADQACC),
-])
+_BADQPOS, _BADQVEL, _BADQACC = (int(mujoco.mjtWarning.mjWARN_BADQPOS), int(mujoco.mjtWarning.mjWARN_BADQVEL),
+                                 int(mujoco.mjtWarning.mjWARN_BADQACC))
 # The dense reward's scale, shared by the tasks (each task documents its progress and contact terms).  Task
 # completion ranks first: an episode's progress terms sum to at most 1 and success adds SUCCESS_BONUS, while
 # contact quality can add at most CONTACT_BONUS_PER_EPISODE and cost at most VIOLATION_PENALTY_PER_EPISODE
@@ -131,6 +128,7 @@ class VTWAMEnv(gym.Env):
         self.build_scene(spec)
         self.model: mujoco.MjModel = spec.compile()
         self.data = mujoco.MjData(self.model)
+        self._warning_counts = self.data.warning.number  # a view into the MjData, per mjtWarning
         self.n_substeps = N_SUBSTEPS
         self.dt = self.model.opt.timestep * self.n_substeps
         self._nominal = self._snapshot_model()
@@ -338,13 +336,15 @@ class VTWAMEnv(gym.Env):
         model.opt.disableflags &= ~int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
         mujoco.mj_step(model, data)
         self._contacts_now.clear()
-        finite = np.isfinite(data.qpos).all() and np.isfinite(data.qvel).all()
+        # A finite sum of squares means every entry is finite (and none above 1e154, which is divergence too).
+        finite = math.isfinite(data.qpos @ data.qpos) and math.isfinite(data.qvel @ data.qvel)
         if self._instability_warnings() > bad_before or not finite:
             self._unstable = True
 
     def _instability_warnings(self) -> int:
         """Count of MuJoCo's divergence warnings (it resets the state itself when one fires)."""
-        return int(self.data.warning.number[_DIVERGENCE_WARNINGS].sum())
+        counts = self._warning_counts
+        return int(counts[_BADQPOS]) + int(counts[_BADQVEL]) + int(counts[_BADQACC])
 
     def _settle(self, seconds: float = 0.25) -> None:
         """Let the grasp and the scene come to rest before the first observation."""

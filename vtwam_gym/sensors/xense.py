@@ -273,11 +273,9 @@ class XensePads:
     def measure(self, data: mujoco.MjData) -> XenseReading:
         """The ideal (noise-free, latency-free) reading (leading pad axis) of the current simulation state.
 
-        A pad whose gel is not indented reads exactly zero, resultant included."""
+        A pad whose gel is not indented reads zero (±0.0), resultant included."""
         cfg = self.config
-        depth = self.raw_depth_mm(data)
-        if not depth.any():
-            return XenseReading.zeros(cfg.rows, cfg.cols, self.n_pads)
+        depth = self.raw_depth_mm(data)  # (no early exit without contact: the tasks' pads always hold a tool)
         thickness = cfg.gel_thickness_mm
         smooth, bulge_x, bulge_y = self._filter.with_gradient(depth)
         # Fields are built channel-first (P, 3, rows, cols), the layout of the observation, and returned as
@@ -295,8 +293,11 @@ class XensePads:
         # Shear: the tangential traction over the taxel's shear stiffness, clipped at the gel thickness; plus
         # the bulge −ν h ∇dz.
         shear = deformation[:, :2]
-        np.multiply(force[:, :2], 1.0 / cfg.taxel_shear_stiffness, out=shear)
-        np.minimum(np.maximum(shear, -thickness, out=shear), thickness, out=shear)  # (np.clip: 3× slower)
+        compliance = 1.0 / cfg.taxel_shear_stiffness
+        np.multiply(force[:, :2], compliance, out=shear)
+        # With dz ≤ h, |traction / k| ≤ h wherever |τ| / k < 1 (τ = per_dz): the clip is then the identity.
+        if max(map(abs, per_dz[:, :2].ravel().tolist())) * compliance >= _CLIP_FREE_BOUND:
+            np.minimum(np.maximum(shear, -thickness, out=shear), thickness, out=shear)  # (np.clip: 3× slower)
         shear[:, 0] += bulge_x
         shear[:, 1] += bulge_y
         return XenseReading(deformation.transpose(0, 2, 3, 1), force.transpose(0, 2, 3, 1), wrench)
@@ -317,6 +318,7 @@ class XensePads:
 
 _PAD_CONTACT_DIM = 10  # found, force (3), torque (3), centroid (3)
 _TINY = np.finfo(float).tiny  # the smallest normal float: a divisor that is never zero
+_CLIP_FREE_BOUND = 1.0 - 1e-9  # below it, rounding cannot take dz · τ / k past h (dz ≤ h up to one ulp)
 
 
 def _pad_contact_sensor_address(model: mujoco.MjModel, side: str) -> int:
