@@ -156,16 +156,26 @@ def breakdown_task(env_id: str, steps: int) -> dict:
 
     for name in STEP_PARTS:
         setattr(u, name, timed(name))
+    # The IK alone, inside _apply_action, to compare with the same call back to back below.
+    solve_ik, ik_in_step = u.controller.solve_ik, []
+
+    def timed_ik(*args):
+        start = time.perf_counter()
+        out = solve_ik(*args)
+        ik_in_step.append(time.perf_counter() - start)
+        return out
+
+    u.controller.solve_ik = timed_ik
     timed_steps = _interleaved(env, _random_actions(env, steps))
+    del u.controller.solve_ik
     medians = {name: 1e3 * float(np.median(values[-steps:])) for name, values in parts.items()}
-    # The same sensor model back to back on the last state, caches warm: what it costs outside the step.
+    # The sensor model and the IK back to back on the last state, caches warm: what they cost outside the step.
     for name in STEP_PARTS:
         delattr(u, name)
-    warm = []
-    for _ in range(steps):
-        start = time.perf_counter()
-        u._read_tactile()
-        warm.append(time.perf_counter() - start)
+    controller = u.controller
+    warm_tactile = _repeat(u._read_tactile, steps)
+    warm_ik = _repeat(lambda: controller.solve_ik(controller.target_pos, controller.target_mat,
+                                                  controller.q_target), steps)
     env.close()
     step_ms = 1e3 * float(np.median(timed_steps["env"]))
     return {
@@ -173,10 +183,22 @@ def breakdown_task(env_id: str, steps: int) -> dict:
         "part_ms_median": medians,
         "step_ms_median": step_ms,
         "rest_ms": step_ms - sum(medians.values()),
-        "read_tactile_warm_ms_median": 1e3 * float(np.median(warm)),
+        "read_tactile_warm_ms_median": warm_tactile,
+        "solve_ik_in_step_ms_median": 1e3 * float(np.median(ik_in_step[-steps:])),
+        "solve_ik_warm_ms_median": warm_ik,
         "floor_ms_median": 1e3 * float(np.median(timed_steps["floor"])),
         "floor_with_native_sensors_ms_median": 1e3 * float(np.median(timed_steps["floor_native_sensors"])),
     }
+
+
+def _repeat(call, times: int) -> float:
+    """Median milliseconds of ``call()`` run ``times`` times back to back."""
+    seconds = []
+    for _ in range(times):
+        start = time.perf_counter()
+        call()
+        seconds.append(time.perf_counter() - start)
+    return 1e3 * float(np.median(seconds))
 
 
 def main() -> None:
