@@ -100,3 +100,28 @@ def test_arm_links_never_collide_with_each_other(env):
         for c in range(u.data.ncon):
             b1, b2 = (u.model.geom_bodyid[g] for g in u.data.contact.geom[c])
             assert not (b1 in arm_bodies and b2 in arm_bodies)
+
+
+def test_command_within_limits_equals_command_for_deltas_inside_the_limits(env):
+    """The environment skips the controller's clip (its actions are already in [-1, 1]); for deltas inside the
+    limits both entry points must give the same joint targets bit for bit, and the clip must act outside."""
+    env.reset(seed=3)
+    controller = env.unwrapped.controller
+    lim = controller.limits
+    measured = env.unwrapped.data.site_xpos[env.unwrapped._tcp].copy()
+    state = (controller.target_pos.copy(), controller.target_mat.copy(), controller.q_target.copy())
+
+    def run(method, delta_pos, delta_rot):
+        controller.target_pos, controller.target_mat, controller.q_target = (x.copy() for x in state)
+        return method(delta_pos, delta_rot, measured)
+
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        action = rng.uniform(-1.0, 1.0, 6)
+        action[rng.integers(6)] = rng.choice([-1.0, 1.0])  # a component at the limit
+        dp, dr = action[:3] * lim.max_delta_pos, action[3:] * lim.max_delta_rot
+        np.testing.assert_array_equal(run(controller.command, dp, dr), run(controller.command_within_limits, dp, dr))
+    too_far = np.array([3 * lim.max_delta_pos, 0.0, 0.0])
+    clipped = run(controller.command, too_far, np.zeros(3))
+    assert not np.array_equal(clipped, run(controller.command_within_limits, too_far, np.zeros(3)))
+    np.testing.assert_array_equal(clipped, run(controller.command, too_far / 3, np.zeros(3)))

@@ -117,6 +117,15 @@ class CartesianController:
         # of the call overhead, which every control step pays.
         dp = np.minimum(np.maximum(delta_pos, -lim.max_delta_pos), lim.max_delta_pos)
         dr = np.minimum(np.maximum(delta_rot, -lim.max_delta_rot), lim.max_delta_rot)
+        return self.command_within_limits(dp, dr, measured_pos)
+
+    def command_within_limits(self, delta_pos: np.ndarray, delta_rot: np.ndarray,
+                              measured_pos: np.ndarray) -> np.ndarray:
+        """:meth:`command` for deltas the caller guarantees to be within ±``max_delta_pos`` and
+        ±``max_delta_rot`` per component (not checked; e.g. an action in [-1, 1] times those limits, which
+        the environment passes): the same joint targets without the clip."""
+        lim = self.limits
+        dp, dr = delta_pos, delta_rot
         pos = self.target_pos + dp
         lead = pos - measured_pos
         lead_norm = math.sqrt(lead @ lead)

@@ -319,7 +319,9 @@ class VTWAMEnv(gym.Env):
     def _apply_action(self, action: np.ndarray) -> None:
         lim = self.controller.limits
         tcp = self.data.site_xpos[self._tcp]
-        q_target = self.controller.command(action[:3] * lim.max_delta_pos, action[3:6] * lim.max_delta_rot, tcp)
+        # |action| ≤ 1 (validated), so the scaled deltas are within the controller's limits exactly.
+        q_target = self.controller.command_within_limits(action[:3] * lim.max_delta_pos,
+                                                         action[3:6] * lim.max_delta_rot, tcp)
         self.data.ctrl[:7] = q_target
         self.data.ctrl[7:9] = self.gripper_target(action[6])
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import mujoco
@@ -118,9 +119,9 @@ class PairContacts:
         forces = np.array([force for _, force in touches], dtype=float)
         return cls(positions, forces, np.full(len(forces), float(penetration)))
 
-    @property
+    @functools.cached_property
     def normal_force(self) -> float:
-        """Total normal force [N] (0 without contact)."""
+        """Total normal force [N] (0 without contact; summed once, reward and info both ask)."""
         return float(self.normal_forces.sum())
 
 
