@@ -12,7 +12,14 @@ from pad_rig import Rig, rig_xml
 
 from vtwam_gym.robot import RobotConfig
 from vtwam_gym.sensors import xense as xense_module
-from vtwam_gym.sensors.xense import ElastomerFilter, XenseConfig, XensePads, XenseSensor, central_difference_matrix
+from vtwam_gym.sensors.xense import (
+    ElastomerFilter,
+    XenseConfig,
+    XensePads,
+    XenseSensor,
+    central_difference_matrix,
+    in_contact,
+)
 
 SPHERE = '<geom type="sphere" size="0.006" mass="0.05" friction="FRICTION"/>'
 PITCH_MM = XenseConfig().pitch_mm
@@ -258,3 +265,15 @@ def test_shear_clip_shortcut_equals_the_clipped_field(tangential, monkeypatch):
     traction_shear = clipped.force[..., 0] / config.taxel_shear_stiffness
     binds = np.abs(traction_shear).max() > config.gel_thickness_mm
     assert binds == (tangential >= 1.0)
+
+
+def test_in_contact_needs_three_taxels_on_one_pad():
+    tactile = np.zeros((6, 35, 20), np.float32)
+    threshold = XenseConfig().contact_threshold_mm
+    tactile[2, 0, :2] = tactile[5, 0, :2] = 2 * threshold  # two taxels on each pad: not contact
+    tactile[0, 5, :5] = tactile[3, 5, :5] = 1.0  # shear alone is not contact
+    assert not in_contact(tactile)
+    tactile[5, 10, 10] = threshold  # at the threshold does not count
+    assert not in_contact(tactile)
+    tactile[5, 10, 11] = 1.01 * threshold  # a third taxel above it on the right pad
+    assert in_contact(tactile)

@@ -418,5 +418,5 @@ def in_contact(tactile: np.ndarray, threshold_mm: float = XenseConfig.contact_th
     Contact = at least ``min_taxels`` taxels of one pad with ``dz`` above ``threshold_mm``.  The same rule
     labels contact phases for AVTAG.
     """
-    touching = tactile[2::3] > threshold_mm  # dz of each pad (a view, no copy)
-    return bool((touching.reshape(len(touching), -1).sum(axis=1) >= min_taxels).any())
+    touching = tactile[2::3] > threshold_mm  # dz of each pad (P, rows, cols)
+    return int(touching.sum(axis=(1, 2)).max()) >= min_taxels
