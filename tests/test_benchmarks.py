@@ -35,3 +35,16 @@ def test_env_throughput_breakdown_times_every_part_of_a_step():
     assert result["step_ms_median"] > max(result["part_ms_median"].values())
     assert result["read_tactile_warm_ms_median"] > 0
     assert result["solve_ik_warm_ms_median"] > 0 and result["solve_ik_in_step_ms_median"] > 0
+
+
+def test_cold_numpy_calls_reports_every_call_under_every_condition():
+    spec = importlib.util.spec_from_file_location("cold_numpy_calls", BENCHMARK.parent / "cold_numpy_calls.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    result = module.measure(rounds=3)
+    names = [name for name, _ in module._calls()]
+    assert set(result) == {"after_render", "after_physics", "after_sleep", "back_to_back"}
+    for condition in result.values():
+        assert list(condition["per_call_us_median"]) == names
+        assert all(us > 0 for us in condition["per_call_us_median"].values())
+        assert math.isclose(condition["sequence_us"], sum(condition["per_call_us_median"].values()))
