@@ -3,14 +3,16 @@
 Each round runs a fixed sequence of small numpy calls, the kinds a control step makes (elementwise ufuncs,
 reductions, fancy indexing, small matrix products, ``np.linalg.inv``), once after each *preceding* condition:
 
-* ``after_render``: right after ``env.render_wrist()`` (Mesa's llvmpipe renders in this thread);
+* ``after_render``: right after ``env.render_wrist()`` (with ``vtwam_gym``'s default ``LP_NUM_THREADS=0``,
+  Mesa's llvmpipe rasterises in the calling thread);
 * ``after_physics``: right after the control step's 17 ``mj_step`` substeps;
 * ``after_sleep``: right after ``time.sleep(0.4 ms)``, when nothing of this process ran;
 * ``back_to_back``: right after the same sequence (caches warm).
 
-and reports the per-call medians in µs.  On a machine whose cores and caches are shared, the first call of
-each kind after a render or a pause costs several times its warm cost: this is why the environment's Python
-side costs more inside a step than the same code timed in a loop (``env_throughput.py --breakdown``).
+and reports the per-call medians in µs and their sum (``sequence_us``).  On a machine whose cores and caches
+are shared, the first call of each kind after a render or a pause costs several times its warm cost: this is
+why the environment's Python side costs more inside a step than the same code timed in a loop
+(``env_throughput.py --breakdown``).
 
 Usage::
 

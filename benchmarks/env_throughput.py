@@ -48,6 +48,7 @@ def _interleaved(env: gym.Env, actions: np.ndarray) -> dict[str, np.ndarray]:
     u = env.unwrapped
     model = u.model
     env.reset(seed=0)
+    renderer = u._renderer  # the env's own wrist renderer (its first frame was the reset's observation)
     floor_data, last_substep = mujoco.MjData(model), mujoco.MjData(model)
     sensors_off = int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
     times: dict[str, list[float]] = {"env": [], "floor": [], "floor_native_sensors": []}
@@ -72,7 +73,7 @@ def _interleaved(env: gym.Env, actions: np.ndarray) -> dict[str, np.ndarray]:
         mujoco.mj_step(model, last_substep)  # the last substep again, sensors on
         last_on = time.perf_counter() - start
         start = time.perf_counter()
-        u.render_wrist()  # the environment's own render of its current state: the same view and fill cost
+        renderer.render(u.data)  # the environment's own render of its current state: the same view and fill cost
         render = time.perf_counter() - start
         times["floor"].append(physics + last_off + render)
         times["floor_native_sensors"].append(physics + last_on + render)
@@ -156,16 +157,26 @@ def breakdown_task(env_id: str, steps: int) -> dict:
 
     for name in STEP_PARTS:
         setattr(u, name, timed(name))
-    # The IK alone, inside _apply_action, to compare with the same call back to back below.
-    solve_ik, ik_in_step = u.controller.solve_ik, []
+    # The IK alone, inside _apply_action (not the 200-iteration solves of a reset), to compare with the same
+    # call back to back below.
+    solve_ik, apply_action, ik_in_step = u.controller.solve_ik, u._apply_action, []
+    inside_step = [False]
 
     def timed_ik(*args):
         start = time.perf_counter()
         out = solve_ik(*args)
-        ik_in_step.append(time.perf_counter() - start)
+        if inside_step[0]:
+            ik_in_step.append(time.perf_counter() - start)
         return out
 
-    u.controller.solve_ik = timed_ik
+    def flagged_apply_action(*args):
+        inside_step[0] = True
+        try:
+            return apply_action(*args)
+        finally:
+            inside_step[0] = False
+
+    u.controller.solve_ik, u._apply_action = timed_ik, flagged_apply_action
     timed_steps = _interleaved(env, _random_actions(env, steps))
     del u.controller.solve_ik
     medians = {name: 1e3 * float(np.median(values[-steps:])) for name, values in parts.items()}

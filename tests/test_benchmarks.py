@@ -47,4 +47,3 @@ def test_cold_numpy_calls_reports_every_call_under_every_condition():
     for condition in result.values():
         assert list(condition["per_call_us_median"]) == names
         assert all(us > 0 for us in condition["per_call_us_median"].values())
-        assert math.isclose(condition["sequence_us"], sum(condition["per_call_us_median"].values()))

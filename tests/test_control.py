@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import vtwam_gym  # noqa: F401  (registers the tasks)
-from vtwam_gym.control import ControllerLimits, _axis_angle_to_mat, _rotation_error
+from vtwam_gym.control import CartesianController, ControllerLimits, _axis_angle_to_mat, _rotation_error
 from vtwam_gym.robot import XARM7_JOINT_LIMITS, XARM7_MDH
 
 
@@ -125,3 +125,21 @@ def test_command_within_limits_equals_command_for_deltas_inside_the_limits(env):
     clipped = run(controller.command, too_far, np.zeros(3))
     assert not np.array_equal(clipped, run(controller.command_within_limits, too_far, np.zeros(3)))
     np.testing.assert_array_equal(clipped, run(controller.command, too_far / 3, np.zeros(3)))
+
+
+@pytest.mark.parametrize("bad", [{"damping": 0.0}, {"damping": float("nan")}, {"iterations": 0}])
+def test_controller_refuses_settings_its_solve_cannot_take(env, bad):
+    with pytest.raises(ValueError, match=next(iter(bad))):
+        CartesianController(env.unwrapped.model, **bad)
+
+
+def test_rotation_below_the_threshold_leaves_the_commanded_orientation_as_it_is(env):
+    env.reset(seed=0)
+    controller = env.unwrapped.controller
+    measured = env.unwrapped.data.site_xpos[env.unwrapped._tcp].copy()
+    before = controller.target_mat.copy()
+    controller.command_within_limits(np.zeros(3), np.array([1e-13, 0.0, 0.0]), measured)
+    np.testing.assert_array_equal(controller.target_mat, before)
+    controller.command_within_limits(np.zeros(3), np.array([1e-6, 0.0, 0.0]), measured)
+    assert not np.array_equal(controller.target_mat, before)
+    np.testing.assert_allclose(controller.target_mat, _axis_angle_to_mat(np.array([1e-6, 0.0, 0.0])) @ before)

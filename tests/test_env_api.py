@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import gymnasium as gym
 import mujoco
 import numpy as np
@@ -109,6 +111,19 @@ def test_bad_actions_raise_value_error(env, bad):
     env.reset(seed=0)
     with pytest.raises(ValueError, match="action"):
         env.step(bad)
+
+
+def test_huge_finite_actions_are_clipped_silently(env):
+    """Finite values of any size are valid actions (clipped to ±1): no error and no numpy overflow warning,
+    and the step equals the one with the clipped action."""
+    huge = np.array([1e300, -1e300, 1e200, 0.0, -1e308, 1e308, 1e300])
+    env.reset(seed=0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        obs_huge, *_ = env.step(huge)
+    env.reset(seed=0)
+    obs_clipped, *_ = env.step(np.clip(huge, -1.0, 1.0))
+    np.testing.assert_array_equal(obs_huge["proprio"], obs_clipped["proprio"])
 
 
 def test_unknown_options_raise_value_error(env):

@@ -223,6 +223,7 @@ def test_pad_untouched_while_the_other_is_pressed_reads_exactly_zero():
     assert reading.deformation[0, ..., 2].max() > 0.1
     upper = reading.pad(1)
     assert not upper.deformation.any() and not upper.force.any() and not upper.resultant.any()
+    assert not np.signbit(upper.resultant).any()  # +0.0, not -0.0 left over from the pad's contact wrench
 
 
 def test_elastomer_gradients_are_central_differences_of_the_smoothed_field():

@@ -46,7 +46,11 @@ class FixedCameraRenderer:
         self._scene = mujoco.MjvScene(model, maxgeom=10000)
         self._rect = mujoco.MjrRect(0, 0, width, height)
         self._pixels = np.empty((height, width, 3), np.uint8)  # OpenGL's rows, bottom row first
-        self._gl_context = _renderer_owned(mujoco.GLContext)(width, height)
+        context_class = getattr(mujoco, "GLContext", None)
+        if context_class is None:
+            raise RuntimeError("MuJoCo has no OpenGL backend: set MUJOCO_GL=egl (headless), osmesa or glfw "
+                               "before mujoco is first imported")
+        self._gl_context = _renderer_owned(context_class)(width, height)
         self._gl_context.make_current()
         self._mjr_context = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150)
         mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._mjr_context)

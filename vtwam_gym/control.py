@@ -68,6 +68,10 @@ class CartesianController:
     limits: ControllerLimits = field(default_factory=ControllerLimits)
 
     def __post_init__(self) -> None:
+        if not self.damping > 0.0:  # J Jᵀ + λ² I must be positive definite: the IK inverts it unchecked
+            raise ValueError(f"CartesianController.damping must be positive, got {self.damping}")
+        if self.iterations < 1:
+            raise ValueError(f"CartesianController.iterations must be at least 1, got {self.iterations}")
         self._kin = mujoco.MjData(self.model)
         self._site_id = self.model.site(self.site).id
         self._qadr = np.array([self.model.joint(n).qposadr[0] for n in JOINT_NAMES])

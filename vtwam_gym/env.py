@@ -310,9 +310,7 @@ class VTWAMEnv(gym.Env):
         arr = np.asarray(action, dtype=np.float64)
         if arr.shape != (ACTION_DIM,):
             raise ValueError(f"action must have shape ({ACTION_DIM},), got {arr.shape}")
-        # A finite sum of squares proves every entry finite with one dot product (a code path the controller
-        # keeps warm); only an overflow or a NaN/inf takes the full check.
-        if not math.isfinite(arr @ arr) and not np.isfinite(arr).all():
+        if not _all_finite(arr):
             raise ValueError(f"action must be finite, got {arr.tolist()}")
         return np.minimum(np.maximum(arr, -1.0), 1.0)  # np.clip: the same at three times the call cost
 
@@ -338,8 +336,7 @@ class VTWAMEnv(gym.Env):
         model.opt.disableflags &= ~int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
         mujoco.mj_step(model, data)
         self._contacts_now.clear()
-        # A finite sum of squares means every entry is finite (and none above 1e154, which is divergence too).
-        finite = math.isfinite(data.qpos @ data.qpos) and math.isfinite(data.qvel @ data.qvel)
+        finite = _all_finite(data.qpos) and _all_finite(data.qvel)
         if self._instability_warnings() > bad_before or not finite:
             self._unstable = True
 
@@ -494,6 +491,13 @@ class VTWAMEnv(gym.Env):
             "tcp_pos": data.site_xpos[self._tcp].copy(),
             "contact_force": np.array([self.contact_force()]),
         }
+
+
+def _all_finite(values: np.ndarray) -> bool:
+    """Whether every entry of a small array is finite.  A finite sum proves it in one cheap pass (a NaN or inf
+    entry makes the sum NaN or inf; Python floats overflow to inf without numpy's warning); only a sum that is
+    not finite needs the exact element-wise check."""
+    return math.isfinite(sum(values.tolist())) or bool(np.isfinite(values).all())
 
 
 def surface_score(coverage: float) -> float:

@@ -26,7 +26,8 @@ gives ``Fz > 0, dz > 0`` and an object dragged toward +x gives ``Fx > 0, dx > 0`
 Cost: the native sensor runs inside ``mj_step``; the environment disables sensors (``mjDSBL_SENSOR``) for
 all but the last physics substep of a control step, so the depth, the contact forces and the field are
 computed once per control step and describe the same instant.  :class:`XensePads` evaluates the model of
-both fingers in one vectorised pass (≈ 0.1 ms per control step for the two pads, vs ≈ 0.5 ms pad by pad).
+both fingers in one vectorised pass (≈ 0.13 ms back to back for the two pads, ≈ 0.27 ms inside a control step
+where the render leaves the caches cold; ``benchmarks/env_throughput.py --breakdown``).
 """
 
 from __future__ import annotations
@@ -273,7 +274,7 @@ class XensePads:
     def measure(self, data: mujoco.MjData) -> XenseReading:
         """The ideal (noise-free, latency-free) reading (leading pad axis) of the current simulation state.
 
-        A pad whose gel is not indented reads zero (±0.0), resultant included."""
+        A pad whose gel is not indented reads exactly zero, resultant included."""
         cfg = self.config
         depth = self.raw_depth_mm(data)  # (no early exit without contact: the tasks' pads always hold a tool)
         thickness = cfg.gel_thickness_mm
@@ -284,7 +285,7 @@ class XensePads:
         dz = np.maximum(smooth, 0.0, out=deformation[:, 2])  # ≤ thickness and ≥ 0 already, up to rounding
         total = dz.sum(axis=(1, 2))  # (P,); zero exactly where a pad's gel is not indented (dz ≡ 0 there)
         wrench = self.pad_wrenches(data)
-        np.multiply(wrench, (total > 0.0)[:, None], out=wrench)  # an untouched pad reads zero, resultant too
+        wrench = np.where((total > 0.0)[:, None], wrench, 0.0)  # an untouched pad reads zero, resultant too
         # Traction: each pad's contact force spread over its taxels in proportion to the local indentation:
         # traction = dz · (Fx, Fy, max(Fz, 0)) / Σdz, per pad (an untouched pad: 0 / tiny = 0).
         per_dz = wrench[:, :3] / np.maximum(total, _TINY)[:, None]
@@ -318,7 +319,7 @@ class XensePads:
 
 _PAD_CONTACT_DIM = 10  # found, force (3), torque (3), centroid (3)
 _TINY = np.finfo(float).tiny  # the smallest normal float: a divisor that is never zero
-_CLIP_FREE_BOUND = 1.0 - 1e-9  # below it, rounding cannot take dz · τ / k past h (dz ≤ h up to one ulp)
+_CLIP_FREE_BOUND = 1.0 - 1e-9  # below it, rounding cannot take dz · τ / k past h (dz ≤ h up to tens of ulps)
 
 
 def _pad_contact_sensor_address(model: mujoco.MjModel, side: str) -> int:
