@@ -7,6 +7,8 @@ import importlib.util
 import math
 from pathlib import Path
 
+import numpy as np
+
 BENCHMARK = Path(__file__).resolve().parents[1] / "benchmarks" / "env_throughput.py"
 
 
@@ -47,3 +49,21 @@ def test_cold_numpy_calls_reports_every_call_under_every_condition():
     for condition in result.values():
         assert list(condition["per_call_us_median"]) == names
         assert all(us > 0 for us in condition["per_call_us_median"].values())
+
+
+def test_reference_rollouts_are_reproducible_and_compare_sees_a_signed_zero(tmp_path):
+    spec = importlib.util.spec_from_file_location("reference_rollouts", BENCHMARK.parent / "reference_rollouts.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    first, second = tmp_path / "first.npz", tmp_path / "second.npz"
+    arrays = module.record(["WipeVase"], steps=3, seed=0, camera=True)
+    assert len(arrays) == 4 * 5 and arrays["WipeVase|False|clean|wrist_rgb"].shape == (3, 128, 128, 3)
+    np.savez(first, **arrays)
+    np.savez(second, **module.record(["WipeVase"], steps=3, seed=0, camera=True))
+    assert module.compare(first, second) == []  # same seed, same bytes
+    key = "WipeVase|True|clean|reward"
+    positive, negative = tmp_path / "positive.npz", tmp_path / "negative.npz"
+    np.savez(positive, **{**arrays, key: np.zeros_like(arrays[key])})
+    np.savez(negative, **{**arrays, key: -np.zeros_like(arrays[key])})  # equal as numbers, not as bytes
+    differences = module.compare(positive, negative)
+    assert [d["array"] for d in differences] == [key] and differences[0]["max_abs_difference"] == 0.0
