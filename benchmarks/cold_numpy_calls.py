@@ -22,7 +22,6 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import sys
@@ -36,6 +35,9 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
 import vtwam_gym  # noqa: E402, F401  (registers the tasks)
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # benchmarks/_report.py
+from _report import emit_report  # noqa: E402
 
 
 def _calls() -> list[tuple[str, Callable[[], object]]]:
@@ -108,11 +110,7 @@ def main() -> None:
         "numpy": np.__version__,
         "results": measure(args.rounds),
     }
-    text = json.dumps(report, indent=2)
-    print(text)
-    if args.out:
-        with open(args.out, "w") as f:
-            f.write(text + "\n")
+    emit_report(report, args.out)
 
 
 if __name__ == "__main__":

@@ -34,6 +34,9 @@ import torch  # noqa: E402
 from vtwam_policy import VTWAMConfig  # noqa: E402
 from vtwam_policy.data import METADATA_FILE, DemoDataset, collect_demonstrations, disk_usage_bytes  # noqa: E402
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # benchmarks/_report.py
+from _report import emit_report  # noqa: E402
+
 COLLECTION_TARGET_S = 300.0
 SAMPLE_TARGET_WINDOWS_PER_S = 2000.0
 
@@ -135,13 +138,7 @@ def main() -> None:
     report["sample_best_windows_per_s"] = best
     report["load_average_end"] = list(os.getloadavg())
 
-    text = json.dumps(report, indent=2)
-    print(text)
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        temporary = Path(args.json).with_suffix(".json.tmp")
-        temporary.write_text(text + "\n")
-        os.replace(temporary, args.json)
+    emit_report(report, args.json)
 
 
 if __name__ == "__main__":

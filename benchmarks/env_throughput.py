@@ -17,7 +17,6 @@ Runs on one core (``taskset`` is not needed: MuJoCo and numpy are single-threade
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import sys
@@ -30,6 +29,9 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
 import vtwam_gym  # noqa: E402
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # benchmarks/_report.py
+from _report import emit_report  # noqa: E402
 
 
 def _interleaved(env: gym.Env, actions: np.ndarray) -> dict[str, np.ndarray]:
@@ -237,11 +239,7 @@ def main() -> None:
     }
     if args.breakdown:
         report["breakdown"] = [breakdown_task(vtwam_gym.task_id(t), args.steps) for t in args.tasks]
-    text = json.dumps(report, indent=2)
-    print(text)
-    if args.out:
-        with open(args.out, "w") as f:
-            f.write(text + "\n")
+    emit_report(report, args.out)
 
 
 if __name__ == "__main__":

@@ -15,7 +15,6 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import sys
@@ -23,6 +22,8 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 
 os.environ.setdefault("MUJOCO_GL", "egl")
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # benchmarks/_report.py
+from _report import emit_report  # noqa: E402
 
 SETTINGS = {
     "nominal": {"disturbance": False, "tactile_feedback": True},
@@ -109,12 +110,7 @@ def main() -> None:
         "wall_s": time.perf_counter() - start,
         "results": results,
     }
-    text = json.dumps(report, indent=2)
-    print(text)
-    if args.out:
-        os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
-        with open(args.out, "w") as f:
-            f.write(text + "\n")
+    emit_report(report, args.out)
     if args.table:
         print(markdown_table(results, args.settings))
 

@@ -7,7 +7,6 @@ parameter counts of the tiny and paper presets. Prints one JSON object (and writ
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import statistics
@@ -21,6 +20,9 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from vtwam_policy import VTWAM, VTWAMConfig
 from vtwam_policy.model import make_synthetic_batch
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # benchmarks/_report.py
+from _report import emit_report  # noqa: E402
 
 LATENCY_TARGET_MS = 50.0
 SPEEDUP_TARGET = 2.5
@@ -147,11 +149,7 @@ def main() -> None:
     }
     # Shared machines: the load says how much of the spread is other processes.
     report["load_average_1min_at_end"] = os.getloadavg()[0]
-    text = json.dumps(report, indent=2)
-    print(text)
-    if args.out:
-        with open(args.out, "w") as handle:
-            handle.write(text + "\n")
+    emit_report(report, args.out)
 
 
 if __name__ == "__main__":
