@@ -1,5 +1,5 @@
-"""The throughput benchmark's measurement runs and reports every field (no timing is asserted: speed is
-measured by benchmarks/env_throughput.py itself, never by tests)."""
+"""The benchmarks' measurements run and report every field (no timing is asserted: speed is measured by the
+benchmarks themselves, never by tests)."""
 
 from __future__ import annotations
 
@@ -9,11 +9,12 @@ from pathlib import Path
 
 import numpy as np
 
-BENCHMARK = Path(__file__).resolve().parents[1] / "benchmarks" / "env_throughput.py"
+BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
 
 
-def _load_benchmark():
-    spec = importlib.util.spec_from_file_location("env_throughput", BENCHMARK)
+def _load_benchmark(name: str = "env_throughput"):
+    """The script benchmarks/<name>.py as a module."""
+    spec = importlib.util.spec_from_file_location(name, BENCHMARKS / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
@@ -40,9 +41,7 @@ def test_env_throughput_breakdown_times_every_part_of_a_step():
 
 
 def test_cold_numpy_calls_reports_every_call_under_every_condition():
-    spec = importlib.util.spec_from_file_location("cold_numpy_calls", BENCHMARK.parent / "cold_numpy_calls.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    module = _load_benchmark("cold_numpy_calls")
     result = module.measure(rounds=3)
     names = [name for name, _ in module._calls()]
     assert set(result) == {"after_render", "after_physics", "after_sleep", "back_to_back"}
@@ -52,9 +51,7 @@ def test_cold_numpy_calls_reports_every_call_under_every_condition():
 
 
 def test_reference_rollouts_are_reproducible_and_compare_sees_a_signed_zero(tmp_path):
-    spec = importlib.util.spec_from_file_location("reference_rollouts", BENCHMARK.parent / "reference_rollouts.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    module = _load_benchmark("reference_rollouts")
     first, second = tmp_path / "first.npz", tmp_path / "second.npz"
     arrays = module.record(["WipeVase"], steps=3, seed=0, camera=True)
     assert len(arrays) == 4 * 5 and arrays["WipeVase|False|clean|wrist_rgb"].shape == (3, 128, 128, 3)

@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 
+from vtwam_gym.numerics import clip
 from vtwam_gym.robot import JOINT_NAMES
 
 try:
@@ -117,10 +118,8 @@ class CartesianController:
             measured_pos: (3,) current measured TCP position [m] (bounds how far the command may lead).
         """
         lim = self.limits
-        # np.minimum/np.maximum and math.sqrt give the same numbers as np.clip and np.linalg.norm at a third
-        # of the call overhead, which every control step pays.
-        dp = np.minimum(np.maximum(delta_pos, -lim.max_delta_pos), lim.max_delta_pos)
-        dr = np.minimum(np.maximum(delta_rot, -lim.max_delta_rot), lim.max_delta_rot)
+        dp = clip(delta_pos, -lim.max_delta_pos, lim.max_delta_pos)
+        dr = clip(delta_rot, -lim.max_delta_rot, lim.max_delta_rot)
         return self.command_within_limits(dp, dr, measured_pos)
 
     def command_within_limits(self, delta_pos: np.ndarray, delta_rot: np.ndarray,
@@ -129,16 +128,15 @@ class CartesianController:
         ±``max_delta_rot`` per component (not checked; e.g. an action in [-1, 1] times those limits, which
         the environment passes): the same joint targets without the clip."""
         lim = self.limits
-        dp, dr = delta_pos, delta_rot
-        pos = self.target_pos + dp
+        pos = self.target_pos + delta_pos
         lead = pos - measured_pos
-        lead_norm = math.sqrt(lead @ lead)
+        lead_norm = math.sqrt(lead @ lead)  # (np.linalg.norm: the same number at a few times the call cost)
         if lead_norm > lim.max_lead:
             pos = measured_pos + lead * (lim.max_lead / lead_norm)
-        self.target_pos = np.minimum(np.maximum(pos, self._workspace_low), self._workspace_high)
-        angle = math.sqrt(dr @ dr)
+        self.target_pos = clip(pos, self._workspace_low, self._workspace_high)
+        angle = math.sqrt(delta_rot @ delta_rot)
         if angle >= _MIN_ROTATION:  # (a smaller rotation leaves the commanded orientation exactly as it is)
-            self.target_mat = _axis_angle_to_mat(dr, angle) @ self.target_mat
+            self.target_mat = _axis_angle_to_mat(delta_rot, angle) @ self.target_mat
         self.q_target = self.solve_ik(self.target_pos, self.target_mat, self.q_target)
         return self.q_target
 
@@ -156,7 +154,7 @@ class CartesianController:
             # Null-space posture term: the pull toward the rest posture, projected out of the task space.
             posture = self.nullspace_gain * (self.rest_qpos - q)
             dq = pinv @ (err - jac @ posture) + posture
-            q = np.minimum(np.maximum(q + dq, self._qlow), self._qhigh)
+            q = clip(q + dq, self._qlow, self._qhigh)
         return q
 
 

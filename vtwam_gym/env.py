@@ -20,7 +20,6 @@ expert hooks (the ``# --- task hooks`` section).
 
 from __future__ import annotations
 
-import math
 import os
 from typing import Any, ClassVar
 
@@ -34,6 +33,7 @@ import mujoco  # noqa: E402  (MUJOCO_GL must be set before the first import)
 from vtwam_gym.camera import FixedCameraRenderer  # noqa: E402
 from vtwam_gym.control import CartesianController, home_joint_positions, rotation_6d  # noqa: E402
 from vtwam_gym.disturbances import DisturbancePlan, DisturbanceSet, draw_plan  # noqa: E402
+from vtwam_gym.numerics import all_finite, clip  # noqa: E402
 from vtwam_gym.robot import (  # noqa: E402
     FINGER_JOINT_NAMES,
     IMAGE_SIZE,
@@ -310,9 +310,9 @@ class VTWAMEnv(gym.Env):
         arr = np.asarray(action, dtype=np.float64)
         if arr.shape != (ACTION_DIM,):
             raise ValueError(f"action must have shape ({ACTION_DIM},), got {arr.shape}")
-        if not _all_finite(arr):
+        if not all_finite(arr):
             raise ValueError(f"action must be finite, got {arr.tolist()}")
-        return np.minimum(np.maximum(arr, -1.0), 1.0)  # np.clip: the same at three times the call cost
+        return clip(arr, -1.0, 1.0)
 
     def _apply_action(self, action: np.ndarray) -> None:
         lim = self.controller.limits
@@ -336,7 +336,7 @@ class VTWAMEnv(gym.Env):
         model.opt.disableflags &= ~int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
         mujoco.mj_step(model, data)
         self._contacts_now.clear()
-        finite = _all_finite(data.qpos) and _all_finite(data.qvel)
+        finite = all_finite(data.qpos) and all_finite(data.qvel)
         if self._instability_warnings() > bad_before or not finite:
             self._unstable = True
 
@@ -491,13 +491,6 @@ class VTWAMEnv(gym.Env):
             "tcp_pos": data.site_xpos[self._tcp].copy(),
             "contact_force": np.array([self.contact_force()]),
         }
-
-
-def _all_finite(values: np.ndarray) -> bool:
-    """Whether every entry of a small array is finite.  A finite sum proves it in one cheap pass (a NaN or inf
-    entry makes the sum NaN or inf; Python floats overflow to inf without numpy's warning); only a sum that is
-    not finite needs the exact element-wise check."""
-    return math.isfinite(sum(values.tolist())) or bool(np.isfinite(values).all())
 
 
 def surface_score(coverage: float) -> float:

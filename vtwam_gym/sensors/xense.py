@@ -38,6 +38,8 @@ from dataclasses import dataclass, replace
 import mujoco
 import numpy as np
 
+from vtwam_gym.numerics import clip
+
 
 @dataclass(frozen=True)
 class XenseConfig:
@@ -298,7 +300,7 @@ class XensePads:
         np.multiply(force[:, :2], compliance, out=shear)
         # With dz ≤ h, |traction / k| ≤ h wherever |τ| / k < 1 (τ = per_dz): the clip is then the identity.
         if max(map(abs, per_dz[:, :2].ravel().tolist())) * compliance >= _CLIP_FREE_BOUND:
-            np.minimum(np.maximum(shear, -thickness, out=shear), thickness, out=shear)  # (np.clip: 3× slower)
+            clip(shear, -thickness, thickness, out=shear)
         shear[:, 0] += bulge_x
         shear[:, 1] += bulge_y
         return XenseReading(deformation.transpose(0, 2, 3, 1), force.transpose(0, 2, 3, 1), wrench)
