@@ -96,6 +96,11 @@ class InsertionGeometry:
         hover: height of the tool tip above the hole's mouth before the descent [m].
         search_speed: speed along the raster [m per step]; slow enough that the tool has time to drop into
             the hole while it passes over it (a short, wide plug needs it slower than a long, thin tube).
+        probe_sink: how far the tip must have sunk below the face [m], with the axial load vanished, for the
+            search to stop and feel for the hole.  A short, wide plug sinks into a hole it passes over: waiting
+            for the sink filters out the load's flickers on the face.  A long, thin tube over a tight hole is
+            over it for about one step and sinks only once it stops: it stops as soon as the load vanishes
+            with the tip at the face (a negative value: up to that far above the face).
     """
 
     depth: float
@@ -103,6 +108,7 @@ class InsertionGeometry:
     search_pitch: float
     hover: float = 0.015
     search_speed: float = 0.0008
+    probe_sink: float = 0.0003
 
 
 class TaskExpert:
@@ -155,7 +161,6 @@ class InsertionExpert(TaskExpert):
     force_gain = 0.0001  # m of height correction per N of force error, per step
     descend_speed = 0.002  # m per step, far above the face
     approach_speed = 0.0003  # m per step, within 3 mm of the planned face
-    sink_height = 0.0003  # m below the face at which a vanished load starts a probe
     drop_height = 0.0015  # m below the face that means "in the hole"
     insert_speed = 0.0008  # m per step while pushing in
     jam_force = 9.0  # N, axial load that means a jam while short of full depth
@@ -294,8 +299,8 @@ class InsertionExpert(TaskExpert):
         self.tip_z -= float(np.clip(self.force_gain * (self.press_force - force), -0.0005, 0.0005))
         if 0.5 * self.press_force < force < 2.0 * self.press_force:
             self.face_z += 0.2 * (tip[2] - self.face_z)  # track the face height under a light press
-        if force < self.contact_off and tip[2] < self.face_z - self.sink_height:
-            # The load vanished while the tip sank: maybe over the hole.  Stop where the arm is and feel down.
+        if force < self.contact_off and tip[2] < self.face_z - self.geometry.probe_sink:
+            # The load vanished (while the tip sank): maybe over the hole.  Stop where the arm is and feel down.
             self.xy = tip[:2]
             self.phase = "probe"
             return

@@ -169,7 +169,7 @@ class InsertTubeEnv(VTWAMEnv):
 
     def make_expert(self, tactile_feedback: bool = True) -> InsertionExpert:
         geometry = InsertionGeometry(depth=RACK_DEPTH, search_half_size=POSITION_ERROR + 0.0015,
-                                     search_pitch=2 * CLEARANCE)
+                                     search_pitch=2 * CLEARANCE, probe_sink=-0.0003)
         return InsertionExpert(self, geometry, tactile_feedback=tactile_feedback, keep_upright=True)
 
 
