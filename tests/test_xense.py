@@ -251,14 +251,15 @@ def test_model_without_pad_contact_sensor_is_refused():
 
 @pytest.mark.parametrize("tangential", [0.05, 1.0, 3.0])
 def test_shear_clip_shortcut_equals_the_clipped_field(tangential, monkeypatch):
-    """measure() skips the ±h clip of the traction shear when it provably cannot bind; the result must be the
+    """measure_numpy() skips the ±h clip of the traction shear when it provably cannot bind; the result must be the
     clipped field bit for bit, whether the clip binds (a hard drag) or not (a gentle one)."""
     rig = Rig(SPHERE, start=(0.0, 0.0, -0.0135))
     rig.settle([0, 0, -6.0])
     rig.settle([tangential, 0, -6.0], 0.05)
-    shortcut = rig.left.measure(rig.data)
+    numpy_sensor = XenseSensor(rig.model, "left", native=False)  # (the compiled kernel always clips)
+    shortcut = numpy_sensor.measure(rig.data)
     monkeypatch.setattr(xense_module, "_CLIP_FREE_BOUND", 0.0)  # always clip
-    clipped = rig.left.measure(rig.data)
+    clipped = numpy_sensor.measure(rig.data)
     for field in ("deformation", "force", "resultant"):
         np.testing.assert_array_equal(getattr(shortcut, field), getattr(clipped, field))
     # The rig covers both sides of the bound: a gentle drag leaves the clip idle, a hard one makes it bind.

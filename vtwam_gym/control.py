@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 
-from vtwam_gym.numerics import clip
+from vtwam_gym.numerics import KERNELS, clip
 from vtwam_gym.robot import JOINT_NAMES
 
 try:
@@ -59,6 +59,9 @@ class CartesianController:
         damping: DLS damping λ (the solve is ``J^T (J J^T + λ² I)^{-1} e``).
         iterations: IK iterations per control step (warm-started from the previous solution).
         nullspace_gain: pull toward ``rest_qpos`` in the Jacobian's null space (keeps the elbow posture).
+        native: run each IK iteration's arithmetic in the compiled kernel (``ik_step`` in
+            ``vtwam_gym/_kernels.c``: a Cholesky solve, the same step to rounding) or, if False, in numpy.  None:
+            the kernel where it was built.
     """
 
     model: mujoco.MjModel
@@ -67,8 +70,13 @@ class CartesianController:
     iterations: int = 1
     nullspace_gain: float = 0.05
     limits: ControllerLimits = field(default_factory=ControllerLimits)
+    native: bool | None = None
 
     def __post_init__(self) -> None:
+        if self.native and KERNELS is None:
+            raise ValueError("CartesianController(native=True) needs the compiled kernels, which this install "
+                             "lacks (no C compiler when vtwam was installed, or VTWAM_DISABLE_KERNELS is set)")
+        self.native = KERNELS is not None if self.native is None else bool(self.native)
         if not self.damping > 0.0:  # J Jᵀ + λ² I must be positive definite: the IK inverts it unchecked
             raise ValueError(f"CartesianController.damping must be positive, got {self.damping}")
         if self.iterations < 1:
@@ -76,7 +84,7 @@ class CartesianController:
         self._kin = mujoco.MjData(self.model)
         self._site_id = self.model.site(self.site).id
         self._qadr = np.array([self.model.joint(n).qposadr[0] for n in JOINT_NAMES])
-        self._dofadr = np.array([self.model.joint(n).dofadr[0] for n in JOINT_NAMES])
+        self._dofadr = np.array([self.model.joint(n).dofadr[0] for n in JOINT_NAMES], dtype=np.int64)
         self._qlow = np.array([self.model.joint(n).range[0] for n in JOINT_NAMES])
         self._qhigh = np.array([self.model.joint(n).range[1] for n in JOINT_NAMES])
         self._jac = np.zeros((6, self.model.nv))  # rows: translational (3), rotational (3)
@@ -143,6 +151,9 @@ class CartesianController:
     def solve_ik(self, pos: np.ndarray, mat: np.ndarray, q_init: np.ndarray) -> np.ndarray:
         """Damped-least-squares IK for TCP pose (``pos`` (3,) m, ``mat`` (3, 3)) from ``q_init`` (7,)."""
         q = np.asarray(q_init, dtype=float).copy()
+        if self.native:
+            return self._solve_ik_native(np.ascontiguousarray(pos, dtype=float),
+                                         np.ascontiguousarray(mat, dtype=float), q)
         damp, err = self._damp_eye, self._err
         for _ in range(self.iterations):
             cur_pos, cur_mat = self._forward_views(q)
@@ -155,6 +166,19 @@ class CartesianController:
             posture = self.nullspace_gain * (self.rest_qpos - q)
             dq = pinv @ (err - jac @ posture) + posture
             q = clip(q + dq, self._qlow, self._qhigh)
+        return q
+
+    def _solve_ik_native(self, pos: np.ndarray, mat: np.ndarray, q: np.ndarray) -> np.ndarray:
+        """:meth:`solve_ik`'s iterations with their arithmetic in the compiled kernel (kinematics stay MuJoCo's)."""
+        params = np.array([self.damping**2, self.nullspace_gain])
+        rest = np.ascontiguousarray(self.rest_qpos, dtype=float)
+        for _ in range(self.iterations):
+            cur_pos, cur_mat = self._forward_views(q)
+            mujoco.mj_jacSite(self.model, self._kin, self._jac[:3], self._jac[3:], self._site_id)
+            q_next = np.empty(len(q))
+            KERNELS.ik_step(self._jac, self._dofadr, pos, cur_pos, mat, cur_mat, q, rest, self._qlow, self._qhigh,
+                            params, q_next)
+            q = q_next
         return q
 
 

@@ -1,10 +1,35 @@
-"""Two small array checks the control step makes on every call, in their cheapest exact form."""
+"""The small array operations the control step makes on every call, in their cheapest exact form, and the
+loader of the compiled kernels (``vtwam_gym/_kernels.c``) that replace whole chains of them."""
 
 from __future__ import annotations
 
 import math
+import os
+from types import ModuleType
 
 import numpy as np
+
+DISABLE_KERNELS_VARIABLE = "VTWAM_DISABLE_KERNELS"
+
+
+def _load_kernels() -> ModuleType | None:
+    """The compiled kernels, or None where the install had no C compiler or ``VTWAM_DISABLE_KERNELS=1`` (read
+    at import) asks for the numpy implementations."""
+    if os.environ.get(DISABLE_KERNELS_VARIABLE, "0") not in ("", "0"):
+        return None
+    try:
+        from vtwam_gym import _kernels
+    except ImportError:
+        return None
+    return _kernels
+
+
+KERNELS: ModuleType | None = _load_kernels()
+
+
+def native_kernels() -> bool:
+    """Whether the compiled kernels are in use (else numpy computes the same models, a few times slower)."""
+    return KERNELS is not None
 
 
 def clip(values, low, high, out: np.ndarray | None = None) -> np.ndarray:

@@ -26,8 +26,10 @@ gives ``Fz > 0, dz > 0`` and an object dragged toward +x gives ``Fx > 0, dx > 0`
 Cost: the native sensor runs inside ``mj_step``; the environment disables sensors (``mjDSBL_SENSOR``) for
 all but the last physics substep of a control step, so the depth, the contact forces and the field are
 computed once per control step and describe the same instant.  :class:`XensePads` evaluates the model of
-both fingers in one vectorised pass (≈ 0.13 ms back to back for the two pads, ≈ 0.27 ms inside a control step
-where the render leaves the caches cold; ``benchmarks/env_throughput.py --breakdown``).
+both fingers in one call of a compiled kernel (``xense_measure`` in ``vtwam_gym/_kernels.c``, built at
+install where there is a C compiler), or, without it, in one vectorised numpy pass (:meth:`XensePads.
+measure_numpy`, the reference the kernel is tested against; the two agree to ~1e-15 mm).  Times:
+``benchmarks/env_throughput.py --breakdown`` (``read_tactile``).
 """
 
 from __future__ import annotations
@@ -38,7 +40,7 @@ from dataclasses import dataclass, replace
 import mujoco
 import numpy as np
 
-from vtwam_gym.numerics import clip
+from vtwam_gym.numerics import KERNELS, clip
 
 
 @dataclass(frozen=True)
@@ -194,12 +196,19 @@ class XensePads:
             (taxel plate), site ``{side}_pad_frame`` and a tactile sensor ``{side}_tactile``.
         sides: the pads, e.g. ``("left", "right")``.
         config: sensor parameters, shared by the pads.
+        native: compute the model with the compiled kernel (``vtwam_gym/_kernels.c``) or, if False, with numpy;
+            the two agree to rounding (~1e-15 mm).  None: the kernel where it was built
+            (:func:`vtwam_gym.numerics.native_kernels`).
     """
 
     def __init__(self, model: mujoco.MjModel, sides: tuple[str, ...] = ("left", "right"),
-                 config: XenseConfig | None = None) -> None:
+                 config: XenseConfig | None = None, native: bool | None = None) -> None:
         if not sides:
             raise ValueError("XensePads needs at least one side")
+        if native and KERNELS is None:
+            raise ValueError("XensePads(native=True) needs the compiled kernels, which this install lacks "
+                             "(no C compiler when vtwam was installed, or VTWAM_DISABLE_KERNELS is set)")
+        self.native = KERNELS is not None if native is None else bool(native)
         self.model = model
         self.sides = tuple(sides)
         self.config = config or XenseConfig()
@@ -226,7 +235,20 @@ class XensePads:
         # The filter's gradients come out as the bulge displacement −ν h ∇dz [mm].
         self._filter = ElastomerFilter(cfg.rows, cfg.cols, cfg.spread_mm / cfg.pitch_mm, spacing=cfg.pitch_mm,
                                        gradient_gain=-cfg.poisson_ratio * cfg.gel_thickness_mm)
+        self._kernel_constants = self._native_constants() if self.native else None
         self.reset(np.random.default_rng(0))
+
+    def _native_constants(self) -> tuple[np.ndarray, ...]:
+        """The compiled kernel's fixed arguments: indices into ``sensordata`` and ``site_*``, the sine bases
+        and the spectral filter (see ``xense_measure`` in ``vtwam_gym/_kernels.c``)."""
+        filt = self._filter
+        for basis in (filt.basis_r, filt.basis_c):  # the kernel multiplies by B where the solve has Bᵀ
+            if not np.array_equal(basis, basis.T):
+                raise AssertionError("the Dirichlet sine basis must be exactly symmetric")
+        as_int64 = lambda values: np.ascontiguousarray(values, dtype=np.int64)  # noqa: E731
+        return (as_int64(self._depth_index), as_int64(self._contact_index[:, 0]), as_int64(self.frame_sites),
+                np.ascontiguousarray(filt.basis_r), np.ascontiguousarray(filt.basis_c),
+                np.ascontiguousarray(filt.filter))
 
     @property
     def n_pads(self) -> int:
@@ -276,7 +298,23 @@ class XensePads:
     def measure(self, data: mujoco.MjData) -> XenseReading:
         """The ideal (noise-free, latency-free) reading (leading pad axis) of the current simulation state.
 
-        A pad whose gel is not indented reads exactly zero, resultant included."""
+        A pad whose gel is not indented reads exactly zero, resultant included.  Computed by the compiled
+        kernel where :attr:`native` is set, else by :meth:`measure_numpy`; both run the model below."""
+        if not self.native:
+            return self.measure_numpy(data)
+        cfg = self.config
+        deformation = np.empty((self.n_pads, 3, cfg.rows, cfg.cols))
+        force = np.empty((self.n_pads, 3, cfg.rows, cfg.cols))
+        wrench = np.empty((self.n_pads, 6))
+        params = np.array([1e3, cfg.gel_thickness_mm, 1.0 / cfg.taxel_shear_stiffness,
+                           -cfg.poisson_ratio * cfg.gel_thickness_mm / (2.0 * cfg.pitch_mm)])
+        KERNELS.xense_measure(data.sensordata, data.site_xpos, data.site_xmat, *self._kernel_constants, params,
+                              deformation, force, wrench)
+        return XenseReading(deformation.transpose(0, 2, 3, 1), force.transpose(0, 2, 3, 1), wrench)
+
+    def measure_numpy(self, data: mujoco.MjData) -> XenseReading:
+        """:meth:`measure` in numpy: the sensor model step by step (the reference the compiled kernel is
+        tested against)."""
         cfg = self.config
         depth = self.raw_depth_mm(data)  # (no early exit without contact: the tasks' pads always hold a tool)
         thickness = cfg.gel_thickness_mm
@@ -349,11 +387,13 @@ class XenseSensor:
             site ``{side}_pad_frame`` and a tactile sensor ``{side}_tactile``.
         side: ``"left"`` or ``"right"``.
         config: sensor parameters.
+        native: the compiled kernel or numpy, as in :class:`XensePads`.
     """
 
-    def __init__(self, model: mujoco.MjModel, side: str, config: XenseConfig | None = None) -> None:
+    def __init__(self, model: mujoco.MjModel, side: str, config: XenseConfig | None = None,
+                 native: bool | None = None) -> None:
         self.side = side
-        self._pads = XensePads(model, (side,), config)
+        self._pads = XensePads(model, (side,), config, native)
         self.pad_geom = int(self._pads.pad_geoms[0])
         self.frame_site = int(self._pads.frame_sites[0])
         self.taxel_xy_mm = self._pads.taxel_xy_mm[0]

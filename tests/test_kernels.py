@@ -1,0 +1,222 @@
+"""The compiled kernels (vtwam_gym/_kernels.c), the sim Xense model and the IK step: built where a compiler
+is, equal to their numpy references to rounding, and refusing arguments that would make them read or write out
+of bounds."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import sysconfig
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from pad_rig import Rig
+
+import vtwam_gym
+from vtwam_gym import control as control_module
+from vtwam_gym import numerics
+from vtwam_gym.control import CartesianController, _axis_angle_to_mat
+from vtwam_gym.sensors import xense as xense_module
+from vtwam_gym.sensors.xense import XensePads
+
+needs_kernels = pytest.mark.skipif(not numerics.native_kernels(), reason="compiled kernels not built")
+SPHERE = '<geom type="sphere" size="0.006" mass="0.05" friction="FRICTION"/>'
+BALL = '<geom type="sphere" size="0.0205" mass="0.05" friction="FRICTION"/>'
+TOLERANCE = 1e-12  # mm and N: rounding of the spectral products (the fields are O(1))
+
+
+def _compiler_available() -> bool:
+    compiler = (sysconfig.get_config_var("CC") or "cc").split()[0]
+    return shutil.which(compiler) is not None
+
+
+def test_kernels_are_built_wherever_a_compiler_is():
+    """The install builds the extension as optional: this catches a build that failed silently."""
+    if os.environ.get(numerics.DISABLE_KERNELS_VARIABLE, "0") not in ("", "0"):
+        pytest.skip("kernels disabled by VTWAM_DISABLE_KERNELS")
+    if not _compiler_available():
+        pytest.skip("no C compiler: the numpy implementations are in use")
+    assert numerics.native_kernels(), "a C compiler is present but vtwam_gym._kernels was not built"
+
+
+def _assert_readings_match(native, reference) -> None:
+    for field in ("deformation", "force", "resultant"):
+        np.testing.assert_allclose(getattr(native, field), getattr(reference, field), rtol=0, atol=TOLERANCE,
+                                   err_msg=field)
+    untouched = ~reference.deformation.any(axis=(1, 2, 3))  # pads whose gel is not indented read +0.0
+    assert not native.resultant[untouched].any() and not np.signbit(native.resultant[untouched]).any()
+
+
+def _pads_both_ways(model) -> tuple[XensePads, XensePads]:
+    return XensePads(model, ("left", "right"), native=True), XensePads(model, ("left", "right"), native=False)
+
+
+@needs_kernels
+@pytest.mark.parametrize("load", [
+    (0.0, 0.0, -4.0),  # a press
+    (0.05, 0.0, -6.0),  # a gentle drag: the shear clip is idle
+    (3.0, -1.0, -6.0),  # a hard drag: the shear clip binds
+])
+def test_native_sensor_equals_numpy_reference_on_the_rig(load):
+    rig = Rig(SPHERE, two_pads=True, start=(0.0011, -0.0007, -0.0135))
+    rig.settle([0, 0, load[2]])
+    rig.settle(list(load), 0.05)
+    native, reference = (pads.measure(rig.data) for pads in _pads_both_ways(rig.model))
+    assert reference.deformation[0, ..., 2].max() > 0.1
+    assert not reference.deformation[1].any()  # the small ball never reaches the upper pad: it must read +0.0
+    _assert_readings_match(native, reference)
+    if load[0] >= 1.0:  # the hard drag really saturates the shear at the gel thickness
+        config = xense_module.XenseConfig()
+        assert np.abs(reference.force[0, ..., 0]).max() / config.taxel_shear_stiffness > config.gel_thickness_mm
+
+
+@needs_kernels
+def test_native_sensor_equals_numpy_reference_in_a_squeeze():
+    rig = Rig(BALL, two_pads=True, start=(0.0024, 0.0017, 0.0))
+    rig.settle([0.8, -0.5, 0.3], 0.3)
+    native, reference = (pads.measure(rig.data) for pads in _pads_both_ways(rig.model))
+    assert (reference.deformation[..., 2].max(axis=(1, 2)) > 0.1).all()
+    _assert_readings_match(native, reference)
+
+
+@needs_kernels
+@pytest.mark.parametrize("task", ["WipeVase", "InsertPlug"])
+def test_native_sensor_equals_numpy_reference_along_an_expert_rollout(task):
+    env = gym.make(vtwam_gym.task_id(task), camera=False)
+    pads = env.unwrapped.xense
+    assert pads.native
+    reference = XensePads(env.unwrapped.model, pads.sides, pads.config, native=False)
+    obs, _ = env.reset(seed=3)
+    expert = vtwam_gym.make_expert(env)
+    touched = 0
+    for _ in range(40):
+        obs, *_ = env.step(expert(obs))
+        expected = reference.measure(env.unwrapped.data)
+        _assert_readings_match(pads.measure(env.unwrapped.data), expected)
+        touched += bool(expected.deformation[..., 2].max() > 0.1)
+    env.close()
+    assert touched >= 30
+
+
+def _kernel_arguments(pads: XensePads, data) -> list:
+    cfg = pads.config
+    return [data.sensordata, data.site_xpos, data.site_xmat, *pads._kernel_constants,
+            np.array([1e3, cfg.gel_thickness_mm, 1.0 / cfg.taxel_shear_stiffness, -0.625]),
+            np.empty((pads.n_pads, 3, cfg.rows, cfg.cols)), np.empty((pads.n_pads, 3, cfg.rows, cfg.cols)),
+            np.empty((pads.n_pads, 6))]
+
+
+@needs_kernels
+def test_xense_kernel_refuses_arguments_that_would_overrun():
+    rig = Rig(SPHERE, two_pads=True)
+    pads = XensePads(rig.model, ("left", "right"), native=True)
+    kernel = numerics.KERNELS.xense_measure
+    kernel(*_kernel_arguments(pads, rig.data))  # the valid call
+
+    def refused(index, value, match):
+        args = _kernel_arguments(pads, rig.data)
+        args[index] = value(args[index])
+        with pytest.raises(ValueError, match=match):
+            kernel(*args)
+
+    refused(0, lambda a: a[:-10], "outside")  # a shorter sensordata: indices now out of range
+    refused(3, lambda a: np.where(np.arange(a.size) == 5, -1, a), r"depth_index\[5\] = -1")
+    refused(5, lambda a: a + 10_000, "frame_sites")
+    refused(3, lambda a: a.astype(np.int32), "depth_index must have dtype int64")
+    refused(10, lambda a: a[:, :2], "deformation_out")  # too small an output
+    refused(12, lambda a: a[:, ::2], "wrench_out must be a C-contiguous")
+    refused(11, lambda a: np.frombuffer(a.tobytes()), "force_out must be a C-contiguous writable")
+    with pytest.raises(TypeError, match="13 arguments"):
+        kernel(*_kernel_arguments(pads, rig.data)[:-1])
+
+
+def test_native_sensor_without_kernels_is_refused(monkeypatch):
+    monkeypatch.setattr(xense_module, "KERNELS", None)
+    rig = Rig(SPHERE)
+    with pytest.raises(ValueError, match="compiled kernels"):
+        XensePads(rig.model, ("left",), native=True)
+    assert not XensePads(rig.model, ("left",)).native  # the default falls back to numpy
+
+
+@pytest.fixture(scope="module")
+def wipe_vase():
+    env = gym.make("VTWAM/WipeVase-v0", camera=False)
+    env.reset(seed=0)
+    yield env
+    env.close()
+
+
+def _controllers(env) -> tuple[CartesianController, CartesianController]:
+    model, rest = env.unwrapped.model, env.unwrapped.controller.rest_qpos
+    native, reference = CartesianController(model, native=True), CartesianController(model, native=False)
+    native.rest_qpos, reference.rest_qpos = rest.copy(), rest.copy()
+    return native, reference
+
+
+@needs_kernels
+@pytest.mark.parametrize("iterations", [1, 5, 200])
+def test_native_ik_equals_numpy_reference(wipe_vase, iterations):
+    native, reference = _controllers(wipe_vase)
+    start = wipe_vase.unwrapped.controller
+    rng = np.random.default_rng(iterations)
+    moved = 0.0
+    for _ in range(30):
+        q_init = start.q_target + rng.normal(0.0, 0.05, 7)
+        pos = start.target_pos + rng.normal(0.0, 0.01, 3)
+        mat = _axis_angle_to_mat(rng.normal(0.0, 0.3, 3)) @ start.target_mat
+        for controller in (native, reference):
+            controller.iterations = iterations
+        expected = reference.solve_ik(pos, mat, q_init)
+        np.testing.assert_allclose(native.solve_ik(pos, mat, q_init), expected, rtol=0, atol=1e-11)
+        moved = max(moved, float(np.abs(expected - q_init).max()))
+    assert moved > 0.01  # the solves really moved the joints
+
+
+@needs_kernels
+def test_native_ik_keeps_joint_limits_and_accepts_strided_targets(wipe_vase):
+    native, reference = _controllers(wipe_vase)
+    start = wipe_vase.unwrapped.controller
+    for controller in (native, reference):  # a joint range of ±0.1 mrad around the start: a 1 cm move hits it
+        controller._qlow, controller._qhigh = start.q_target - 1e-4, start.q_target + 1e-4
+    target = start.target_pos + np.array([0.01, 0.0, 0.0])
+    mat_fortran = np.asfortranarray(start.target_mat)  # a layout the kernel does not take directly
+    q = native.solve_ik(target, mat_fortran, start.q_target)
+    np.testing.assert_allclose(q, reference.solve_ik(target, start.target_mat, start.q_target), atol=1e-12)
+    assert (q >= native._qlow).all() and (q <= native._qhigh).all()
+    assert ((q == native._qlow) | (q == native._qhigh)).sum() >= 2
+
+
+@needs_kernels
+def test_ik_kernel_refuses_arguments_that_would_overrun(wipe_vase):
+    native, _ = _controllers(wipe_vase)
+    kernel = numerics.KERNELS.ik_step
+    eye = np.eye(3)
+
+    def arguments() -> list:
+        return [native._jac, native._dofadr, np.zeros(3), np.zeros(3), eye.copy(), eye.copy(), np.zeros(7),
+                np.zeros(7), native._qlow, native._qhigh, np.array([1e-4, 0.05]), np.empty(7)]
+
+    kernel(*arguments())
+    for index, value, match in [
+        (1, native._dofadr + 1000, "dof_index"),
+        (1, native._dofadr.astype(np.int32), "dof_index must have dtype int64"),
+        (0, native._jac[:5], r"jacobian must hold \(6, nv\)"),
+        (6, np.zeros(6), "q must hold 7 values"),
+        (4, eye.T, "target_mat must be a C-contiguous"),
+        (11, np.frombuffer(np.zeros(7).tobytes()), "q_out must be a C-contiguous writable"),
+        (10, np.array([0.0, 0.05]), "positive definite"),  # zero damping at a singular Jacobian
+    ]:
+        args = arguments()
+        args[index] = value
+        if index == 10:
+            args[0] = np.zeros_like(native._jac)
+        with pytest.raises(ValueError, match=match):
+            kernel(*args)
+
+
+def test_native_ik_without_kernels_is_refused(wipe_vase, monkeypatch):
+    monkeypatch.setattr(control_module, "KERNELS", None)
+    with pytest.raises(ValueError, match="compiled kernels"):
+        CartesianController(wipe_vase.unwrapped.model, native=True)
+    assert not CartesianController(wipe_vase.unwrapped.model).native

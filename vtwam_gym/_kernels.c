@@ -1,0 +1,479 @@
+/* Compiled kernels of the per-control-step work that is many small array operations in numpy.
+ *
+ * Inside a camera control step the software render leaves the CPU caches cold, and each numpy call then
+ * costs 5-15 µs of dispatch for a few hundred flops.  These kernels do the same arithmetic in one call each.
+ * vtwam_gym.sensors.xense keeps the numpy implementation as the fallback (no compiler at install time) and
+ * as the reference the tests hold these kernels to.
+ *
+ * Arguments are objects with the buffer protocol (numpy arrays): C-contiguous, float64 ('d') or int64, and
+ * every size and index is checked before anything is written, so a wrong argument raises instead of
+ * reading or writing out of bounds.
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <float.h>
+#include <math.h>
+#include <string.h>
+
+/* ------------------------------------------------------------------ buffers */
+
+enum { KIND_F64, KIND_I64, KIND_F32 };
+
+typedef struct {
+    Py_buffer view;
+    int held;
+} Buffer;
+
+static int format_is(const Py_buffer *view, int kind) {
+    const char *fmt = view->format ? view->format : "B";
+    if (*fmt == '<' || *fmt == '=' || *fmt == '@') fmt++;
+    switch (kind) {
+    case KIND_F64: return view->itemsize == 8 && strcmp(fmt, "d") == 0;
+    case KIND_F32: return view->itemsize == 4 && strcmp(fmt, "f") == 0;
+    default: return view->itemsize == 8 && (strcmp(fmt, "l") == 0 || strcmp(fmt, "q") == 0);
+    }
+}
+
+static const char *kind_name(int kind) {
+    return kind == KIND_F64 ? "float64" : kind == KIND_F32 ? "float32" : "int64";
+}
+
+/* Get a C-contiguous buffer of `kind` holding `expected` items (or any count when expected < 0). */
+static int get_buffer(PyObject *obj, Buffer *buf, int kind, int writable, Py_ssize_t expected, const char *name) {
+    int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
+    if (PyObject_GetBuffer(obj, &buf->view, flags) != 0) {
+        PyErr_Format(PyExc_ValueError, "%s must be a C-contiguous%s %s array", name,
+                     writable ? " writable" : "", kind_name(kind));
+        return -1;
+    }
+    buf->held = 1;
+    if (!format_is(&buf->view, kind)) {
+        PyErr_Format(PyExc_ValueError, "%s must have dtype %s", name, kind_name(kind));
+        return -1;
+    }
+    Py_ssize_t count = buf->view.len / buf->view.itemsize;
+    if (expected >= 0 && count != expected) {
+        PyErr_Format(PyExc_ValueError, "%s must hold %zd values, got %zd", name, expected, count);
+        return -1;
+    }
+    return 0;
+}
+
+static Py_ssize_t count_of(const Buffer *buf) { return buf->view.len / buf->view.itemsize; }
+
+static void release_all(Buffer *bufs, int n) {
+    for (int i = 0; i < n; i++) {
+        if (bufs[i].held) PyBuffer_Release(&bufs[i].view);
+    }
+}
+
+static int indices_within(const Buffer *buf, Py_ssize_t limit, const char *name) {
+    const long long *idx = (const long long *)buf->view.buf;
+    for (Py_ssize_t i = 0, n = count_of(buf); i < n; i++) {
+        if (idx[i] < 0 || idx[i] >= limit) {
+            PyErr_Format(PyExc_ValueError, "%s[%zd] = %lld is outside [0, %zd)", name, i, idx[i], limit);
+            return -1;
+        }
+    }
+    return 0;
+}
+
+/* numpy's minimum/maximum: a NaN operand propagates (a C comparison alone would drop it). */
+static inline double min_nan(double a, double b) { return (a < b || isnan(a)) ? a : b; }
+static inline double max_nan(double a, double b) { return (a > b || isnan(a)) ? a : b; }
+
+/* ------------------------------------------------------------- xense model */
+
+/* GCC and clang compile a version per instruction set and pick one at load time (the package is built
+ * wherever it is installed, so -march=native would not be safe for a wheel that travels).  Without fused
+ * multiply-adds (-ffp-contract=off) every version rounds the same way. */
+#if defined(__x86_64__) && (defined(__GNUC__) || defined(__clang__)) && !defined(__APPLE__)
+#define VECTOR_CLONES __attribute__((target_clones("avx512f", "avx2", "default")))
+#else
+#define VECTOR_CLONES
+#endif
+
+/* Four doubles as one value: GCC and clang map it onto the widest registers of each clone (two SSE2 halves,
+ * one AVX2 register, ...).  Loads and stores through memcpy need no alignment. */
+typedef double double4 __attribute__((vector_size(32)));
+
+static inline double4 load4(const double *from) {
+    double4 value;
+    memcpy(&value, from, sizeof(value));
+    return value;
+}
+
+/* out (rows, cols) = a (rows, inner) @ b (inner, cols); rows of b flagged all-zero (b_row_nonzero, or NULL)
+ * are skipped.  Each output row is accumulated in registers over the inner index, 20 columns at a time as
+ * five independent sums (one sum alone would wait on its own additions), then 4 at a time, then singly. */
+VECTOR_CLONES
+static void matmul(const double *restrict a, const double *restrict b, double *restrict out, int rows,
+                   int inner, int cols, const unsigned char *restrict b_row_nonzero) {
+    for (int i = 0; i < rows; i++) {
+        const double *a_row = a + (Py_ssize_t)i * inner;
+        double *out_row = out + (Py_ssize_t)i * cols;
+        int j = 0;
+        for (; j + 20 <= cols; j += 20) {  /* (the sensor's rows are 20 taxels wide) */
+            double4 acc0 = {0.0, 0.0, 0.0, 0.0}, acc1 = acc0, acc2 = acc0, acc3 = acc0, acc4 = acc0;
+            for (int k = 0; k < inner; k++) {
+                if (b_row_nonzero && !b_row_nonzero[k]) continue;
+                const double *b_row = b + (Py_ssize_t)k * cols + j;
+                const double scale = a_row[k];
+                acc0 += scale * load4(b_row);
+                acc1 += scale * load4(b_row + 4);
+                acc2 += scale * load4(b_row + 8);
+                acc3 += scale * load4(b_row + 12);
+                acc4 += scale * load4(b_row + 16);
+            }
+            memcpy(out_row + j, &acc0, sizeof(acc0));
+            memcpy(out_row + j + 4, &acc1, sizeof(acc1));
+            memcpy(out_row + j + 8, &acc2, sizeof(acc2));
+            memcpy(out_row + j + 12, &acc3, sizeof(acc3));
+            memcpy(out_row + j + 16, &acc4, sizeof(acc4));
+        }
+        for (; j + 4 <= cols; j += 4) {
+            double4 acc = {0.0, 0.0, 0.0, 0.0};
+            for (int k = 0; k < inner; k++) {
+                if (b_row_nonzero && !b_row_nonzero[k]) continue;
+                acc += a_row[k] * load4(b + (Py_ssize_t)k * cols + j);
+            }
+            memcpy(out_row + j, &acc, sizeof(acc));
+        }
+        for (; j < cols; j++) {
+            double acc = 0.0;
+            for (int k = 0; k < inner; k++) {
+                if (b_row_nonzero && !b_row_nonzero[k]) continue;
+                acc += a_row[k] * b[(Py_ssize_t)k * cols + j];
+            }
+            out_row[j] = acc;
+        }
+    }
+}
+
+/* The sim Xense model of every pad in one pass; see XensePads.measure (numpy) for the same steps in words.
+ *
+ * xense_measure(sensordata, site_xpos, site_xmat, depth_index (P*R*C,), contact_address (P,), frame_sites (P,),
+ *               basis_r (R, R), basis_c (C, C), spectral_filter (R, C),
+ *               params [depth_scale, gel_thickness, shear_compliance, bulge_gain],
+ *               deformation_out (P, 3, R, C), force_out (P, 3, R, C), wrench_out (P, 6)) -> None
+ *
+ * basis_r and basis_c are the orthonormal sine bases (symmetric); bulge_gain is -nu*h / (2*pitch), the factor
+ * on the central difference of the smoothed indentation.  Channels of the outputs: x, y, z.
+ */
+static PyObject *xense_measure(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    enum { SENSORDATA, XPOS, XMAT, DEPTH_INDEX, CONTACT, SITES, BASIS_R, BASIS_C, FILTER, PARAMS,
+           DEFORMATION, FORCE, WRENCH, NBUF };
+    static const char *names[NBUF] = {"sensordata", "site_xpos", "site_xmat", "depth_index", "contact_address",
+                                      "frame_sites", "basis_r", "basis_c", "spectral_filter", "params",
+                                      "deformation_out", "force_out", "wrench_out"};
+    if (nargs != NBUF) {
+        PyErr_Format(PyExc_TypeError, "xense_measure takes %d arguments, got %zd", NBUF, nargs);
+        return NULL;
+    }
+    Buffer b[NBUF];
+    memset(b, 0, sizeof(b));
+    double *scratch = NULL;
+    PyObject *result = NULL;
+    if (get_buffer(args[SITES], &b[SITES], KIND_I64, 0, -1, names[SITES])) goto done;
+    const Py_ssize_t pads = count_of(&b[SITES]);
+    if (get_buffer(args[BASIS_R], &b[BASIS_R], KIND_F64, 0, -1, names[BASIS_R])
+        || get_buffer(args[BASIS_C], &b[BASIS_C], KIND_F64, 0, -1, names[BASIS_C]))
+        goto done;
+    const int rows = (int)lround(sqrt((double)count_of(&b[BASIS_R])));
+    const int cols = (int)lround(sqrt((double)count_of(&b[BASIS_C])));
+    if ((Py_ssize_t)rows * rows != count_of(&b[BASIS_R]) || (Py_ssize_t)cols * cols != count_of(&b[BASIS_C])
+        || pads < 1 || rows < 1 || cols < 1) {
+        PyErr_SetString(PyExc_ValueError, "basis_r and basis_c must be square and frame_sites non-empty");
+        goto done;
+    }
+    const Py_ssize_t taxels = (Py_ssize_t)rows * cols;
+    if (get_buffer(args[SENSORDATA], &b[SENSORDATA], KIND_F64, 0, -1, names[SENSORDATA])
+        || get_buffer(args[XPOS], &b[XPOS], KIND_F64, 0, -1, names[XPOS])
+        || get_buffer(args[XMAT], &b[XMAT], KIND_F64, 0, 3 * count_of(&b[XPOS]), names[XMAT])
+        || get_buffer(args[DEPTH_INDEX], &b[DEPTH_INDEX], KIND_I64, 0, pads * taxels, names[DEPTH_INDEX])
+        || get_buffer(args[CONTACT], &b[CONTACT], KIND_I64, 0, pads, names[CONTACT])
+        || get_buffer(args[FILTER], &b[FILTER], KIND_F64, 0, taxels, names[FILTER])
+        || get_buffer(args[PARAMS], &b[PARAMS], KIND_F64, 0, 4, names[PARAMS])
+        || get_buffer(args[DEFORMATION], &b[DEFORMATION], KIND_F64, 1, pads * 3 * taxels, names[DEFORMATION])
+        || get_buffer(args[FORCE], &b[FORCE], KIND_F64, 1, pads * 3 * taxels, names[FORCE])
+        || get_buffer(args[WRENCH], &b[WRENCH], KIND_F64, 1, pads * 6, names[WRENCH]))
+        goto done;
+    const Py_ssize_t n_sensordata = count_of(&b[SENSORDATA]);
+    if (count_of(&b[XPOS]) % 3 != 0) {
+        PyErr_SetString(PyExc_ValueError, "site_xpos must hold (nsite, 3) values");
+        goto done;
+    }
+    if (indices_within(&b[DEPTH_INDEX], n_sensordata, names[DEPTH_INDEX])
+        || indices_within(&b[CONTACT], n_sensordata - 9, names[CONTACT])  /* 10 values from each address */
+        || indices_within(&b[SITES], count_of(&b[XPOS]) / 3, names[SITES]))
+        goto done;
+
+    const double *sensordata = b[SENSORDATA].view.buf, *site_xpos = b[XPOS].view.buf;
+    const double *site_xmat = b[XMAT].view.buf, *basis_r = b[BASIS_R].view.buf, *basis_c = b[BASIS_C].view.buf;
+    const double *spectral_filter = b[FILTER].view.buf, *params = b[PARAMS].view.buf;
+    const long long *depth_index = b[DEPTH_INDEX].view.buf, *contact = b[CONTACT].view.buf;
+    const long long *sites = b[SITES].view.buf;
+    double *deformation = b[DEFORMATION].view.buf, *force = b[FORCE].view.buf, *wrench = b[WRENCH].view.buf;
+    const double depth_scale = params[0], thickness = params[1], compliance = params[2], bulge_gain = params[3];
+
+    /* depth, spectrum, filtered spectrum's half product, smoothed field: (R, C) each */
+    scratch = PyMem_Malloc(sizeof(double) * 4 * taxels + rows);
+    if (!scratch) {
+        PyErr_NoMemory();
+        goto done;
+    }
+    double *depth = scratch, *spectrum = scratch + taxels, *half = scratch + 2 * taxels;
+    double *smooth = scratch + 3 * taxels;
+    unsigned char *row_nonzero = (unsigned char *)(scratch + 4 * taxels);
+
+    Py_BEGIN_ALLOW_THREADS
+    for (Py_ssize_t p = 0; p < pads; p++) {
+        /* 1. Indentation [mm], clipped at the gel thickness. */
+        const long long *index = depth_index + p * taxels;
+        for (int r = 0; r < rows; r++) {
+            unsigned char any = 0;
+            for (int c = 0; c < cols; c++) {
+                const Py_ssize_t i = (Py_ssize_t)r * cols + c;
+                depth[i] = min_nan(sensordata[index[i]] * depth_scale, thickness);
+                any |= depth[i] != 0.0;
+            }
+            row_nonzero[r] = any;
+        }
+        /* 2. Screened-Poisson smoothing in the sine basis: smooth = B_r (F o (B_r d B_c)) B_c (bases symmetric). */
+        matmul(basis_r, depth, spectrum, rows, rows, cols, row_nonzero);
+        matmul(spectrum, basis_c, half, rows, cols, cols, NULL);
+        for (Py_ssize_t i = 0; i < taxels; i++) half[i] *= spectral_filter[i];
+        matmul(basis_r, half, spectrum, rows, rows, cols, NULL);
+        matmul(spectrum, basis_c, smooth, rows, cols, cols, NULL);
+
+        double *dx = deformation + p * 3 * taxels, *dy = dx + taxels, *dz = dy + taxels;
+        double total = 0.0;
+        for (Py_ssize_t i = 0; i < taxels; i++) {
+            dz[i] = max_nan(smooth[i], 0.0);
+            total += dz[i];
+        }
+        /* 3. The pad's wrench from its net-force contact sensor [found, force, torque, centroid], world frame:
+         * the pad feels -F and, about its centre c, -(T + (p - c) x F); rotated into the pad frame (F R). */
+        const double *sensed = sensordata + contact[p];
+        const double *f = sensed + 1, *torque = sensed + 4, *centroid = sensed + 7;
+        const double *centre = site_xpos + 3 * sites[p], *rot = site_xmat + 9 * sites[p];
+        const double lever[3] = {centroid[0] - centre[0], centroid[1] - centre[1], centroid[2] - centre[2]};
+        const double world[6] = {
+            -f[0], -f[1], -f[2],
+            -(torque[0] + (lever[1] * f[2] - lever[2] * f[1])),
+            -(torque[1] + (lever[2] * f[0] - lever[0] * f[2])),
+            -(torque[2] + (lever[0] * f[1] - lever[1] * f[0])),
+        };
+        double *w = wrench + 6 * p;
+        for (int half_index = 0; half_index < 2; half_index++) {
+            const double *v = world + 3 * half_index;
+            for (int j = 0; j < 3; j++) {
+                /* untouched gel: the pad reads zero, resultant included */
+                w[3 * half_index + j] = total > 0.0 ? v[0] * rot[j] + v[1] * rot[3 + j] + v[2] * rot[6 + j] : 0.0;
+            }
+        }
+        /* 4. Traction dz * (Fx, Fy, max(Fz, 0)) / sum(dz); shear = traction x compliance, clipped at +-h, plus
+         * the bulge displacement (bulge_gain x central difference of the smoothed field, zero beyond the frame). */
+        const double denominator = max_nan(total, DBL_MIN);
+        const double per_dz[3] = {w[0] / denominator, w[1] / denominator, max_nan(w[2] / denominator, 0.0)};
+        double *fx = force + p * 3 * taxels, *fy = fx + taxels, *fz = fy + taxels;
+        for (int r = 0; r < rows; r++) {
+            for (int c = 0; c < cols; c++) {
+                const Py_ssize_t i = (Py_ssize_t)r * cols + c;
+                fx[i] = dz[i] * per_dz[0];
+                fy[i] = dz[i] * per_dz[1];
+                fz[i] = dz[i] * per_dz[2];
+                const double up = r + 1 < rows ? smooth[i + cols] : 0.0, down = r > 0 ? smooth[i - cols] : 0.0;
+                const double right = c + 1 < cols ? smooth[i + 1] : 0.0, left = c > 0 ? smooth[i - 1] : 0.0;
+                dx[i] = min_nan(max_nan(fx[i] * compliance, -thickness), thickness) + bulge_gain * (up - down);
+                dy[i] = min_nan(max_nan(fy[i] * compliance, -thickness), thickness) + bulge_gain * (right - left);
+            }
+        }
+    }
+    Py_END_ALLOW_THREADS
+    result = Py_None;
+    Py_INCREF(result);
+done:
+    PyMem_Free(scratch);
+    release_all(b, NBUF);
+    return result;
+}
+
+/* ------------------------------------------------------------ arm IK step */
+
+/* Unit quaternion [w, x, y, z] with w >= 0 of a rotation matrix (row-major 3x3), by the largest of the four
+ * squared components (Shepperd): no cancellation near any angle. */
+static void matrix_to_quaternion(const double *m, double *quat) {
+    const double trace = m[0] + m[4] + m[8];
+    double w, x, y, z;
+    if (trace >= m[0] && trace >= m[4] && trace >= m[8]) {
+        const double s = 2.0 * sqrt(1.0 + trace);
+        w = 0.25 * s, x = (m[7] - m[5]) / s, y = (m[2] - m[6]) / s, z = (m[3] - m[1]) / s;
+    } else if (m[0] >= m[4] && m[0] >= m[8]) {
+        const double s = 2.0 * sqrt(1.0 + m[0] - m[4] - m[8]);
+        w = (m[7] - m[5]) / s, x = 0.25 * s, y = (m[1] + m[3]) / s, z = (m[2] + m[6]) / s;
+    } else if (m[4] >= m[8]) {
+        const double s = 2.0 * sqrt(1.0 - m[0] + m[4] - m[8]);
+        w = (m[2] - m[6]) / s, x = (m[1] + m[3]) / s, y = 0.25 * s, z = (m[5] + m[7]) / s;
+    } else {
+        const double s = 2.0 * sqrt(1.0 - m[0] - m[4] + m[8]);
+        w = (m[3] - m[1]) / s, x = (m[2] + m[6]) / s, y = (m[5] + m[7]) / s, z = 0.25 * s;
+    }
+    const double norm = sqrt(w * w + x * x + y * y + z * z), sign = w < 0.0 ? -1.0 : 1.0;
+    quat[0] = sign * w / norm, quat[1] = sign * x / norm, quat[2] = sign * y / norm, quat[3] = sign * z / norm;
+}
+
+/* World-frame axis-angle vector [rad] rotating `current` onto `target` (row-major 3x3 each). */
+static void rotation_error(const double *target, const double *current, double *out) {
+    double relative[9], quat[4];
+    for (int i = 0; i < 3; i++) {
+        for (int j = 0; j < 3; j++) {  /* target @ current^T */
+            relative[3 * i + j] = target[3 * i] * current[3 * j] + target[3 * i + 1] * current[3 * j + 1]
+                                  + target[3 * i + 2] * current[3 * j + 2];
+        }
+    }
+    matrix_to_quaternion(relative, quat);
+    const double sin_half = sqrt(quat[1] * quat[1] + quat[2] * quat[2] + quat[3] * quat[3]);
+    if (sin_half == 0.0) {
+        out[0] = out[1] = out[2] = 0.0;
+        return;
+    }
+    const double angle = 2.0 * atan2(sin_half, quat[0]);  /* in [0, pi] since w >= 0 */
+    for (int i = 0; i < 3; i++) out[i] = quat[i + 1] * (angle / sin_half);
+}
+
+/* Solve the symmetric positive definite system a x = b in place (a: n x n, overwritten by its Cholesky
+ * factor; b: n, overwritten by x).  Returns -1 if a is not positive definite. */
+static int cholesky_solve(double *a, double *b, int n) {
+    for (int j = 0; j < n; j++) {
+        double diagonal = a[j * n + j];
+        for (int k = 0; k < j; k++) diagonal -= a[j * n + k] * a[j * n + k];
+        if (!(diagonal > 0.0)) return -1;
+        const double pivot = sqrt(diagonal);
+        a[j * n + j] = pivot;
+        for (int i = j + 1; i < n; i++) {
+            double value = a[i * n + j];
+            for (int k = 0; k < j; k++) value -= a[i * n + k] * a[j * n + k];
+            a[i * n + j] = value / pivot;
+        }
+    }
+    for (int i = 0; i < n; i++) {  /* L y = b */
+        for (int k = 0; k < i; k++) b[i] -= a[i * n + k] * b[k];
+        b[i] /= a[i * n + i];
+    }
+    for (int i = n - 1; i >= 0; i--) {  /* L^T x = y */
+        for (int k = i + 1; k < n; k++) b[i] -= a[k * n + i] * b[k];
+        b[i] /= a[i * n + i];
+    }
+    return 0;
+}
+
+#define IK_TASK 6
+#define IK_MAX_JOINTS 16
+
+/* One damped-least-squares IK iteration; see CartesianController.solve_ik (numpy) for the same step.
+ *
+ * ik_step(jacobian (6, nv), dof_index (n,), target_pos (3,), current_pos (3,), target_mat (3, 3),
+ *         current_mat (3, 3), q (n,), rest_q (n,), q_low (n,), q_high (n,), params [damping^2, nullspace_gain],
+ *         q_out (n,)) -> None
+ *
+ * Rows of the Jacobian: translational (3), rotational (3).  With J the arm's columns and e the pose error
+ * (position [m], rotation [rad]): posture = gain (rest - q), dq = J^T (J J^T + damping^2 I)^-1 (e - J posture)
+ * + posture, q_out = clip(q + dq, q_low, q_high).
+ */
+static PyObject *ik_step(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    enum { JAC, DOF, TPOS, CPOS, TMAT, CMAT, Q, REST, LOW, HIGH, PARAMS, QOUT, NBUF };
+    static const char *names[NBUF] = {"jacobian", "dof_index", "target_pos", "current_pos", "target_mat",
+                                      "current_mat", "q", "rest_q", "q_low", "q_high", "params", "q_out"};
+    if (nargs != NBUF) {
+        PyErr_Format(PyExc_TypeError, "ik_step takes %d arguments, got %zd", NBUF, nargs);
+        return NULL;
+    }
+    Buffer b[NBUF];
+    memset(b, 0, sizeof(b));
+    PyObject *result = NULL;
+    if (get_buffer(args[DOF], &b[DOF], KIND_I64, 0, -1, names[DOF])) goto done;
+    const Py_ssize_t joints = count_of(&b[DOF]);
+    if (joints < 1 || joints > IK_MAX_JOINTS) {
+        PyErr_Format(PyExc_ValueError, "dof_index must hold 1 to %d joints, got %zd", IK_MAX_JOINTS, joints);
+        goto done;
+    }
+    if (get_buffer(args[JAC], &b[JAC], KIND_F64, 0, -1, names[JAC])) goto done;
+    const Py_ssize_t nv = count_of(&b[JAC]) / IK_TASK;
+    if (nv * IK_TASK != count_of(&b[JAC])) {
+        PyErr_SetString(PyExc_ValueError, "jacobian must hold (6, nv) values");
+        goto done;
+    }
+    if (get_buffer(args[TPOS], &b[TPOS], KIND_F64, 0, 3, names[TPOS])
+        || get_buffer(args[CPOS], &b[CPOS], KIND_F64, 0, 3, names[CPOS])
+        || get_buffer(args[TMAT], &b[TMAT], KIND_F64, 0, 9, names[TMAT])
+        || get_buffer(args[CMAT], &b[CMAT], KIND_F64, 0, 9, names[CMAT])
+        || get_buffer(args[Q], &b[Q], KIND_F64, 0, joints, names[Q])
+        || get_buffer(args[REST], &b[REST], KIND_F64, 0, joints, names[REST])
+        || get_buffer(args[LOW], &b[LOW], KIND_F64, 0, joints, names[LOW])
+        || get_buffer(args[HIGH], &b[HIGH], KIND_F64, 0, joints, names[HIGH])
+        || get_buffer(args[PARAMS], &b[PARAMS], KIND_F64, 0, 2, names[PARAMS])
+        || get_buffer(args[QOUT], &b[QOUT], KIND_F64, 1, joints, names[QOUT])
+        || indices_within(&b[DOF], nv, names[DOF]))
+        goto done;
+
+    const double *jacobian = b[JAC].view.buf, *q = b[Q].view.buf, *rest = b[REST].view.buf;
+    const double *low = b[LOW].view.buf, *high = b[HIGH].view.buf, *params = b[PARAMS].view.buf;
+    const double *target_pos = b[TPOS].view.buf, *current_pos = b[CPOS].view.buf;
+    const long long *dof = b[DOF].view.buf;
+    double *q_out = b[QOUT].view.buf;
+    const double damping_squared = params[0], gain = params[1];
+    double jac[IK_TASK][IK_MAX_JOINTS], normal[IK_TASK * IK_TASK], rhs[IK_TASK], posture[IK_MAX_JOINTS];
+    for (int r = 0; r < IK_TASK; r++) {
+        for (Py_ssize_t c = 0; c < joints; c++) jac[r][c] = jacobian[r * nv + dof[c]];
+    }
+    for (int i = 0; i < 3; i++) rhs[i] = target_pos[i] - current_pos[i];
+    rotation_error(b[TMAT].view.buf, b[CMAT].view.buf, rhs + 3);
+    for (Py_ssize_t c = 0; c < joints; c++) posture[c] = gain * (rest[c] - q[c]);
+    for (int r = 0; r < IK_TASK; r++) {
+        double projected = 0.0;
+        for (Py_ssize_t c = 0; c < joints; c++) projected += jac[r][c] * posture[c];
+        rhs[r] -= projected;
+        for (int s = 0; s <= r; s++) {
+            double dot = 0.0;
+            for (Py_ssize_t c = 0; c < joints; c++) dot += jac[r][c] * jac[s][c];
+            normal[r * IK_TASK + s] = normal[s * IK_TASK + r] = dot + (r == s ? damping_squared : 0.0);
+        }
+    }
+    if (cholesky_solve(normal, rhs, IK_TASK) != 0) {
+        PyErr_SetString(PyExc_ValueError, "J J^T + damping^2 I is not positive definite (damping must be > 0)");
+        goto done;
+    }
+    for (Py_ssize_t c = 0; c < joints; c++) {
+        double step = posture[c];
+        for (int r = 0; r < IK_TASK; r++) step += jac[r][c] * rhs[r];
+        q_out[c] = min_nan(max_nan(q[c] + step, low[c]), high[c]);
+    }
+    result = Py_None;
+    Py_INCREF(result);
+done:
+    release_all(b, NBUF);
+    return result;
+}
+
+/* ------------------------------------------------------------------ module */
+
+static PyMethodDef methods[] = {
+    {"xense_measure", (PyCFunction)(void (*)(void))xense_measure, METH_FASTCALL,
+     "The sim Xense model of every pad in one pass (see vtwam_gym.sensors.xense.XensePads)."},
+    {"ik_step", (PyCFunction)(void (*)(void))ik_step, METH_FASTCALL,
+     "One damped-least-squares IK iteration (see vtwam_gym.control.CartesianController.solve_ik)."},
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef module = {
+    .m_base = PyModuleDef_HEAD_INIT,
+    .m_name = "vtwam_gym._kernels",
+    .m_doc = "Compiled per-control-step kernels of vtwam_gym.",
+    .m_size = -1,
+    .m_methods = methods,
+};
+
+PyMODINIT_FUNC PyInit__kernels(void) { return PyModule_Create(&module); }
