@@ -29,6 +29,7 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
 import vtwam_gym  # noqa: E402
+from vtwam_gym.numerics import native_kernels  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # benchmarks/_report.py
 from _report import emit_report  # noqa: E402
@@ -232,6 +233,7 @@ def main() -> None:
         "cores": os.cpu_count(),
         "load_average_1min_before_after": [load_before, os.getloadavg()[0]],
         "mujoco": mujoco.__version__,
+        "native_kernels": native_kernels(),  # compiled sensor model and IK (else numpy)
         "mujoco_gl": os.environ.get("MUJOCO_GL"),
         "lp_num_threads": os.environ.get("LP_NUM_THREADS"),
         "targets": {"camera_steps_per_s": ">= 500", "camera_over_floor": "<= 1.3"},

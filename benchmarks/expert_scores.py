@@ -59,6 +59,12 @@ def run_episode(env_id: str, seed: int, disturbance: bool, tactile_feedback: boo
     }
 
 
+def _native_kernels() -> bool:
+    from vtwam_gym.numerics import native_kernels
+
+    return native_kernels()
+
+
 def _run_job(job: tuple) -> tuple:
     env_id, setting, seed = job
     return env_id, setting, run_episode(env_id, seed, **SETTINGS[setting])
@@ -106,6 +112,7 @@ def main() -> None:
         "command": " ".join(["python"] + sys.argv),
         "platform": platform.platform(),
         "cores": os.cpu_count(),
+        "native_kernels": _native_kernels(),  # compiled sensor model and IK (else numpy)
         "seeds": list(range(args.seeds)),
         "wall_s": time.perf_counter() - start,
         "results": results,

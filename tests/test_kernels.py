@@ -220,3 +220,48 @@ def test_native_ik_without_kernels_is_refused(wipe_vase, monkeypatch):
     with pytest.raises(ValueError, match="compiled kernels"):
         CartesianController(wipe_vase.unwrapped.model, native=True)
     assert not CartesianController(wipe_vase.unwrapped.model).native
+
+
+@needs_kernels
+def test_native_command_equals_numpy_reference(wipe_vase):
+    """The pose update (delta, lead clamp, workspace clip, rotation) and the IK it feeds, step after step."""
+    native, reference = _controllers(wipe_vase)
+    start = wipe_vase.unwrapped.controller
+    lim = start.limits
+    for controller in (native, reference):
+        controller.target_pos, controller.target_mat = start.target_pos.copy(), start.target_mat.copy()
+        controller.q_target = start.q_target.copy()
+    measured = start.target_pos.copy()
+    rng = np.random.default_rng(7)
+    clamped = False
+    for step in range(60):
+        delta_pos = rng.uniform(-1.0, 1.0, 3) * lim.max_delta_pos
+        delta_rot = rng.uniform(-1.0, 1.0, 3) * lim.max_delta_rot * (step % 3 != 0)  # some steps do not turn
+        if step >= 40:
+            measured = measured - np.array([0.0, 0.0, 0.004])  # the arm "sinks": the lead clamp acts
+        expected = reference.command_within_limits(delta_pos, delta_rot, measured)
+        np.testing.assert_allclose(native.command_within_limits(delta_pos, delta_rot, measured), expected,
+                                   rtol=0, atol=1e-10)
+        np.testing.assert_allclose(native.target_pos, reference.target_pos, rtol=0, atol=1e-13)
+        np.testing.assert_allclose(native.target_mat, reference.target_mat, rtol=0, atol=1e-13)
+        clamped |= np.linalg.norm(reference.target_pos - measured) > lim.max_lead - 1e-9
+    assert clamped
+    wide = np.array([10.0, 10.0, 10.0])
+    native.command_within_limits(np.zeros(3), np.zeros(3), wide)  # the measured TCP far away: workspace clip
+    reference.command_within_limits(np.zeros(3), np.zeros(3), wide)
+    np.testing.assert_allclose(native.target_pos, reference.target_pos, atol=1e-13)
+
+
+@needs_kernels
+def test_command_kernel_refuses_bad_arguments():
+    kernel = numerics.KERNELS.command_pose
+    args = [np.zeros(3), np.eye(3), np.zeros(3), np.zeros(3), np.zeros(3), -np.ones(3), np.ones(3),
+            np.array([0.025, 1e-12])]
+    kernel(*args)
+    for index, value, match in [(0, np.zeros(4), "target_pos must hold 3 values"),
+                                (1, np.frombuffer(np.eye(3).tobytes()), "target_mat must be a C-contiguous writable"),
+                                (7, np.zeros(2, np.float32), "params must have dtype float64")]:
+        bad = list(args)
+        bad[index] = value
+        with pytest.raises(ValueError, match=match):
+            kernel(*bad)

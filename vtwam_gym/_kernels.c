@@ -369,6 +369,66 @@ static int cholesky_solve(double *a, double *b, int n) {
     return 0;
 }
 
+/* Move a commanded TCP pose by a delta; see CartesianController.command_within_limits (numpy) for the same step.
+ *
+ * command_pose(target_pos (3,) in/out, target_mat (3, 3) in/out, delta_pos (3,), delta_rot (3,),
+ *              measured_pos (3,), workspace_low (3,), workspace_high (3,), params [max_lead, min_rotation])
+ *
+ * The position moves by delta_pos, is pulled back to within max_lead [m] of measured_pos and clipped to the
+ * workspace box; the rotation turns by the world-frame axis-angle vector delta_rot [rad] unless its angle is
+ * below min_rotation (Rodrigues: R = I + sin(a) K + (1 - cos(a)) K^2, target_mat = R target_mat).
+ */
+static PyObject *command_pose(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    enum { POS, MAT, DPOS, DROT, MEASURED, LOW, HIGH, PARAMS, NBUF };
+    static const char *names[NBUF] = {"target_pos", "target_mat", "delta_pos", "delta_rot", "measured_pos",
+                                      "workspace_low", "workspace_high", "params"};
+    static const Py_ssize_t sizes[NBUF] = {3, 9, 3, 3, 3, 3, 3, 2};
+    if (nargs != NBUF) {
+        PyErr_Format(PyExc_TypeError, "command_pose takes %d arguments, got %zd", NBUF, nargs);
+        return NULL;
+    }
+    Buffer b[NBUF];
+    memset(b, 0, sizeof(b));
+    PyObject *result = NULL;
+    for (int i = 0; i < NBUF; i++) {
+        if (get_buffer(args[i], &b[i], KIND_F64, i <= MAT, sizes[i], names[i])) goto done;
+    }
+    double *pos = b[POS].view.buf, *mat = b[MAT].view.buf;
+    const double *delta_pos = b[DPOS].view.buf, *delta_rot = b[DROT].view.buf, *measured = b[MEASURED].view.buf;
+    const double *low = b[LOW].view.buf, *high = b[HIGH].view.buf, *params = b[PARAMS].view.buf;
+    const double max_lead = params[0], min_rotation = params[1];
+    double moved[3], lead[3];
+    for (int i = 0; i < 3; i++) moved[i] = pos[i] + delta_pos[i], lead[i] = moved[i] - measured[i];
+    const double lead_norm = sqrt(lead[0] * lead[0] + lead[1] * lead[1] + lead[2] * lead[2]);
+    for (int i = 0; i < 3; i++) {
+        if (lead_norm > max_lead) moved[i] = measured[i] + lead[i] * (max_lead / lead_norm);
+        pos[i] = min_nan(max_nan(moved[i], low[i]), high[i]);
+    }
+    const double angle = sqrt(delta_rot[0] * delta_rot[0] + delta_rot[1] * delta_rot[1] + delta_rot[2] * delta_rot[2]);
+    if (angle >= min_rotation) {
+        const double x = delta_rot[0] / angle, y = delta_rot[1] / angle, z = delta_rot[2] / angle;
+        const double sine = sin(angle), versine = 1.0 - cos(angle);
+        const double turn[9] = {
+            1.0 - versine * (y * y + z * z), versine * x * y - sine * z, versine * x * z + sine * y,
+            versine * x * y + sine * z, 1.0 - versine * (x * x + z * z), versine * y * z - sine * x,
+            versine * x * z - sine * y, versine * y * z + sine * x, 1.0 - versine * (x * x + y * y),
+        };
+        double turned[9];
+        for (int i = 0; i < 3; i++) {
+            for (int j = 0; j < 3; j++) {
+                turned[3 * i + j] = turn[3 * i] * mat[j] + turn[3 * i + 1] * mat[3 + j] + turn[3 * i + 2] * mat[6 + j];
+            }
+        }
+        memcpy(mat, turned, sizeof(turned));
+    }
+    result = Py_None;
+    Py_INCREF(result);
+done:
+    release_all(b, NBUF);
+    return result;
+}
+
 #define IK_TASK 6
 #define IK_MAX_JOINTS 16
 
@@ -463,6 +523,8 @@ done:
 static PyMethodDef methods[] = {
     {"xense_measure", (PyCFunction)(void (*)(void))xense_measure, METH_FASTCALL,
      "The sim Xense model of every pad in one pass (see vtwam_gym.sensors.xense.XensePads)."},
+    {"command_pose", (PyCFunction)(void (*)(void))command_pose, METH_FASTCALL,
+     "Move a commanded TCP pose by a delta (see vtwam_gym.control.CartesianController.command_within_limits)."},
     {"ik_step", (PyCFunction)(void (*)(void))ik_step, METH_FASTCALL,
      "One damped-least-squares IK iteration (see vtwam_gym.control.CartesianController.solve_ik)."},
     {NULL, NULL, 0, NULL},

@@ -135,6 +135,8 @@ class CartesianController:
         """:meth:`command` for deltas the caller guarantees to be within ±``max_delta_pos`` and
         ±``max_delta_rot`` per component (not checked; e.g. an action in [-1, 1] times those limits, which
         the environment passes): the same joint targets without the clip."""
+        if self.native:
+            return self._command_native(delta_pos, delta_rot, measured_pos)
         lim = self.limits
         pos = self.target_pos + delta_pos
         lead = pos - measured_pos
@@ -148,12 +150,25 @@ class CartesianController:
         self.q_target = self.solve_ik(self.target_pos, self.target_mat, self.q_target)
         return self.q_target
 
+    def _command_native(self, delta_pos: np.ndarray, delta_rot: np.ndarray, measured_pos: np.ndarray) -> np.ndarray:
+        """:meth:`command_within_limits` with the pose update and the IK arithmetic in the compiled kernels."""
+        # The kernel updates the commanded pose in place: fresh arrays, so a caller's copy of the old pose stays.
+        self.target_pos = np.array(self.target_pos, dtype=float)
+        self.target_mat = np.array(self.target_mat, dtype=float)
+        KERNELS.command_pose(self.target_pos, self.target_mat, np.ascontiguousarray(delta_pos, dtype=float),
+                             np.ascontiguousarray(delta_rot, dtype=float),
+                             np.ascontiguousarray(measured_pos, dtype=float), self._workspace_low,
+                             self._workspace_high, np.array([self.limits.max_lead, _MIN_ROTATION]))
+        self.q_target = self.solve_ik(self.target_pos, self.target_mat, self.q_target)
+        return self.q_target
+
     def solve_ik(self, pos: np.ndarray, mat: np.ndarray, q_init: np.ndarray) -> np.ndarray:
         """Damped-least-squares IK for TCP pose (``pos`` (3,) m, ``mat`` (3, 3)) from ``q_init`` (7,)."""
-        q = np.asarray(q_init, dtype=float).copy()
         if self.native:
             return self._solve_ik_native(np.ascontiguousarray(pos, dtype=float),
-                                         np.ascontiguousarray(mat, dtype=float), q)
+                                         np.ascontiguousarray(mat, dtype=float),
+                                         np.ascontiguousarray(q_init, dtype=float))
+        q = np.asarray(q_init, dtype=float).copy()
         damp, err = self._damp_eye, self._err
         for _ in range(self.iterations):
             cur_pos, cur_mat = self._forward_views(q)
@@ -169,7 +184,8 @@ class CartesianController:
         return q
 
     def _solve_ik_native(self, pos: np.ndarray, mat: np.ndarray, q: np.ndarray) -> np.ndarray:
-        """:meth:`solve_ik`'s iterations with their arithmetic in the compiled kernel (kinematics stay MuJoCo's)."""
+        """:meth:`solve_ik`'s iterations with their arithmetic in the compiled kernel (kinematics stay MuJoCo's);
+        ``q`` is only read."""
         params = np.array([self.damping**2, self.nullspace_gain])
         rest = np.ascontiguousarray(self.rest_qpos, dtype=float)
         for _ in range(self.iterations):

@@ -38,6 +38,8 @@ sensor noise.
 
 from __future__ import annotations
 
+import math
+
 import mujoco
 import numpy as np
 
@@ -115,22 +117,21 @@ class InsertPlugEnv(VTWAMEnv):
     # ------------------------------------------------------------- progress
     def pin_tip(self) -> np.ndarray:
         """World position (3,) [m] of the centre of the pin's tip face."""
-        return self.data.xpos[self._tool] + self.data.xmat[self._tool].reshape(3, 3) @ np.array([0, 0, PIN_TIP])
+        # The tool's z axis (the third column of its rotation) times the tip distance: R @ (0, 0, PIN_TIP) to the bit.
+        return self.data.xpos[self._tool] + PIN_TIP * self.data.xmat[self._tool][2::3]
 
     def insertion_state(self) -> tuple[float, float, bool]:
         """(depth [m] of the pin tip below the socket face, lateral distance [m] of the pin axis from the hole
         axis, whether the tip is inside the hole's footprint)."""
-        socket = self.data.mocap_pos[self._socket_mocap]
-        tip = self.pin_tip()
-        lateral = tip[:2] - socket[:2]
-        inside = bool(np.all(np.abs(lateral) <= np.asarray(HOLE_HALF)))
-        return float(socket[2] - tip[2]), float(np.linalg.norm(lateral)), inside
+        socket_x, socket_y, socket_z = self.data.mocap_pos[self._socket_mocap].tolist()
+        tip_x, tip_y, tip_z = self.pin_tip().tolist()
+        return insertion_measures(tip_x - socket_x, tip_y - socket_y, socket_z - tip_z, HOLE_HALF)
 
     def update_progress(self) -> None:
         self._insertion = self.insertion_state()  # this control step's; task_info reports it too
         depth, lateral, inside = self._insertion
         self._seated = inside and depth >= SEATED_FRACTION * SOCKET_DEPTH
-        potential = float(np.clip(depth / SOCKET_DEPTH, 0.0, 1.0)) - min(1.0, lateral / 0.005)
+        potential = insertion_potential(depth / SOCKET_DEPTH, lateral)
         self._delta_potential = 0.0 if self._potential is None else potential - self._potential
         self._potential = potential
 
@@ -159,6 +160,17 @@ class InsertPlugEnv(VTWAMEnv):
         geometry = InsertionGeometry(depth=SOCKET_DEPTH, search_half_size=POSITION_ERROR + 0.0015,
                                      search_pitch=2 * CLEARANCE, search_speed=0.0005)
         return InsertionExpert(self, geometry, tactile_feedback=tactile_feedback)
+
+
+def insertion_measures(dx: float, dy: float, depth: float, hole_half: tuple[float, float]) -> tuple[float, float, bool]:
+    """(depth [m], lateral distance [m], inside the hole's footprint) of a tip offset (dx, dy) [m] from the hole's
+    axis and ``depth`` [m] below its mouth, for a rectangular hole of half widths ``hole_half`` [m]."""
+    return depth, math.sqrt(dx * dx + dy * dy), abs(dx) <= hole_half[0] and abs(dy) <= hole_half[1]
+
+
+def insertion_potential(depth_fraction: float, lateral: float) -> float:
+    """The insertion tasks' shaping potential φ = clip(depth fraction, 0, 1) − min(1, lateral / 5 mm)."""
+    return min(max(depth_fraction, 0.0), 1.0) - min(1.0, lateral / 0.005)
 
 
 def _add_socket_geoms(body, hole_half, depth: float, half_width: float, rgba, prefix: str = "socket") -> None:

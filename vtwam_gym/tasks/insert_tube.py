@@ -38,6 +38,8 @@ the tube–rack contact, and tactile sensor noise.
 
 from __future__ import annotations
 
+import math
+
 import mujoco
 import numpy as np
 
@@ -45,7 +47,7 @@ from vtwam_gym.disturbances import DisturbanceSet, PushSpec, ShiftSpec
 from vtwam_gym.env import VTWAMEnv
 from vtwam_gym.experts import InsertionExpert, InsertionGeometry
 from vtwam_gym.scene import ContactPair, add_free_tool, add_geom, add_mocap_body, add_scene_camera
-from vtwam_gym.tasks.insert_plug import RIGID_PLASTIC
+from vtwam_gym.tasks.insert_plug import RIGID_PLASTIC, insertion_measures, insertion_potential
 
 TUBE_RADIUS = 0.004  # [m]
 TUBE_TOP, TUBE_TIP = -0.025, 0.075  # tube extent along the approach axis, from the TCP [m]
@@ -113,12 +115,13 @@ class InsertTubeEnv(VTWAMEnv):
     # ------------------------------------------------------------- progress
     def tube_tip(self) -> np.ndarray:
         """World position (3,) [m] of the centre of the tube's bottom face."""
-        return self.data.xpos[self._tool] + self.data.xmat[self._tool].reshape(3, 3) @ np.array([0, 0, TUBE_TIP])
+        # The tool's z axis (the third column of its rotation) times the tip distance: R @ (0, 0, TUBE_TIP) to the bit.
+        return self.data.xpos[self._tool] + TUBE_TIP * self.data.xmat[self._tool][2::3]
 
     def tube_tilt(self) -> float:
         """Angle [rad] between the tube axis and the vertical."""
-        axis = self.data.xmat[self._tool].reshape(3, 3)[:, 2]
-        return float(np.arccos(np.clip(-axis[2], -1.0, 1.0)))
+        axis_z = float(self.data.xmat[self._tool, 8])  # the z component of the tool's z axis
+        return math.acos(min(max(-axis_z, -1.0), 1.0))
 
     def target_hole_pos(self) -> np.ndarray:
         """World position (3,) [m] of the target hole's mouth centre (the true one)."""
@@ -127,18 +130,17 @@ class InsertTubeEnv(VTWAMEnv):
     def insertion_state(self) -> tuple[float, float, bool]:
         """(depth [m] of the tube tip below the rim, lateral distance [m] of the tip from the target hole's
         axis, whether the tip is inside that hole's footprint)."""
-        hole = self.target_hole_pos()
-        tip = self.tube_tip()
-        lateral = tip[:2] - hole[:2]
-        inside = bool(np.all(np.abs(lateral) <= HOLE_HALF))
-        return float(hole[2] - tip[2]), float(np.linalg.norm(lateral)), inside
+        rack_x, rack_y, rack_z = self.data.mocap_pos[self._rack_mocap].tolist()
+        tip_x, tip_y, tip_z = self.tube_tip().tolist()
+        hole_y = rack_y + _hole_y(self.target_hole)  # (target_hole_pos, without its arrays)
+        return insertion_measures(tip_x - rack_x, tip_y - hole_y, rack_z - tip_z, (HOLE_HALF, HOLE_HALF))
 
     def update_progress(self) -> None:
         self._insertion = self.insertion_state()  # this control step's; task_info reports it too
         depth, lateral, inside = self._insertion
         self._seated = inside and depth >= SEATED_FRACTION * RACK_DEPTH
         self._in_hole = inside and depth > 0.0
-        potential = float(np.clip(depth / RACK_DEPTH, 0.0, 1.0)) - min(1.0, lateral / 0.005)
+        potential = insertion_potential(depth / RACK_DEPTH, lateral)
         self._delta_potential = 0.0 if self._potential is None else potential - self._potential
         self._potential = potential
 
@@ -151,13 +153,13 @@ class InsertTubeEnv(VTWAMEnv):
     def reward(self) -> float:
         force = self.contact_force()
         gentle = GENTLE_FORCE[0] <= force <= GENTLE_FORCE[1]
-        tilt_excess = max(0.0, np.degrees(self.tube_tilt()) - 2.0) if self._in_hole else 0.0
+        tilt_excess = max(0.0, math.degrees(self.tube_tilt()) - 2.0) if self._in_hole else 0.0
         violation = max(self.force_violation(force, GENTLE_FORCE[1]), tilt_excess / TILT_EXCESS_FULL_SCALE)
         return self._delta_potential + self.contact_shaping(gentle, violation)
 
     def task_info(self) -> dict:
         depth, lateral, _ = self._insertion
-        tilt_deg = float(np.degrees(self.tube_tilt()))
+        tilt_deg = math.degrees(self.tube_tilt())
         return {"insertion_depth": depth, "lateral_error": lateral, "tube_tilt_deg": tilt_deg}
 
     def privileged_state(self) -> dict[str, np.ndarray]:

@@ -69,6 +69,7 @@ NOMINAL = {"x": 0.50, "y": 0.0, "top": 0.10, "yaw": 0.0}
 HIDDEN = {"lateral": 0.003, "along": 0.003, "top": 0.004, "yaw": math.radians(3.0)}  # ± ranges per episode
 READ_BAND = 0.0015  # the stripe passes the read head only while the card's edge is this close to the floor
 N_BINS = 50  # swipe progress cells along the slot (2 mm each)
+_BIN_CENTRES = (np.arange(N_BINS) + 0.5) / N_BINS * SLOT_LENGTH - SLOT_LENGTH / 2  # along the slot [m]
 
 
 
@@ -158,13 +159,14 @@ class SwipeCardEnv(VTWAMEnv):
         edge = self.card_edge_in_slot_frame()
         inside = (edge[:, 2] < -SLOT_DEPTH + READ_BAND) & (np.abs(edge[:, 1]) < SLOT_GAP / 2 + 0.0005)
         inside &= np.abs(edge[:, 0]) <= SLOT_LENGTH / 2
-        self._in_slot = bool(inside.any())
-        before = int(self.swiped.sum())
-        if inside.sum() >= 2:
+        reading = np.count_nonzero(inside)
+        self._in_slot = reading > 0
+        before = np.count_nonzero(self.swiped)
+        if reading >= 2:
             lo, hi = edge[inside, 0].min(), edge[inside, 0].max()
-            centres = (np.arange(N_BINS) + 0.5) / N_BINS * SLOT_LENGTH - SLOT_LENGTH / 2
-            self.swiped |= (centres >= lo - SLOT_LENGTH / N_BINS / 2) & (centres <= hi + SLOT_LENGTH / N_BINS / 2)
-        self._new_bins = int(self.swiped.sum()) - before
+            half_bin = SLOT_LENGTH / N_BINS / 2
+            self.swiped |= (_BIN_CENTRES >= lo - half_bin) & (_BIN_CENTRES <= hi + half_bin)
+        self._new_bins = np.count_nonzero(self.swiped) - before
 
     @property
     def progress(self) -> float:
