@@ -18,7 +18,7 @@ from vtwam_gym import control as control_module
 from vtwam_gym import numerics
 from vtwam_gym.control import CartesianController, _axis_angle_to_mat
 from vtwam_gym.sensors import xense as xense_module
-from vtwam_gym.sensors.xense import XensePads
+from vtwam_gym.sensors.xense import XenseConfig, XensePads, in_contact
 
 needs_kernels = pytest.mark.skipif(not numerics.native_kernels(), reason="compiled kernels not built")
 SPHERE = '<geom type="sphere" size="0.006" mass="0.05" friction="FRICTION"/>'
@@ -265,3 +265,53 @@ def test_command_kernel_refuses_bad_arguments():
         bad[index] = value
         with pytest.raises(ValueError, match=match):
             kernel(*bad)
+
+
+@needs_kernels
+def test_contact_rule_compiled_equals_numpy_rule(monkeypatch):
+    rng = np.random.default_rng(5)
+    threshold = XenseConfig().contact_threshold_mm
+    cases = []
+    for count in (0, 2, 3, 4, 50):
+        tactile = rng.normal(0.0, 0.01, (6, 35, 20)).astype(np.float32)
+        pad = int(rng.integers(2))
+        flat = tactile[3 * pad + 2].reshape(-1)
+        flat[rng.choice(700, count, replace=False)] = rng.uniform(0.06, 1.0, count)
+        tactile[2, 0, 0] = tactile[5, 0, 0] = np.float32(threshold)  # exactly at the threshold: not above it
+        tactile[0, 1, 1] = tactile[3, 1, 1] = 5.0  # shear does not count
+        cases.append((tactile, count >= 3))
+    compiled = [in_contact(tactile) for tactile, _ in cases]
+    monkeypatch.setattr(xense_module, "KERNELS", None)
+    assert compiled == [in_contact(tactile) for tactile, _ in cases] == [expected for _, expected in cases]
+
+
+@needs_kernels
+def test_action_validation_compiled_equals_numpy(wipe_vase, monkeypatch):
+    from vtwam_gym import env as env_module
+
+    u = wipe_vase.unwrapped
+    rng = np.random.default_rng(2)
+    actions = [rng.uniform(-3.0, 3.0, 7).astype(dtype) for dtype in (np.float32, np.float64)]
+    actions += [np.arange(7), [0.5] * 7, np.full(7, 1e308)]
+    compiled = [u._validate_action(a) for a in actions]
+    monkeypatch.setattr(env_module, "KERNELS", None)
+    for action, result in zip(actions, compiled, strict=True):
+        assert result.dtype == np.float64
+        np.testing.assert_array_equal(result, u._validate_action(action))
+    for bad in (np.array([np.nan, 0, 0, 0, 0, 0, 0], np.float32), np.full(7, np.inf)):
+        monkeypatch.setattr(env_module, "KERNELS", numerics.KERNELS)
+        with pytest.raises(ValueError, match="finite"):
+            u._validate_action(bad)
+
+
+@needs_kernels
+def test_native_sensor_follows_a_config_change():
+    rig = Rig(SPHERE, two_pads=True, start=(0.0, 0.0, -0.0135))
+    rig.settle([1.0, 0.0, -6.0])
+    native, reference = _pads_both_ways(rig.model)
+    native.measure(rig.data)  # parameters of the first config cached
+    thinner = native.config.with_imperfections(gel_thickness_mm=0.3, shear_modulus_mpa=0.02)
+    native.config = reference.config = thinner
+    expected = reference.measure(rig.data)
+    assert 0.1 < expected.deformation[0, ..., 2].max() <= 0.3  # the depth is clipped at the new thickness
+    _assert_readings_match(native.measure(rig.data), expected)

@@ -518,6 +518,88 @@ done:
     return result;
 }
 
+/* ------------------------------------------------------- small step checks */
+
+/* contact_taxels(tactile (P*3, R, C) float32, taxels_per_pad, threshold) -> int
+ *
+ * The most taxels of one pad whose dz (channel 2 of each pad's three) exceeds `threshold`, compared in float32
+ * as numpy compares a float32 array with a Python float: the rule of vtwam_gym.sensors.xense.in_contact. */
+static PyObject *contact_taxels(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (nargs != 3) {
+        PyErr_Format(PyExc_TypeError, "contact_taxels takes 3 arguments, got %zd", nargs);
+        return NULL;
+    }
+    const Py_ssize_t taxels = PyLong_AsSsize_t(args[1]);
+    const double threshold = PyFloat_AsDouble(args[2]);
+    if (PyErr_Occurred()) return NULL;
+    Buffer b = {0};
+    if (get_buffer(args[0], &b, KIND_F32, 0, -1, "tactile")) {
+        release_all(&b, 1);
+        return NULL;
+    }
+    const Py_ssize_t count = count_of(&b);
+    if (taxels < 1 || count % (3 * taxels) != 0) {
+        release_all(&b, 1);
+        PyErr_Format(PyExc_ValueError, "tactile must hold 3 channels of %zd taxels per pad, got %zd values", taxels,
+                     count);
+        return NULL;
+    }
+    const float *tactile = b.view.buf, limit = (float)threshold;
+    long most = 0;
+    for (Py_ssize_t pad = 0; pad < count / (3 * taxels); pad++) {
+        const float *dz = tactile + (3 * pad + 2) * taxels;
+        long above = 0;
+        for (Py_ssize_t i = 0; i < taxels; i++) above += dz[i] > limit;
+        if (above > most) most = above;
+    }
+    release_all(&b, 1);
+    return PyLong_FromLong(most);
+}
+
+/* finite_clipped(values float32 or float64 (n,), low, high, out float64 (n,)) -> bool
+ *
+ * out = clip(values, low, high) as float64; False (out unspecified) if any value is NaN or infinite. */
+static PyObject *finite_clipped(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (nargs != 4) {
+        PyErr_Format(PyExc_TypeError, "finite_clipped takes 4 arguments, got %zd", nargs);
+        return NULL;
+    }
+    const double low = PyFloat_AsDouble(args[1]), high = PyFloat_AsDouble(args[2]);
+    if (PyErr_Occurred()) return NULL;
+    Buffer b[2];
+    memset(b, 0, sizeof(b));
+    PyObject *result = NULL;
+    if (get_buffer(args[3], &b[1], KIND_F64, 1, -1, "out")) goto done;
+    const Py_ssize_t n = count_of(&b[1]);
+    if (PyObject_GetBuffer(args[0], &b[0].view, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) != 0) {
+        PyErr_SetString(PyExc_ValueError, "values must be a C-contiguous float32 or float64 array");
+        goto done;
+    }
+    b[0].held = 1;
+    const int single = format_is(&b[0].view, KIND_F32);
+    if (!single && !format_is(&b[0].view, KIND_F64)) {
+        PyErr_SetString(PyExc_ValueError, "values must have dtype float32 or float64");
+        goto done;
+    }
+    if (count_of(&b[0]) != n) {
+        PyErr_Format(PyExc_ValueError, "values must hold %zd values, got %zd", n, count_of(&b[0]));
+        goto done;
+    }
+    double *out = b[1].view.buf;
+    int finite = 1;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        const double value = single ? (double)((const float *)b[0].view.buf)[i] : ((const double *)b[0].view.buf)[i];
+        finite &= isfinite(value) != 0;
+        out[i] = value < low ? low : value > high ? high : value;
+    }
+    result = PyBool_FromLong(finite);
+done:
+    release_all(b, 2);
+    return result;
+}
+
 /* ------------------------------------------------------------------ module */
 
 static PyMethodDef methods[] = {
@@ -525,6 +607,10 @@ static PyMethodDef methods[] = {
      "The sim Xense model of every pad in one pass (see vtwam_gym.sensors.xense.XensePads)."},
     {"command_pose", (PyCFunction)(void (*)(void))command_pose, METH_FASTCALL,
      "Move a commanded TCP pose by a delta (see vtwam_gym.control.CartesianController.command_within_limits)."},
+    {"contact_taxels", (PyCFunction)(void (*)(void))contact_taxels, METH_FASTCALL,
+     "The most taxels of one pad with dz above a threshold (see vtwam_gym.sensors.xense.in_contact)."},
+    {"finite_clipped", (PyCFunction)(void (*)(void))finite_clipped, METH_FASTCALL,
+     "Clip float32/float64 values into a float64 output; False if any is not finite."},
     {"ik_step", (PyCFunction)(void (*)(void))ik_step, METH_FASTCALL,
      "One damped-least-squares IK iteration (see vtwam_gym.control.CartesianController.solve_ik)."},
     {NULL, NULL, 0, NULL},

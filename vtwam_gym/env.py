@@ -33,7 +33,7 @@ import mujoco  # noqa: E402  (MUJOCO_GL must be set before the first import)
 from vtwam_gym.camera import FixedCameraRenderer  # noqa: E402
 from vtwam_gym.control import CartesianController, home_joint_positions, rotation_6d  # noqa: E402
 from vtwam_gym.disturbances import DisturbancePlan, DisturbanceSet, draw_plan  # noqa: E402
-from vtwam_gym.numerics import all_finite, clip  # noqa: E402
+from vtwam_gym.numerics import KERNELS, all_finite, clip  # noqa: E402
 from vtwam_gym.robot import (  # noqa: E402
     FINGER_JOINT_NAMES,
     IMAGE_SIZE,
@@ -307,12 +307,19 @@ class VTWAMEnv(gym.Env):
 
     # --------------------------------------------------------------- helpers
     def _validate_action(self, action) -> np.ndarray:
-        arr = np.asarray(action, dtype=np.float64)
+        """The action as float64 (7,), clipped to [-1, 1]; ValueError for a wrong shape or a NaN/inf entry."""
+        arr = np.asarray(action)
         if arr.shape != (ACTION_DIM,):
             raise ValueError(f"action must have shape ({ACTION_DIM},), got {arr.shape}")
-        if not all_finite(arr):
-            raise ValueError(f"action must be finite, got {arr.tolist()}")
-        return clip(arr, -1.0, 1.0)
+        if KERNELS is not None and arr.dtype.char in "fd" and arr.flags.c_contiguous:
+            clipped = np.empty(ACTION_DIM)
+            if KERNELS.finite_clipped(arr, -1.0, 1.0, clipped):  # check and clip in one compiled pass
+                return clipped
+        else:
+            arr = arr.astype(np.float64)
+            if all_finite(arr):
+                return clip(arr, -1.0, 1.0)
+        raise ValueError(f"action must be finite, got {arr.tolist()}")
 
     def _apply_action(self, action: np.ndarray) -> None:
         lim = self.controller.limits

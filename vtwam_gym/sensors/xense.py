@@ -236,6 +236,7 @@ class XensePads:
         self._filter = ElastomerFilter(cfg.rows, cfg.cols, cfg.spread_mm / cfg.pitch_mm, spacing=cfg.pitch_mm,
                                        gradient_gain=-cfg.poisson_ratio * cfg.gel_thickness_mm)
         self._kernel_constants = self._native_constants() if self.native else None
+        self._kernel_params_config: XenseConfig | None = None  # the config self._kernel_params were made for
         self.reset(np.random.default_rng(0))
 
     def _native_constants(self) -> tuple[np.ndarray, ...]:
@@ -303,13 +304,15 @@ class XensePads:
         if not self.native:
             return self.measure_numpy(data)
         cfg = self.config
+        if cfg is not self._kernel_params_config:  # (the config is frozen: its parameters change with it)
+            self._kernel_params = np.array([1e3, cfg.gel_thickness_mm, 1.0 / cfg.taxel_shear_stiffness,
+                                            -cfg.poisson_ratio * cfg.gel_thickness_mm / (2.0 * cfg.pitch_mm)])
+            self._kernel_params_config = cfg
         deformation = np.empty((self.n_pads, 3, cfg.rows, cfg.cols))
         force = np.empty((self.n_pads, 3, cfg.rows, cfg.cols))
         wrench = np.empty((self.n_pads, 6))
-        params = np.array([1e3, cfg.gel_thickness_mm, 1.0 / cfg.taxel_shear_stiffness,
-                           -cfg.poisson_ratio * cfg.gel_thickness_mm / (2.0 * cfg.pitch_mm)])
-        KERNELS.xense_measure(data.sensordata, data.site_xpos, data.site_xmat, *self._kernel_constants, params,
-                              deformation, force, wrench)
+        KERNELS.xense_measure(data.sensordata, data.site_xpos, data.site_xmat, *self._kernel_constants,
+                              self._kernel_params, deformation, force, wrench)
         return XenseReading(deformation.transpose(0, 2, 3, 1), force.transpose(0, 2, 3, 1), wrench)
 
     def measure_numpy(self, data: mujoco.MjData) -> XenseReading:
@@ -461,5 +464,8 @@ def in_contact(tactile: np.ndarray, threshold_mm: float = XenseConfig.contact_th
     Contact = at least ``min_taxels`` taxels of one pad with ``dz`` above ``threshold_mm``.  The same rule
     labels contact phases for AVTAG.
     """
+    if KERNELS is not None and tactile.dtype == np.float32 and tactile.flags.c_contiguous:  # (the observation)
+        taxels = tactile.shape[-2] * tactile.shape[-1]
+        return KERNELS.contact_taxels(tactile, taxels, threshold_mm) >= min_taxels  # the same rule, compiled
     touching = tactile[2::3] > threshold_mm  # dz of each pad (P, rows, cols)
     return int(touching.sum(axis=(1, 2)).max()) >= min_taxels
