@@ -100,6 +100,7 @@ def test_native_sensor_equals_numpy_reference_along_an_expert_rollout(task):
 
 
 def _kernel_arguments(pads: XensePads, data) -> list:
+    pads.measure(data)  # makes the kernel's constants
     cfg = pads.config
     return [data.sensordata, data.site_xpos, data.site_xmat, *pads._kernel_constants,
             np.array([1e3, cfg.gel_thickness_mm, 1.0 / cfg.taxel_shear_stiffness, -0.625]),
@@ -315,3 +316,16 @@ def test_native_sensor_follows_a_config_change():
     expected = reference.measure(rig.data)
     assert 0.1 < expected.deformation[0, ..., 2].max() <= 0.3  # the depth is clipped at the new thickness
     _assert_readings_match(native.measure(rig.data), expected)
+
+
+def test_sensor_config_may_change_the_gel_but_not_the_taxel_layout():
+    rig = Rig(SPHERE)
+    pads = XensePads(rig.model, ("left",))
+    with pytest.raises(ValueError, match="taxel layout"):
+        pads.config = pads.config.with_imperfections(pitch_mm=1.0)
+    pads.config = pads.config.with_imperfections(noise_std_mm=0.01)  # imperfections: the same filter
+    kept = pads._filter
+    pads.config = pads.config.with_imperfections(noise_std_mm=0.02)
+    assert pads._filter is kept
+    pads.config = pads.config.with_imperfections(spread_mm=1.2)
+    assert pads._filter is not kept

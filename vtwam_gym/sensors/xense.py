@@ -211,6 +211,7 @@ class XensePads:
         self.native = KERNELS is not None if native is None else bool(native)
         self.model = model
         self.sides = tuple(sides)
+        self._config: XenseConfig | None = None
         self.config = config or XenseConfig()
         cfg = self.config
         self.pad_geoms = np.array([model.geom(f"{side}_pad").id for side in self.sides])
@@ -232,12 +233,29 @@ class XensePads:
         self._depth_index = np.concatenate(depth_index)
         self._contact_index = np.stack(contact_index)  # (P, 10) into sensordata
         self.taxel_xy_mm = np.stack(xy)  # (P, rows, cols, 2), taxel centres in each pad's frame
-        # The filter's gradients come out as the bulge displacement −ν h ∇dz [mm].
-        self._filter = ElastomerFilter(cfg.rows, cfg.cols, cfg.spread_mm / cfg.pitch_mm, spacing=cfg.pitch_mm,
-                                       gradient_gain=-cfg.poisson_ratio * cfg.gel_thickness_mm)
-        self._kernel_constants = self._native_constants() if self.native else None
         self._kernel_params_config: XenseConfig | None = None  # the config self._kernel_params were made for
         self.reset(np.random.default_rng(0))
+
+    @property
+    def config(self) -> XenseConfig:
+        """The sensor parameters.  A new config may change the gel and the imperfections; the taxel layout
+        (``rows``, ``cols``, ``pitch_mm``) is the model's plate and cannot change."""
+        return self._config
+
+    @config.setter
+    def config(self, value: XenseConfig) -> None:
+        old = self._config
+        if old is not None and (value.rows, value.cols, value.pitch_mm) != (old.rows, old.cols, old.pitch_mm):
+            raise ValueError(f"XensePads.config: the taxel layout {old.rows}×{old.cols} at {old.pitch_mm} mm is the "
+                             f"model's plate; got {value.rows}×{value.cols} at {value.pitch_mm} mm")
+        self._config = value
+        gel = lambda cfg: (cfg.spread_mm, cfg.poisson_ratio, cfg.gel_thickness_mm)  # noqa: E731
+        if old is None or gel(value) != gel(old):
+            # The filter's gradients come out as the bulge displacement −ν h ∇dz [mm].
+            self._filter = ElastomerFilter(value.rows, value.cols, value.spread_mm / value.pitch_mm,
+                                           spacing=value.pitch_mm,
+                                           gradient_gain=-value.poisson_ratio * value.gel_thickness_mm)
+            self._kernel_constants = None  # made from the filter at the next native measure
 
     def _native_constants(self) -> tuple[np.ndarray, ...]:
         """The compiled kernel's fixed arguments: indices into ``sensordata`` and ``site_*``, the sine bases
@@ -304,6 +322,8 @@ class XensePads:
         if not self.native:
             return self.measure_numpy(data)
         cfg = self.config
+        if self._kernel_constants is None:
+            self._kernel_constants = self._native_constants()
         if cfg is not self._kernel_params_config:  # (the config is frozen: its parameters change with it)
             self._kernel_params = np.array([1e3, cfg.gel_thickness_mm, 1.0 / cfg.taxel_shear_stiffness,
                                             -cfg.poisson_ratio * cfg.gel_thickness_mm / (2.0 * cfg.pitch_mm)])
