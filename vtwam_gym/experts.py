@@ -92,7 +92,8 @@ class InsertionGeometry:
     Attributes:
         depth: hole depth [m]; the tool is pushed this far below the hole's mouth.
         search_half_size: the raster search covers the square ± this around the planned hole [m].
-        search_pitch: line spacing of the raster [m]; at most about twice the clearance, so no hole is missed.
+        search_pitch: line spacing of the raster [m]; at most twice the clearance less the tip's tracking error
+            (the arm's lag, a tilt in the grasp), so no hole is missed.
         hover: height of the tool tip above the hole's mouth before the descent [m].
         search_speed: speed along the raster [m per step]; slow enough that the tool has time to drop into
             the hole while it passes over it (a short, wide plug needs it slower than a long, thin tube).

@@ -65,6 +65,13 @@ POSITION_ERROR = 0.003  # hidden offset of the true rack from the planned one, p
 NOMINAL = {"x": 0.50, "y": 0.0, "top": 0.08}
 PLAN_RANGE = 0.02  # the planned rack position varies by this much per axis [m]
 GENTLE_FORCE = (0.5, 15.0)  # [N]
+# The expert's raster: the tube tip follows the commanded path only to a few tenths of a mm (the arm lags the
+# command, and a 0.3° tilt in the grasp moves the tip 0.4 mm), so lines twice the clearance apart leave gaps
+# that a whole pass can miss the hole through; 1.5 × the clearance does not.  The square covers the hidden
+# offset plus that tracking error.  (2 × the clearance with a 1.5 mm margin scored 0.85–0.9 nominal on seeds
+# 0–19 and 20–39; these score 1.0 on both, benchmarks/expert_scores.py.)
+SEARCH_PITCH = 0.0006  # [m], 1.5 × CLEARANCE
+SEARCH_MARGIN = 0.00075  # [m] beyond POSITION_ERROR
 RACK_GEOMS = ("rack_wall_px", "rack_wall_nx", "rack_floor", *(f"rack_cross{i}" for i in range(N_HOLES + 1)))
 
 
@@ -170,8 +177,8 @@ class InsertTubeEnv(VTWAMEnv):
         return state
 
     def make_expert(self, tactile_feedback: bool = True) -> InsertionExpert:
-        geometry = InsertionGeometry(depth=RACK_DEPTH, search_half_size=POSITION_ERROR + 0.0015,
-                                     search_pitch=2 * CLEARANCE, probe_sink=-0.0003)
+        geometry = InsertionGeometry(depth=RACK_DEPTH, search_half_size=POSITION_ERROR + SEARCH_MARGIN,
+                                     search_pitch=SEARCH_PITCH, probe_sink=-0.0003)
         return InsertionExpert(self, geometry, tactile_feedback=tactile_feedback, keep_upright=True)
 
 
