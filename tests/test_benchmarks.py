@@ -64,3 +64,20 @@ def test_reference_rollouts_are_reproducible_and_compare_sees_a_signed_zero(tmp_
     np.savez(negative, **{**arrays, key: -np.zeros_like(arrays[key])})  # equal as numbers, not as bytes
     differences = module.compare(positive, negative)
     assert [d["array"] for d in differences] == [key] and differences[0]["max_abs_difference"] == 0.0
+
+
+def test_speed_plot_draws_the_committed_reports_and_refuses_other_json(tmp_path):
+    import json
+
+    import pytest
+
+    spec = importlib.util.spec_from_file_location("plot_speed", BENCHMARKS.parent / "scripts" / "plot_speed.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    results = BENCHMARKS / "results"
+    out = module.plot([results / "env_throughput.json", results / "env_throughput_numpy.json"], tmp_path / "s.png")
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 10_000
+    other = tmp_path / "other.json"
+    other.write_text(json.dumps({"benchmark": "expert_scores", "results": []}))
+    with pytest.raises(ValueError, match="not a benchmarks/env_throughput.py report"):
+        module.plot([other], tmp_path / "t.png")
