@@ -61,6 +61,13 @@ static int get_buffer(PyObject *obj, Buffer *buf, int kind, int writable, Py_ssi
 
 static Py_ssize_t count_of(const Buffer *buf) { return buf->view.len / buf->view.itemsize; }
 
+/* 0 if a kernel got `expected` arguments, else -1 with a TypeError naming the kernel. */
+static int expect_arguments(const char *kernel, Py_ssize_t nargs, Py_ssize_t expected) {
+    if (nargs == expected) return 0;
+    PyErr_Format(PyExc_TypeError, "%s takes %zd arguments, got %zd", kernel, expected, nargs);
+    return -1;
+}
+
 static void release_all(Buffer *bufs, int n) {
     for (int i = 0; i < n; i++) {
         if (bufs[i].held) PyBuffer_Release(&bufs[i].view);
@@ -167,10 +174,7 @@ static PyObject *xense_measure(PyObject *self, PyObject *const *args, Py_ssize_t
     static const char *names[NBUF] = {"sensordata", "site_xpos", "site_xmat", "depth_index", "contact_address",
                                       "frame_sites", "basis_r", "basis_c", "spectral_filter", "params",
                                       "deformation_out", "force_out", "wrench_out"};
-    if (nargs != NBUF) {
-        PyErr_Format(PyExc_TypeError, "xense_measure takes %d arguments, got %zd", NBUF, nargs);
-        return NULL;
-    }
+    if (expect_arguments("xense_measure", nargs, NBUF)) return NULL;
     Buffer b[NBUF];
     memset(b, 0, sizeof(b));
     double *scratch = NULL;
@@ -384,10 +388,7 @@ static PyObject *command_pose(PyObject *self, PyObject *const *args, Py_ssize_t 
     static const char *names[NBUF] = {"target_pos", "target_mat", "delta_pos", "delta_rot", "measured_pos",
                                       "workspace_low", "workspace_high", "params"};
     static const Py_ssize_t sizes[NBUF] = {3, 9, 3, 3, 3, 3, 3, 2};
-    if (nargs != NBUF) {
-        PyErr_Format(PyExc_TypeError, "command_pose takes %d arguments, got %zd", NBUF, nargs);
-        return NULL;
-    }
+    if (expect_arguments("command_pose", nargs, NBUF)) return NULL;
     Buffer b[NBUF];
     memset(b, 0, sizeof(b));
     PyObject *result = NULL;
@@ -447,10 +448,7 @@ static PyObject *ik_step(PyObject *self, PyObject *const *args, Py_ssize_t nargs
     enum { JAC, DOF, TPOS, CPOS, TMAT, CMAT, Q, REST, LOW, HIGH, PARAMS, QOUT, NBUF };
     static const char *names[NBUF] = {"jacobian", "dof_index", "target_pos", "current_pos", "target_mat",
                                       "current_mat", "q", "rest_q", "q_low", "q_high", "params", "q_out"};
-    if (nargs != NBUF) {
-        PyErr_Format(PyExc_TypeError, "ik_step takes %d arguments, got %zd", NBUF, nargs);
-        return NULL;
-    }
+    if (expect_arguments("ik_step", nargs, NBUF)) return NULL;
     Buffer b[NBUF];
     memset(b, 0, sizeof(b));
     PyObject *result = NULL;
@@ -526,10 +524,7 @@ done:
  * as numpy compares a float32 array with a Python float: the rule of vtwam_gym.sensors.xense.in_contact. */
 static PyObject *contact_taxels(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
     (void)self;
-    if (nargs != 3) {
-        PyErr_Format(PyExc_TypeError, "contact_taxels takes 3 arguments, got %zd", nargs);
-        return NULL;
-    }
+    if (expect_arguments("contact_taxels", nargs, 3)) return NULL;
     const Py_ssize_t taxels = PyLong_AsSsize_t(args[1]);
     const double threshold = PyFloat_AsDouble(args[2]);
     if (PyErr_Occurred()) return NULL;
@@ -562,10 +557,7 @@ static PyObject *contact_taxels(PyObject *self, PyObject *const *args, Py_ssize_
  * out = clip(values, low, high) as float64; False (out unspecified) if any value is NaN or infinite. */
 static PyObject *finite_clipped(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
     (void)self;
-    if (nargs != 4) {
-        PyErr_Format(PyExc_TypeError, "finite_clipped takes 4 arguments, got %zd", nargs);
-        return NULL;
-    }
+    if (expect_arguments("finite_clipped", nargs, 4)) return NULL;
     const double low = PyFloat_AsDouble(args[1]), high = PyFloat_AsDouble(args[2]);
     if (PyErr_Occurred()) return NULL;
     Buffer b[2];
