@@ -306,15 +306,17 @@ def test_action_validation_compiled_equals_numpy(wipe_vase, monkeypatch):
 
 
 @needs_kernels
-def test_native_sensor_follows_a_config_change():
+@pytest.mark.parametrize("change", [{"gel_thickness_mm": 0.3}, {"shear_modulus_mpa": 0.02}, {"spread_mm": 1.4}])
+def test_native_sensor_follows_a_config_change(change):
+    """A new config after the first measure: its parameters (cached per config) and, for a new spread, the
+    filter and the kernel's constants made from it."""
     rig = Rig(SPHERE, two_pads=True, start=(0.0, 0.0, -0.0135))
     rig.settle([1.0, 0.0, -6.0])
     native, reference = _pads_both_ways(rig.model)
-    native.measure(rig.data)  # parameters of the first config cached
-    thinner = native.config.with_imperfections(gel_thickness_mm=0.3, shear_modulus_mpa=0.02)
-    native.config = reference.config = thinner
+    before = native.measure(rig.data)  # the first config's parameters and constants made
+    native.config = reference.config = native.config.with_imperfections(**change)
     expected = reference.measure(rig.data)
-    assert 0.1 < expected.deformation[0, ..., 2].max() <= 0.3  # the depth is clipped at the new thickness
+    assert not np.allclose(expected.deformation, before.deformation)  # the change matters
     _assert_readings_match(native.measure(rig.data), expected)
 
 
@@ -329,3 +331,62 @@ def test_sensor_config_may_change_the_gel_but_not_the_taxel_layout():
     assert pads._filter is kept
     pads.config = pads.config.with_imperfections(spread_mm=1.2)
     assert pads._filter is not kept
+
+
+@needs_kernels
+def test_contact_kernel_refuses_a_taxel_count_that_would_overrun():
+    kernel = numerics.KERNELS.contact_taxels
+    tactile = np.zeros(6, np.float32)
+    for taxels in ((2**64 + 2) // 3, 0, -1, 3):  # a count whose 3 × wraps in 64 bits; zero; negative; too many
+        with pytest.raises((ValueError, OverflowError)):
+            kernel(tactile, taxels, 0.0)
+    with pytest.raises(TypeError):
+        kernel(tactile, 1, "0.05")
+    assert kernel(np.ones(6, np.float32), 2, 0.5) == 2
+
+
+@needs_kernels
+def test_contact_rule_compares_a_numpy_threshold_as_numpy_does():
+    tactile = np.zeros((6, 35, 20), np.float32)
+    tactile[2, 0, :3] = np.float32(0.05)  # at the threshold in float32, above it in float64
+    assert not in_contact(tactile, 0.05)
+    assert in_contact(tactile, np.float64(0.05))  # numpy compares a float32 array with a float64 in float64
+
+
+@needs_kernels
+def test_action_check_takes_byte_swapped_and_inverted_bounds_as_numpy():
+    env = gym.make("VTWAM/WipeVase-v0", camera=False)
+    u = env.unwrapped
+    swapped = (np.arange(7) * 0.3 - 1.0).astype(">f8")
+    np.testing.assert_array_equal(u._validate_action(swapped), np.clip(swapped.astype(np.float64), -1.0, 1.0))
+    clipped = np.empty(3)
+    assert numerics.KERNELS.finite_clipped(np.array([-2.0, 0.5, 2.0]), 1.0, -1.0, clipped)
+    np.testing.assert_array_equal(clipped, np.minimum(np.maximum([-2.0, 0.5, 2.0], 1.0), -1.0))
+    env.close()
+
+
+@needs_kernels
+def test_native_ik_of_a_nan_pose_gives_nan_targets_as_numpy(wipe_vase):
+    native, reference = _controllers(wipe_vase)
+    start = wipe_vase.unwrapped.controller
+    q_nan = start.q_target.copy()
+    q_nan[2] = np.nan
+    with np.errstate(invalid="ignore"):
+        expected = reference.solve_ik(start.target_pos, start.target_mat, q_nan)
+    assert np.isnan(expected).all()
+    assert np.isnan(native.solve_ik(start.target_pos, start.target_mat, q_nan)).all()
+
+
+@needs_kernels
+def test_controller_settings_changed_after_construction_reach_both_paths(wipe_vase):
+    native, reference = _controllers(wipe_vase)
+    start = wipe_vase.unwrapped.controller
+    target = start.target_pos + np.array([0.01, 0.0, 0.0])
+    for controller in (native, reference):
+        controller.damping = 0.5
+    np.testing.assert_allclose(native.solve_ik(target, start.target_mat, start.q_target),
+                               reference.solve_ik(target, start.target_mat, start.q_target), atol=1e-12)
+    for controller in (native, reference):
+        controller.damping = 0.0
+        with pytest.raises(ValueError, match="damping must be positive"):
+            controller.solve_ik(target, start.target_mat, start.q_target)

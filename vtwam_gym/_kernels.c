@@ -167,6 +167,9 @@ static void matmul(const double *restrict a, const double *restrict b, double *r
  * basis_r and basis_c are the orthonormal sine bases (symmetric); bulge_gain is -nu*h / (2*pitch), the factor
  * on the central difference of the smoothed indentation.  Channels of the outputs: x, y, z.
  */
+#define XENSE_MAX_SIDE 1024
+#define XENSE_MAX_PADS 64
+
 static PyObject *xense_measure(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
     (void)self;
     enum { SENSORDATA, XPOS, XMAT, DEPTH_INDEX, CONTACT, SITES, BASIS_R, BASIS_C, FILTER, PARAMS,
@@ -184,11 +187,18 @@ static PyObject *xense_measure(PyObject *self, PyObject *const *args, Py_ssize_t
     if (get_buffer(args[BASIS_R], &b[BASIS_R], KIND_F64, 0, -1, names[BASIS_R])
         || get_buffer(args[BASIS_C], &b[BASIS_C], KIND_F64, 0, -1, names[BASIS_C]))
         goto done;
+    /* (the limits keep every size product below 2^40: no overflow in the counts that follow) */
+    if (count_of(&b[BASIS_R]) > XENSE_MAX_SIDE * XENSE_MAX_SIDE || count_of(&b[BASIS_C]) > XENSE_MAX_SIDE * XENSE_MAX_SIDE
+        || pads < 1 || pads > XENSE_MAX_PADS) {
+        PyErr_Format(PyExc_ValueError, "the taxel grid may be at most %d x %d and the pads 1 to %d",
+                     XENSE_MAX_SIDE, XENSE_MAX_SIDE, XENSE_MAX_PADS);
+        goto done;
+    }
     const int rows = (int)lround(sqrt((double)count_of(&b[BASIS_R])));
     const int cols = (int)lround(sqrt((double)count_of(&b[BASIS_C])));
     if ((Py_ssize_t)rows * rows != count_of(&b[BASIS_R]) || (Py_ssize_t)cols * cols != count_of(&b[BASIS_C])
-        || pads < 1 || rows < 1 || cols < 1) {
-        PyErr_SetString(PyExc_ValueError, "basis_r and basis_c must be square and frame_sites non-empty");
+        || rows < 1 || cols < 1) {
+        PyErr_SetString(PyExc_ValueError, "basis_r and basis_c must be square and non-empty");
         goto done;
     }
     const Py_ssize_t taxels = (Py_ssize_t)rows * cols;
@@ -231,7 +241,7 @@ static PyObject *xense_measure(PyObject *self, PyObject *const *args, Py_ssize_t
     double *smooth = scratch + 3 * taxels;
     unsigned char *row_nonzero = (unsigned char *)(scratch + 4 * taxels);
 
-    Py_BEGIN_ALLOW_THREADS
+    /* The GIL stays held: another thread could otherwise rewrite the indices checked above. */
     for (Py_ssize_t p = 0; p < pads; p++) {
         /* 1. Indentation [mm], clipped at the gel thickness. */
         const long long *index = depth_index + p * taxels;
@@ -295,7 +305,6 @@ static PyObject *xense_measure(PyObject *self, PyObject *const *args, Py_ssize_t
             }
         }
     }
-    Py_END_ALLOW_THREADS
     result = Py_None;
     Py_INCREF(result);
 done:
@@ -348,11 +357,12 @@ static void rotation_error(const double *target, const double *current, double *
 }
 
 /* Solve the symmetric positive definite system a x = b in place (a: n x n, overwritten by its Cholesky
- * factor; b: n, overwritten by x).  Returns -1 if a is not positive definite. */
+ * factor; b: n, overwritten by x).  Returns -1 if a is not positive definite, -2 if it holds a NaN. */
 static int cholesky_solve(double *a, double *b, int n) {
     for (int j = 0; j < n; j++) {
         double diagonal = a[j * n + j];
         for (int k = 0; k < j; k++) diagonal -= a[j * n + k] * a[j * n + k];
+        if (isnan(diagonal)) return -2;
         if (!(diagonal > 0.0)) return -1;
         const double pivot = sqrt(diagonal);
         a[j * n + j] = pivot;
@@ -500,7 +510,14 @@ static PyObject *ik_step(PyObject *self, PyObject *const *args, Py_ssize_t nargs
             normal[r * IK_TASK + s] = normal[s * IK_TASK + r] = dot + (r == s ? damping_squared : 0.0);
         }
     }
-    if (cholesky_solve(normal, rhs, IK_TASK) != 0) {
+    const int solved = cholesky_solve(normal, rhs, IK_TASK);
+    if (solved == -2) {  /* a NaN pose or joint vector: NaN targets, as the numpy solve gives */
+        for (Py_ssize_t c = 0; c < joints; c++) q_out[c] = NAN;
+        result = Py_None;
+        Py_INCREF(result);
+        goto done;
+    }
+    if (solved != 0) {
         PyErr_SetString(PyExc_ValueError, "J J^T + damping^2 I is not positive definite (damping must be > 0)");
         goto done;
     }
@@ -526,15 +543,16 @@ static PyObject *contact_taxels(PyObject *self, PyObject *const *args, Py_ssize_
     (void)self;
     if (expect_arguments("contact_taxels", nargs, 3)) return NULL;
     const Py_ssize_t taxels = PyLong_AsSsize_t(args[1]);
+    if (taxels == -1 && PyErr_Occurred()) return NULL;
     const double threshold = PyFloat_AsDouble(args[2]);
-    if (PyErr_Occurred()) return NULL;
+    if (threshold == -1.0 && PyErr_Occurred()) return NULL;
     Buffer b = {0};
     if (get_buffer(args[0], &b, KIND_F32, 0, -1, "tactile")) {
         release_all(&b, 1);
         return NULL;
     }
     const Py_ssize_t count = count_of(&b);
-    if (taxels < 1 || count % (3 * taxels) != 0) {
+    if (taxels < 1 || taxels > count / 3 || count % (3 * taxels) != 0) {  /* (no product before the bound) */
         release_all(&b, 1);
         PyErr_Format(PyExc_ValueError, "tactile must hold 3 channels of %zd taxels per pad, got %zd values", taxels,
                      count);
@@ -558,8 +576,10 @@ static PyObject *contact_taxels(PyObject *self, PyObject *const *args, Py_ssize_
 static PyObject *finite_clipped(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
     (void)self;
     if (expect_arguments("finite_clipped", nargs, 4)) return NULL;
-    const double low = PyFloat_AsDouble(args[1]), high = PyFloat_AsDouble(args[2]);
-    if (PyErr_Occurred()) return NULL;
+    const double low = PyFloat_AsDouble(args[1]);
+    if (low == -1.0 && PyErr_Occurred()) return NULL;
+    const double high = PyFloat_AsDouble(args[2]);
+    if (high == -1.0 && PyErr_Occurred()) return NULL;
     Buffer b[2];
     memset(b, 0, sizeof(b));
     PyObject *result = NULL;
@@ -584,7 +604,8 @@ static PyObject *finite_clipped(PyObject *self, PyObject *const *args, Py_ssize_
     for (Py_ssize_t i = 0; i < n; i++) {
         const double value = single ? (double)((const float *)b[0].view.buf)[i] : ((const double *)b[0].view.buf)[i];
         finite &= isfinite(value) != 0;
-        out[i] = value < low ? low : value > high ? high : value;
+        const double raised = value < low ? low : value;  /* minimum(maximum(value, low), high), as numpy */
+        out[i] = raised > high ? high : raised;
     }
     result = PyBool_FromLong(finite);
 done:

@@ -77,8 +77,9 @@ class CartesianController:
             raise ValueError("CartesianController(native=True) needs the compiled kernels, which this install "
                              "lacks (no C compiler when vtwam was installed, or VTWAM_DISABLE_KERNELS is set)")
         self.native = KERNELS is not None if self.native is None else bool(self.native)
-        if not self.damping > 0.0:  # J Jᵀ + λ² I must be positive definite: the IK inverts it unchecked
-            raise ValueError(f"CartesianController.damping must be positive, got {self.damping}")
+        self._damping_for: float | None = None  # the damping and limits the derived arrays below were made for
+        self._limits_for: ControllerLimits | None = None
+        self._derive_settings()
         if self.iterations < 1:
             raise ValueError(f"CartesianController.iterations must be at least 1, got {self.iterations}")
         self._kin = mujoco.MjData(self.model)
@@ -89,13 +90,22 @@ class CartesianController:
         self._qhigh = np.array([self.model.joint(n).range[1] for n in JOINT_NAMES])
         self._jac = np.zeros((6, self.model.nv))  # rows: translational (3), rotational (3)
         self._err = np.zeros(6)  # task-space error: position (3) [m], rotation (3) [rad]
-        self._damp_eye = self.damping**2 * np.eye(6)
-        self._workspace_low = np.array(self.limits.workspace_low, dtype=float)
-        self._workspace_high = np.array(self.limits.workspace_high, dtype=float)
         self.rest_qpos = np.zeros(7)
         self.q_target = np.zeros(7)
         self.target_pos = np.zeros(3)
         self.target_mat = np.eye(3)
+
+    def _derive_settings(self) -> None:
+        """(Re)make what depends on ``damping`` and ``limits`` when they are new (set after construction, too)."""
+        if self.damping != self._damping_for:
+            if not self.damping > 0.0:  # J Jᵀ + λ² I must be positive definite: the IK inverts it unchecked
+                raise ValueError(f"CartesianController.damping must be positive, got {self.damping}")
+            self._damp_eye = self.damping**2 * np.eye(6)
+            self._damping_for = self.damping
+        if self.limits is not self._limits_for:
+            self._workspace_low = np.array(self.limits.workspace_low, dtype=float)
+            self._workspace_high = np.array(self.limits.workspace_high, dtype=float)
+            self._limits_for = self.limits
 
     # ------------------------------------------------------------------ state
     def reset(self, arm_qpos: np.ndarray) -> None:
@@ -135,6 +145,7 @@ class CartesianController:
         """:meth:`command` for deltas the caller guarantees to be within ±``max_delta_pos`` and
         ±``max_delta_rot`` per component (not checked; e.g. an action in [-1, 1] times those limits, which
         the environment passes): the same joint targets without the clip."""
+        self._derive_settings()
         if self.native:
             return self._command_native(delta_pos, delta_rot, measured_pos)
         lim = self.limits
@@ -164,6 +175,7 @@ class CartesianController:
 
     def solve_ik(self, pos: np.ndarray, mat: np.ndarray, q_init: np.ndarray) -> np.ndarray:
         """Damped-least-squares IK for TCP pose (``pos`` (3,) m, ``mat`` (3, 3)) from ``q_init`` (7,)."""
+        self._derive_settings()
         if self.native:
             return self._solve_ik_native(np.ascontiguousarray(pos, dtype=float),
                                          np.ascontiguousarray(mat, dtype=float),

@@ -57,6 +57,7 @@ PROPRIO_LAYOUT: tuple[tuple[str, int], ...] = (
 PROPRIO_DIM = sum(n for _, n in PROPRIO_LAYOUT)
 TACTILE_SHAPE = (6, 35, 20)
 ACTION_DIM = 7
+_KERNEL_ACTION_DTYPES = (np.dtype(np.float32), np.dtype(np.float64))  # native byte order: what the kernel reads
 # The home orientation: approach axis pointing down, fingers closing along world y, the wrist camera on the
 # robot side of the gripper looking forward and down.
 DOWN = np.array([[-1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0]])
@@ -311,7 +312,7 @@ class VTWAMEnv(gym.Env):
         arr = np.asarray(action)
         if arr.shape != (ACTION_DIM,):
             raise ValueError(f"action must have shape ({ACTION_DIM},), got {arr.shape}")
-        if KERNELS is not None and arr.dtype.char in "fd" and arr.flags.c_contiguous:
+        if KERNELS is not None and arr.dtype in _KERNEL_ACTION_DTYPES and arr.flags.c_contiguous:
             clipped = np.empty(ACTION_DIM)
             if KERNELS.finite_clipped(arr, -1.0, 1.0, clipped):  # check and clip in one compiled pass
                 return clipped

@@ -484,7 +484,10 @@ def in_contact(tactile: np.ndarray, threshold_mm: float = XenseConfig.contact_th
     Contact = at least ``min_taxels`` taxels of one pad with ``dz`` above ``threshold_mm``.  The same rule
     labels contact phases for AVTAG.
     """
-    if KERNELS is not None and tactile.dtype == np.float32 and tactile.flags.c_contiguous:  # (the observation)
+    # The kernel compares in float32, as numpy compares a float32 array with a Python number (a numpy float64
+    # threshold would make numpy compare in float64).
+    if (KERNELS is not None and type(threshold_mm) in (float, int) and tactile.dtype == np.float32
+            and tactile.flags.c_contiguous):
         taxels = tactile.shape[-2] * tactile.shape[-1]
         return KERNELS.contact_taxels(tactile, taxels, threshold_mm) >= min_taxels  # the same rule, compiled
     touching = tactile[2::3] > threshold_mm  # dz of each pad (P, rows, cols)
