@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import os
 import shutil
+import subprocess
+import sys
 import sysconfig
 
 import gymnasium as gym
@@ -32,12 +34,18 @@ def _compiler_available() -> bool:
 
 
 def test_kernels_are_built_wherever_a_compiler_is():
-    """The install builds the extension as optional: this catches a build that failed silently."""
-    if os.environ.get(numerics.DISABLE_KERNELS_VARIABLE, "0") not in ("", "0"):
-        pytest.skip("kernels disabled by VTWAM_DISABLE_KERNELS")
-    if not _compiler_available():
-        pytest.skip("no C compiler: the numpy implementations are in use")
-    assert numerics.native_kernels(), "a C compiler is present but vtwam_gym._kernels was not built"
+    """The install builds the extension as optional: this catches a build that failed silently (only a
+    machine without a C compiler, or VTWAM_DISABLE_KERNELS, may run without it)."""
+    disabled = os.environ.get(numerics.DISABLE_KERNELS_VARIABLE, "0") not in ("", "0")
+    assert numerics.native_kernels() or disabled or not _compiler_available(), (
+        "a C compiler is present but vtwam_gym._kernels was not built")
+
+
+def test_disable_variable_switches_the_kernels_off():
+    code = "from vtwam_gym.numerics import native_kernels; print(native_kernels())"
+    env = {**os.environ, numerics.DISABLE_KERNELS_VARIABLE: "1"}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
 
 
 def _assert_readings_match(native, reference) -> None:

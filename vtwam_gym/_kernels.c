@@ -61,6 +61,12 @@ static int get_buffer(PyObject *obj, Buffer *buf, int kind, int writable, Py_ssi
 
 static Py_ssize_t count_of(const Buffer *buf) { return buf->view.len / buf->view.itemsize; }
 
+/* A number argument as a double into *out: 0, or -1 with Python's TypeError set. */
+static int double_argument(PyObject *obj, double *out) {
+    *out = PyFloat_AsDouble(obj);
+    return *out == -1.0 && PyErr_Occurred() ? -1 : 0;
+}
+
 /* 0 if a kernel got `expected` arguments, else -1 with a TypeError naming the kernel. */
 static int expect_arguments(const char *kernel, Py_ssize_t nargs, Py_ssize_t expected) {
     if (nargs == expected) return 0;
@@ -544,8 +550,8 @@ static PyObject *contact_taxels(PyObject *self, PyObject *const *args, Py_ssize_
     if (expect_arguments("contact_taxels", nargs, 3)) return NULL;
     const Py_ssize_t taxels = PyLong_AsSsize_t(args[1]);
     if (taxels == -1 && PyErr_Occurred()) return NULL;
-    const double threshold = PyFloat_AsDouble(args[2]);
-    if (threshold == -1.0 && PyErr_Occurred()) return NULL;
+    double threshold;
+    if (double_argument(args[2], &threshold)) return NULL;
     Buffer b = {0};
     if (get_buffer(args[0], &b, KIND_F32, 0, -1, "tactile")) {
         release_all(&b, 1);
@@ -576,10 +582,8 @@ static PyObject *contact_taxels(PyObject *self, PyObject *const *args, Py_ssize_
 static PyObject *finite_clipped(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
     (void)self;
     if (expect_arguments("finite_clipped", nargs, 4)) return NULL;
-    const double low = PyFloat_AsDouble(args[1]);
-    if (low == -1.0 && PyErr_Occurred()) return NULL;
-    const double high = PyFloat_AsDouble(args[2]);
-    if (high == -1.0 && PyErr_Occurred()) return NULL;
+    double low, high;
+    if (double_argument(args[1], &low) || double_argument(args[2], &high)) return NULL;
     Buffer b[2];
     memset(b, 0, sizeof(b));
     PyObject *result = NULL;
