@@ -81,3 +81,12 @@ def test_speed_plot_draws_the_committed_reports_and_refuses_other_json(tmp_path)
     other.write_text(json.dumps({"benchmark": "expert_scores", "results": []}))
     with pytest.raises(ValueError, match="not a benchmarks/env_throughput.py report"):
         module.plot([other], tmp_path / "t.png")
+
+
+def test_render_cost_compares_current_and_previous_visual_settings():
+    result = _load_benchmark("render_cost").measure_task("VTWAM/WipeBoard-v0", steps=3)
+    assert result["render_ms_median_current"] > 0 and result["render_ms_median_previous"] > 0
+    assert math.isclose(result["current_over_previous"],
+                        result["render_ms_median_current"] / result["render_ms_median_previous"])
+    # The two settings draw the same scene: only shading across box faces and edge pixels may differ.
+    assert 0 <= result["changed_pixels_per_frame_median"] < 0.1 * result["pixels_per_frame"]

@@ -60,3 +60,22 @@ def test_bad_camera_or_size_is_refused():
     with pytest.raises(RuntimeError, match="after close"):
         renderer.render(env.unwrapped.data)
     env.close()
+
+
+def test_wrist_camera_draws_objects_not_the_robot_frame_sites():
+    env = gym.make("VTWAM/InsertTube-v0", camera=True)
+    u = env.unwrapped
+    env.reset(seed=0)
+    model = u.model
+    assert model.nsite > 0 and set(model.site_group.tolist()) == {4}  # tcp and pad frames: hidden group
+    scene = u._renderer.scene
+    drawn = {int(scene.geoms[i].objtype) for i in range(scene.ngeom)}
+    assert int(mujoco.mjtObj.mjOBJ_GEOM) in drawn and int(mujoco.mjtObj.mjOBJ_SITE) not in drawn
+    # Shown on request, the red TCP marker between the fingers is in view: hiding it changes the image.
+    u._renderer.option.sitegroup[4] = 1
+    with_sites = u.render_wrist()
+    drawn = {int(scene.geoms[i].objtype) for i in range(scene.ngeom)}
+    assert int(mujoco.mjtObj.mjOBJ_SITE) in drawn
+    u._renderer.option.sitegroup[4] = 0
+    assert not np.array_equal(with_sites, u.render_wrist())
+    env.close()

@@ -56,6 +56,12 @@ class FixedCameraRenderer:
         mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._mjr_context)
 
     @property
+    def option(self) -> mujoco.MjvOption:
+        """The visualisation options of every frame (MuJoCo's defaults: geom groups 0–2 and site groups 0–2
+        drawn); change them to show or hide groups."""
+        return self._option
+
+    @property
     def scene(self) -> mujoco.MjvScene:
         """The scene of the last frame (geoms, lights, camera)."""
         return self._scene

@@ -19,6 +19,9 @@ Frames (all right-handed):
   the finger (toward the fingertip), z into the gel (from the contact surface toward the finger), y = z × x.
   The two sensors are the same device rotated by 180° about the finger axis, as on the real gripper.
 
+The sites are frames, not objects: they sit in site group 4, which MuJoCo's renderers and viewer hide by
+default, so the wrist camera never sees the TCP marker between the fingers (and skips drawing it).
+
 Tasks start from :func:`build_robot_spec` and attach their scene with ``spec.worldbody.add_body(...)``.
 """
 
@@ -168,7 +171,7 @@ def _gripper_xml(cfg: RobotConfig) -> str:
         <geom name="{side}_pad" class="pad" type="box" pos="0 {pad_centre_y:.6g} {pad_z:.6g}"
               size="{pad_w + 0.0008:.6g} {pad_t:.6g} {pad_l + 0.0008:.6g}" mass="0.01"
               friction="{friction}" solref="{solref}" solimp="{solimp}"/>
-        <site name="{side}_pad_frame" pos="0 {surf_y:.6g} {pad_z:.6g}" quat="{pad_quat}" size="0.002"/>
+        <site name="{side}_pad_frame" pos="0 {surf_y:.6g} {pad_z:.6g}" quat="{pad_quat}" size="0.002" group="4"/>
         <geom name="{side}_pad_surface" type="mesh" mesh="taxel_plate" contype="0" conaffinity="0"
               group="3" pos="0 {surf_y:.6g} {pad_z:.6g}" quat="{pad_quat}" rgba="0.2 0.6 1 0.3"/>
       </body>"""
@@ -178,7 +181,7 @@ def _gripper_xml(cfg: RobotConfig) -> str:
     <body name="gripper" pos="0 0 0" gravcomp="1">
       <geom class="link" type="cylinder" pos="0 0 0.008" size="0.04 0.008" mass="0.2"/>
       <geom class="link" type="box" pos="0 0 0.035" size="0.03 0.055 0.02" mass="0.6" rgba="0.15 0.15 0.17 1"/>
-      <site name="tcp" pos="0 0 {tcp_z:.6g}" size="0.004" rgba="1 0 0 0.5"/>
+      <site name="tcp" pos="0 0 {tcp_z:.6g}" size="0.004" rgba="1 0 0 0.5" group="4"/>
       <camera name="{WRIST_CAMERA}" pos="0.075 0 0.035" xyaxes="0 -1 0 -0.75 0 -0.66" fovy="70"/>
       <geom class="link" type="box" pos="0.06 0 0.03" size="0.02 0.015 0.012" mass="0.05" rgba="0.1 0.1 0.1 1"/>
       {finger("left", -1)}
@@ -209,7 +212,10 @@ def robot_xml(cfg: RobotConfig | None = None) -> str:
           noslip_iterations="0"/>
   <visual>
     <global offwidth="{IMAGE_SIZE}" offheight="{IMAGE_SIZE}"/>
-    <quality shadowsize="0" offsamples="0" numslices="12" numstacks="8"/>
+    <!-- numquads="1": a box face is two triangles, not 4×4 quads.  On a software rasteriser the wrist image
+         costs its triangles more than its pixels: this makes it 22-36 % cheaper on every task and changes only
+         the per-vertex shading across box faces (and edge pixels).  benchmarks/render_cost.py measures it. -->
+    <quality shadowsize="0" offsamples="0" numslices="12" numstacks="8" numquads="1"/>
     <map znear="0.01"/>
   </visual>
   <asset>
