@@ -42,7 +42,6 @@ and contact-softness changes of the card and the reader, and tactile noise.
 
 from __future__ import annotations
 
-import functools
 import math
 
 import mujoco
@@ -70,16 +69,19 @@ HIDDEN = {"lateral": 0.003, "along": 0.003, "top": 0.004, "yaw": math.radians(3.
 READ_BAND = 0.0015  # the stripe passes the read head only while the card's edge is this close to the floor
 N_BINS = 50  # swipe progress cells along the slot (2 mm each)
 _BIN_CENTRES = (np.arange(N_BINS) + 0.5) / N_BINS * SLOT_LENGTH - SLOT_LENGTH / 2  # along the slot [m]
+_READ_HEIGHT = -SLOT_DEPTH + READ_BAND  # an edge point reads below this height in the slot frame [m] ...
+_READ_HALF_GAP = SLOT_GAP / 2 + 0.0005  # ... within this distance of the slot's midplane [m]
+N_EDGE_SAMPLES = 16  # points along the card's edge tested against the read band
 
 
 
-@functools.lru_cache(maxsize=4)
-def _card_edge_points(n: int) -> np.ndarray:
-    """``n`` points (n, 3) along the card's entering edge in the card's frame [m] (read-only, shared)."""
-    u = np.linspace(-CARD_WIDTH / 2, CARD_WIDTH / 2, n)
-    points = np.stack([u, np.zeros(n), np.full(n, CARD_HEIGHT / 2)], axis=1)
-    points.flags.writeable = False
-    return points
+def _edge_offsets(n: int) -> np.ndarray:
+    """``n`` evenly spaced offsets (n,) [m] along the card's entering edge, from its centre, end to end."""
+    return np.linspace(-CARD_WIDTH / 2, CARD_WIDTH / 2, n)
+
+
+_EDGE_SAMPLES = tuple(_edge_offsets(N_EDGE_SAMPLES).tolist())
+
 
 class SwipeCardEnv(VTWAMEnv):
     task_name = "SwipeCard"
@@ -135,6 +137,8 @@ class SwipeCardEnv(VTWAMEnv):
         self._reader_geoms = np.array([self.model.geom(n).id for n in ("wall_left", "wall_right", "slot_floor")])
         self._card_on_reader = ContactPair(self.model, self._card, self._reader_geoms)
         self.swiped = np.zeros(N_BINS, bool)
+        self._swiped_count = 0  # np.count_nonzero(self.swiped), kept as cells are swiped
+        self._reader_rot = np.zeros(9)
         self._new_bins = 0
         self._in_slot = False
 
@@ -146,34 +150,52 @@ class SwipeCardEnv(VTWAMEnv):
         mujoco.mju_quat2Mat(mat, d.mocap_quat[self._reader_mocap])
         return d.mocap_pos[self._reader_mocap].copy(), mat.reshape(3, 3)
 
+    def card_edge_line_in_slot_frame(self) -> tuple[list[float], list[float]]:
+        """The card's entering edge in the slot frame [m]: its midpoint (3,) and unit direction (3,), as lists
+        (the edge point at ``u`` ∈ [−W/2, W/2] along it is ``mid + u · direction``).  Plain floats: the step reads
+        this at every control step, where a handful of scalar products beat a dozen small numpy calls."""
+        d = self.data
+        m = d.geom_xmat[self._card].tolist()  # row-major (3, 3): column 0 runs along the edge, column 2 up
+        c = d.geom_xpos[self._card].tolist()
+        o = d.mocap_pos[self._reader_mocap].tolist()
+        mujoco.mju_quat2Mat(self._reader_rot, d.mocap_quat[self._reader_mocap])
+        r = self._reader_rot.tolist()
+        h = CARD_HEIGHT / 2
+        rel = (c[0] + h * m[2] - o[0], c[1] + h * m[5] - o[1], c[2] + h * m[8] - o[2])
+        mid = [rel[0] * r[j] + rel[1] * r[3 + j] + rel[2] * r[6 + j] for j in range(3)]  # rel @ R
+        direction = [m[0] * r[j] + m[3] * r[3 + j] + m[6] * r[6 + j] for j in range(3)]  # M[:, 0] @ R
+        return mid, direction
+
     def card_edge_in_slot_frame(self, n: int = 16) -> np.ndarray:
         """Points (n, 3) along the card's entering edge, in the slot frame [m]."""
-        d = self.data
-        centre = d.geom_xpos[self._card]
-        mat = d.geom_xmat[self._card].reshape(3, 3)
-        world = centre + _card_edge_points(n) @ mat.T
-        origin, rot = self.reader_pose()
-        return (world - origin) @ rot
+        mid, direction = self.card_edge_line_in_slot_frame()
+        return np.array(mid) + _edge_offsets(n)[:, None] * np.array(direction)
 
     def update_progress(self) -> None:
-        edge = self.card_edge_in_slot_frame()
-        inside = (edge[:, 2] < -SLOT_DEPTH + READ_BAND) & (np.abs(edge[:, 1]) < SLOT_GAP / 2 + 0.0005)
-        inside &= np.abs(edge[:, 0]) <= SLOT_LENGTH / 2
-        reading = np.count_nonzero(inside)
+        mid, direction = self.card_edge_line_in_slot_frame()
+        (mx, my, mz), (ux, uy, uz) = mid, direction
+        reading, lo, hi = 0, math.inf, -math.inf
+        for u in _EDGE_SAMPLES:  # the edge points inside the slot's read band, and their extent along it
+            x = mx + u * ux
+            if mz + u * uz < _READ_HEIGHT and abs(my + u * uy) < _READ_HALF_GAP and abs(x) <= SLOT_LENGTH / 2:
+                reading += 1
+                lo, hi = min(lo, x), max(hi, x)
         self._in_slot = reading > 0
-        before = np.count_nonzero(self.swiped)
+        self._new_bins = 0
         if reading >= 2:
-            lo, hi = edge[inside, 0].min(), edge[inside, 0].max()
             half_bin = SLOT_LENGTH / N_BINS / 2
-            self.swiped |= (_BIN_CENTRES >= lo - half_bin) & (_BIN_CENTRES <= hi + half_bin)
-        self._new_bins = np.count_nonzero(self.swiped) - before
+            new = (_BIN_CENTRES >= lo - half_bin) & (_BIN_CENTRES <= hi + half_bin) & ~self.swiped
+            self._new_bins = int(np.count_nonzero(new))
+            if self._new_bins:
+                self.swiped |= new
+                self._swiped_count += self._new_bins
 
     @property
     def progress(self) -> float:
-        return np.count_nonzero(self.swiped) / len(self.swiped)
+        return self._swiped_count / N_BINS
 
     def score(self) -> float:
-        return 1.0 if self.swiped.all() else 0.0
+        return 1.0 if self._swiped_count == N_BINS else 0.0
 
     def contact_force(self) -> float:
         return self.contacts(self._card_on_reader).normal_force
