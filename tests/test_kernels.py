@@ -394,6 +394,12 @@ def test_controller_settings_changed_after_construction_reach_both_paths(wipe_va
         controller.damping = 0.5
     np.testing.assert_allclose(native.solve_ik(target, start.target_mat, start.q_target),
                                reference.solve_ik(target, start.target_mat, start.q_target), atol=1e-12)
+    before = native.solve_ik(target, start.target_mat, start.q_target)
+    for controller in (native, reference):
+        controller.nullspace_gain = 0.5  # the posture pull, a kernel parameter too
+    after = native.solve_ik(target, start.target_mat, start.q_target)
+    assert np.abs(after - before).max() > 1e-4
+    np.testing.assert_allclose(after, reference.solve_ik(target, start.target_mat, start.q_target), atol=1e-12)
     for controller in (native, reference):
         controller.damping = 0.0
         with pytest.raises(ValueError, match="damping must be positive"):

@@ -77,18 +77,20 @@ class CartesianController:
             raise ValueError("CartesianController(native=True) needs the compiled kernels, which this install "
                              "lacks (no C compiler when vtwam was installed, or VTWAM_DISABLE_KERNELS is set)")
         self.native = KERNELS is not None if self.native is None else bool(self.native)
-        self._damping_for: float | None = None  # the damping and limits the derived arrays below were made for
+        # the damping, null-space gain and limits the derived arrays below were made for
+        self._damping_for: tuple[float, float] | None = None
         self._limits_for: ControllerLimits | None = None
         self._derive_settings()
         if self.iterations < 1:
             raise ValueError(f"CartesianController.iterations must be at least 1, got {self.iterations}")
         self._kin = mujoco.MjData(self.model)
         self._site_id = self.model.site(self.site).id
-        self._qadr = np.array([self.model.joint(n).qposadr[0] for n in JOINT_NAMES])
+        self._qadr = _as_slice([self.model.joint(n).qposadr[0] for n in JOINT_NAMES])
         self._dofadr = np.array([self.model.joint(n).dofadr[0] for n in JOINT_NAMES], dtype=np.int64)
         self._qlow = np.array([self.model.joint(n).range[0] for n in JOINT_NAMES])
         self._qhigh = np.array([self.model.joint(n).range[1] for n in JOINT_NAMES])
         self._jac = np.zeros((6, self.model.nv))  # rows: translational (3), rotational (3)
+        self._jac_pos, self._jac_rot = self._jac[:3], self._jac[3:]
         self._err = np.zeros(6)  # task-space error: position (3) [m], rotation (3) [rad]
         self.rest_qpos = np.zeros(7)
         self.q_target = np.zeros(7)
@@ -97,14 +99,16 @@ class CartesianController:
 
     def _derive_settings(self) -> None:
         """(Re)make what depends on ``damping`` and ``limits`` when they are new (set after construction, too)."""
-        if self.damping != self._damping_for:
+        if (self.damping, self.nullspace_gain) != self._damping_for:
             if not self.damping > 0.0:  # J Jᵀ + λ² I must be positive definite: the IK inverts it unchecked
                 raise ValueError(f"CartesianController.damping must be positive, got {self.damping}")
             self._damp_eye = self.damping**2 * np.eye(6)
-            self._damping_for = self.damping
+            self._ik_params = np.array([self.damping**2, self.nullspace_gain])  # the ik_step kernel's
+            self._damping_for = (self.damping, self.nullspace_gain)
         if self.limits is not self._limits_for:
             self._workspace_low = np.array(self.limits.workspace_low, dtype=float)
             self._workspace_high = np.array(self.limits.workspace_high, dtype=float)
+            self._pose_params = np.array([self.limits.max_lead, _MIN_ROTATION])  # the command_pose kernel's
             self._limits_for = self.limits
 
     # ------------------------------------------------------------------ state
@@ -169,8 +173,10 @@ class CartesianController:
         KERNELS.command_pose(self.target_pos, self.target_mat, np.ascontiguousarray(delta_pos, dtype=float),
                              np.ascontiguousarray(delta_rot, dtype=float),
                              np.ascontiguousarray(measured_pos, dtype=float), self._workspace_low,
-                             self._workspace_high, np.array([self.limits.max_lead, _MIN_ROTATION]))
-        self.q_target = self.solve_ik(self.target_pos, self.target_mat, self.q_target)
+                             self._workspace_high, self._pose_params)
+        # (solve_ik without its checks: the settings are derived and the pose is fresh float arrays)
+        self.q_target = self._solve_ik_native(self.target_pos, self.target_mat,
+                                              np.ascontiguousarray(self.q_target, dtype=float))
         return self.q_target
 
     def solve_ik(self, pos: np.ndarray, mat: np.ndarray, q_init: np.ndarray) -> np.ndarray:
@@ -186,7 +192,7 @@ class CartesianController:
             cur_pos, cur_mat = self._forward_views(q)
             np.subtract(pos, cur_pos, out=err[:3])
             _rotation_error(mat, cur_mat, out=err[3:])
-            mujoco.mj_jacSite(self.model, self._kin, self._jac[:3], self._jac[3:], self._site_id)
+            mujoco.mj_jacSite(self.model, self._kin, self._jac_pos, self._jac_rot, self._site_id)
             jac = self._jac[:, self._dofadr]  # the arm's columns (6, 7), a contiguous copy
             pinv = jac.T @ _inverse(jac @ jac.T + damp)
             # Null-space posture term: the pull toward the rest posture, projected out of the task space.
@@ -198,19 +204,25 @@ class CartesianController:
     def _solve_ik_native(self, pos: np.ndarray, mat: np.ndarray, q: np.ndarray) -> np.ndarray:
         """:meth:`solve_ik`'s iterations with their arithmetic in the compiled kernel (kinematics stay MuJoCo's);
         ``q`` is only read."""
-        params = np.array([self.damping**2, self.nullspace_gain])
         rest = np.ascontiguousarray(self.rest_qpos, dtype=float)
         for _ in range(self.iterations):
             cur_pos, cur_mat = self._forward_views(q)
-            mujoco.mj_jacSite(self.model, self._kin, self._jac[:3], self._jac[3:], self._site_id)
+            mujoco.mj_jacSite(self.model, self._kin, self._jac_pos, self._jac_rot, self._site_id)
             q_next = np.empty(len(q))
             KERNELS.ik_step(self._jac, self._dofadr, pos, cur_pos, mat, cur_mat, q, rest, self._qlow, self._qhigh,
-                            params, q_next)
+                            self._ik_params, q_next)
             q = q_next
         return q
 
 
 _MIN_ROTATION = 1e-12  # [rad]; below it an axis-angle vector is the identity
+
+
+def _as_slice(indices: list[int]) -> slice | np.ndarray:
+    """``indices`` as a slice where they are consecutive (a basic index: cheaper than an index array)."""
+    if indices == list(range(indices[0], indices[0] + len(indices))):
+        return slice(indices[0], indices[0] + len(indices))
+    return np.array(indices)
 
 
 def _axis_angle_to_mat(rotvec: np.ndarray, angle: float | None = None) -> np.ndarray:
