@@ -404,3 +404,93 @@ def test_controller_settings_changed_after_construction_reach_both_paths(wipe_va
         controller.damping = 0.0
         with pytest.raises(ValueError, match="damping must be positive"):
             controller.solve_ik(target, start.target_mat, start.q_target)
+
+
+def _pair_reads_both_ways(model, geoms_a, geoms_b):
+    from vtwam_gym.scene import ContactPair
+
+    return ContactPair(model, geoms_a, geoms_b, native=True), ContactPair(model, geoms_a, geoms_b, native=False)
+
+
+def _assert_same_contacts(native, reference) -> None:
+    for field in ("positions", "normal_forces", "penetrations"):
+        np.testing.assert_array_equal(getattr(native, field), getattr(reference, field), err_msg=field)
+
+
+@needs_kernels
+@pytest.mark.parametrize("task, pair_attribute", [("WipeVase", "_head_on_vase"), ("SwipeCard", "_card_on_reader")])
+def test_contact_selection_compiled_equals_numpy_along_an_expert_rollout(task, pair_attribute):
+    env = gym.make(vtwam_gym.task_id(task), camera=False)
+    u = env.unwrapped
+    obs, _ = env.reset(seed=2)
+    expert = u.make_expert()
+    pair = getattr(u, pair_attribute)
+    native, reference = _pair_reads_both_ways(u.model, np.flatnonzero(pair._side == 1), np.flatnonzero(pair._side == 2))
+    # The pad contacts too: another pair, several contacts a step (box on box).
+    pad = u.model.geom("left_pad").id
+    tool = [g for g in range(u.model.ngeom) if u.model.geom_bodyid[g] == u._tool]
+    pad_native, pad_reference = _pair_reads_both_ways(u.model, pad, tool)
+    touching = several = 0
+    for _ in range(150):
+        obs, *_ = env.step(expert(obs))
+        found = native.read(u.data)
+        _assert_same_contacts(found, reference.read(u.data))
+        _assert_same_contacts(pad_native.read(u.data), pad_reference.read(u.data))
+        touching += len(found) > 0
+        several += len(pad_native.read(u.data)) > 1
+    assert touching > 20 and several > 20  # the comparison covered contacts, not only empty reads
+    env.close()
+
+
+@needs_kernels
+def test_contact_kernel_skips_inactive_contacts_and_reads_strided_fields():
+    kernels = numerics.KERNELS
+    # Contact structs as mjData holds them: the fields are strided views of one record array.
+    record = np.dtype([("dist", "f8"), ("pos", "f8", 3), ("geom", "i4", 2), ("efc_address", "i4")])
+    contacts = np.zeros(4, record)
+    contacts["geom"] = [[0, 2], [2, 1], [0, 1], [1, 2]]
+    contacts["efc_address"] = [0, 3, 6, -1]  # the last one excluded: no constraint rows
+    contacts["dist"] = [-0.001, -0.002, 0.0, -0.003]
+    contacts["pos"] = np.arange(12.0).reshape(4, 3)
+    efc_force = np.arange(9.0) + 0.5
+    side = np.array([1, 2, 2], np.int64)  # geom 0 in set a, geoms 1 and 2 in set b
+    out = np.empty((4, 3)), np.empty(4), np.empty(4)
+    count = kernels.pair_contacts(contacts["geom"], contacts["efc_address"], contacts["pos"], contacts["dist"],
+                                  efc_force, side, *out)
+    assert count == 2  # (0, 2) and (0, 1); (2, 1) is within set b, (1, 2) is inactive
+    np.testing.assert_array_equal(out[0][:2], [[0, 1, 2], [6, 7, 8]])
+    np.testing.assert_array_equal(out[1][:2], [0.5, 6.5])
+    np.testing.assert_array_equal(out[2][:2], [0.001, -0.0])
+    assert np.signbit(out[2][1])  # -dist of +0.0 is -0.0, as numpy's negation gives
+
+
+@needs_kernels
+def test_contact_kernel_refuses_arguments_that_would_overrun():
+    kernels = numerics.KERNELS
+    geom = np.array([[0, 5]], np.int32)
+    address = np.array([0], np.int32)
+    pos, dist = np.zeros((1, 3)), np.zeros(1)
+    side = np.array([1, 2], np.int64)
+    out = np.empty((1, 3)), np.empty(1), np.empty(1)
+    with pytest.raises(ValueError, match="outside"):
+        kernels.pair_contacts(geom, address, pos, dist, np.zeros(1), side, *out)  # geom 5 of 2
+    geom[0, 1] = 1
+    with pytest.raises(ValueError, match=r"efc_address\[0\] = 4 is outside"):
+        kernels.pair_contacts(geom, np.array([4], np.int32), pos, dist, np.zeros(2), side, *out)
+    with pytest.raises(ValueError, match="positions_out must hold 3 values"):
+        kernels.pair_contacts(geom, address, pos, dist, np.zeros(1), side, np.empty(2), *out[1:])
+    with pytest.raises(ValueError, match="geom must have dtype int32"):
+        kernels.pair_contacts(geom.astype(np.int64), address, pos, dist, np.zeros(1), side, *out)
+    with pytest.raises(ValueError, match=r"pos must have shape \(1, 3\)"):
+        kernels.pair_contacts(geom, address, np.zeros((1, 2)), dist, np.zeros(1), side, *out)
+    with pytest.raises(TypeError, match="takes 9 arguments"):
+        kernels.pair_contacts(geom, address, pos, dist, np.zeros(1), side)
+
+
+def test_native_contact_selection_without_kernels_is_refused(wipe_vase, monkeypatch):
+    from vtwam_gym import scene
+
+    monkeypatch.setattr(scene, "KERNELS", None)
+    with pytest.raises(ValueError, match="compiled kernels"):
+        scene.ContactPair(wipe_vase.unwrapped.model, 0, 1, native=True)
+    assert not scene.ContactPair(wipe_vase.unwrapped.model, 0, 1).native

@@ -5,7 +5,8 @@
  * vtwam_gym.sensors.xense keeps the numpy implementation as the fallback (no compiler at install time) and
  * as the reference the tests hold these kernels to.
  *
- * Arguments are objects with the buffer protocol (numpy arrays): C-contiguous, float64 ('d') or int64, and
+ * Arguments are objects with the buffer protocol (numpy arrays): C-contiguous, float64 ('d') or int64 (the
+ * contact fields of mjData, strided views of its contact structs, are read through their strides), and
  * every size and index is checked before anything is written, so a wrong argument raises instead of
  * reading or writing out of bounds.
  */
@@ -17,7 +18,7 @@
 
 /* ------------------------------------------------------------------ buffers */
 
-enum { KIND_F64, KIND_I64, KIND_F32 };
+enum { KIND_F64, KIND_I64, KIND_F32, KIND_I32 };
 
 typedef struct {
     Py_buffer view;
@@ -30,12 +31,13 @@ static int format_is(const Py_buffer *view, int kind) {
     switch (kind) {
     case KIND_F64: return view->itemsize == 8 && strcmp(fmt, "d") == 0;
     case KIND_F32: return view->itemsize == 4 && strcmp(fmt, "f") == 0;
+    case KIND_I32: return view->itemsize == 4 && strcmp(fmt, "i") == 0;
     default: return view->itemsize == 8 && (strcmp(fmt, "l") == 0 || strcmp(fmt, "q") == 0);
     }
 }
 
 static const char *kind_name(int kind) {
-    return kind == KIND_F64 ? "float64" : kind == KIND_F32 ? "float32" : "int64";
+    return kind == KIND_F64 ? "float64" : kind == KIND_F32 ? "float32" : kind == KIND_I32 ? "int32" : "int64";
 }
 
 /* Get a C-contiguous buffer of `kind` holding `expected` items (or any count when expected < 0). */
@@ -60,6 +62,37 @@ static int get_buffer(PyObject *obj, Buffer *buf, int kind, int writable, Py_ssi
 }
 
 static Py_ssize_t count_of(const Buffer *buf) { return buf->view.len / buf->view.itemsize; }
+
+/* Get a strided (any layout) buffer of `kind` with `ndim` dimensions; the trailing dimension, if any, must
+ * hold `width` items, and the leading one `rows` (when rows >= 0). */
+static int get_strided(PyObject *obj, Buffer *buf, int kind, int ndim, Py_ssize_t rows, Py_ssize_t width,
+                       const char *name) {
+    if (PyObject_GetBuffer(obj, &buf->view, PyBUF_RECORDS_RO) != 0) {
+        PyErr_Format(PyExc_ValueError, "%s must be a %s array", name, kind_name(kind));
+        return -1;
+    }
+    buf->held = 1;
+    if (!format_is(&buf->view, kind)) {
+        PyErr_Format(PyExc_ValueError, "%s must have dtype %s", name, kind_name(kind));
+        return -1;
+    }
+    const Py_ssize_t *shape = buf->view.shape;
+    if (buf->view.ndim != ndim || (rows >= 0 && shape[0] != rows) || (ndim == 2 && shape[1] != width)) {
+        if (ndim == 2) {
+            PyErr_Format(PyExc_ValueError, "%s must have shape (%zd, %zd)", name, rows, width);
+        } else {
+            PyErr_Format(PyExc_ValueError, "%s must have shape (%zd,)", name, rows);
+        }
+        return -1;
+    }
+    return 0;
+}
+
+/* Item (i, j) of a strided buffer, as a pointer to its first byte. */
+static inline const char *item_at(const Buffer *buf, Py_ssize_t i, Py_ssize_t j) {
+    const Py_buffer *v = &buf->view;
+    return (const char *)v->buf + i * v->strides[0] + (v->ndim == 2 ? j * v->strides[1] : 0);
+}
 
 /* A number argument as a double into *out: 0, or -1 with Python's TypeError set. */
 static int double_argument(PyObject *obj, double *out) {
@@ -617,6 +650,70 @@ done:
     return result;
 }
 
+/* ---------------------------------------------------------------- contacts */
+
+/* pair_contacts(geom (n, 2) int32, efc_address (n,) int32, pos (n, 3) float64, dist (n,) float64,
+ *               efc_force (nefc,) float64, side (ngeom,) int64,
+ *               positions_out (n, 3), normal_out (n,), penetration_out (n,)) -> count
+ *
+ * The contacts between two geom sets (side[g]: bit 1 set a, bit 2 set b) that are active (efc_address >= 0),
+ * in contact order, into the first `count` rows of the outputs: position [m], normal force efc_force[adr]
+ * (the first row of an elliptic-cone contact) [N], penetration -dist [m].  The inputs are mjData's contact
+ * fields as they are (strided views of the contact structs). */
+static PyObject *pair_contacts(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    enum { GEOM, ADDRESS, POS, DIST, FORCE, SIDE, POS_OUT, NORMAL_OUT, PEN_OUT, NBUF };
+    static const char *names[NBUF] = {"geom", "efc_address", "pos", "dist", "efc_force", "side",
+                                      "positions_out", "normal_out", "penetration_out"};
+    if (expect_arguments("pair_contacts", nargs, NBUF)) return NULL;
+    Buffer b[NBUF];
+    memset(b, 0, sizeof(b));
+    PyObject *result = NULL;
+    if (get_strided(args[GEOM], &b[GEOM], KIND_I32, 2, -1, 2, names[GEOM])) goto done;
+    const Py_ssize_t n = b[GEOM].view.shape[0];
+    if (get_strided(args[ADDRESS], &b[ADDRESS], KIND_I32, 1, n, 0, names[ADDRESS])
+        || get_strided(args[POS], &b[POS], KIND_F64, 2, n, 3, names[POS])
+        || get_strided(args[DIST], &b[DIST], KIND_F64, 1, n, 0, names[DIST])
+        || get_buffer(args[FORCE], &b[FORCE], KIND_F64, 0, -1, names[FORCE])
+        || get_buffer(args[SIDE], &b[SIDE], KIND_I64, 0, -1, names[SIDE])
+        || get_buffer(args[POS_OUT], &b[POS_OUT], KIND_F64, 1, 3 * n, names[POS_OUT])
+        || get_buffer(args[NORMAL_OUT], &b[NORMAL_OUT], KIND_F64, 1, n, names[NORMAL_OUT])
+        || get_buffer(args[PEN_OUT], &b[PEN_OUT], KIND_F64, 1, n, names[PEN_OUT]))
+        goto done;
+    const Py_ssize_t ngeom = count_of(&b[SIDE]), nefc = count_of(&b[FORCE]);
+    const long long *side = b[SIDE].view.buf;
+    const double *efc_force = b[FORCE].view.buf;
+    double *positions = b[POS_OUT].view.buf, *normal = b[NORMAL_OUT].view.buf, *penetration = b[PEN_OUT].view.buf;
+    Py_ssize_t count = 0;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        int g[2];
+        memcpy(&g[0], item_at(&b[GEOM], i, 0), sizeof(int));
+        memcpy(&g[1], item_at(&b[GEOM], i, 1), sizeof(int));
+        if (g[0] < 0 || g[0] >= ngeom || g[1] < 0 || g[1] >= ngeom) {
+            PyErr_Format(PyExc_ValueError, "geom[%zd] = (%d, %d) is outside [0, %zd)", i, g[0], g[1], ngeom);
+            goto done;
+        }
+        if ((side[g[0]] | side[g[1]]) != 3) continue;
+        int adr;
+        memcpy(&adr, item_at(&b[ADDRESS], i, 0), sizeof(int));
+        if (adr < 0) continue;  /* excluded or inactive: no constraint, no force */
+        if (adr >= nefc) {
+            PyErr_Format(PyExc_ValueError, "efc_address[%zd] = %d is outside [-1, %zd)", i, adr, nefc);
+            goto done;
+        }
+        for (int k = 0; k < 3; k++) memcpy(&positions[3 * count + k], item_at(&b[POS], i, k), sizeof(double));
+        normal[count] = efc_force[adr];
+        double dist;
+        memcpy(&dist, item_at(&b[DIST], i, 0), sizeof(double));
+        penetration[count] = -dist;
+        count++;
+    }
+    result = PyLong_FromSsize_t(count);
+done:
+    release_all(b, NBUF);
+    return result;
+}
+
 /* ------------------------------------------------------------------ module */
 
 static PyMethodDef methods[] = {
@@ -628,6 +725,8 @@ static PyMethodDef methods[] = {
      "The most taxels of one pad with dz above a threshold (see vtwam_gym.sensors.xense.in_contact)."},
     {"finite_clipped", (PyCFunction)(void (*)(void))finite_clipped, METH_FASTCALL,
      "Clip float32/float64 values into a float64 output; False if any is not finite."},
+    {"pair_contacts", (PyCFunction)(void (*)(void))pair_contacts, METH_FASTCALL,
+     "The active contacts between two geom sets (see vtwam_gym.scene.ContactPair.read)."},
     {"ik_step", (PyCFunction)(void (*)(void))ik_step, METH_FASTCALL,
      "One damped-least-squares IK iteration (see vtwam_gym.control.CartesianController.solve_ik)."},
     {NULL, NULL, 0, NULL},
