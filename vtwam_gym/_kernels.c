@@ -196,6 +196,34 @@ static void matmul(const double *restrict a, const double *restrict b, double *r
     }
 }
 
+/* Step 4 of the model on one pad: traction dz * per_dz (per_dz: the pad's force per unit of summed dz) and
+ * shear = traction x compliance clipped at +-h, plus the bulge: bulge_gain x the central difference of the
+ * smoothed field, zero beyond the frame.  `zeros` holds cols + 2 zeros and `padded` cols + 2 doubles of
+ * scratch: rows are read through a zero-bordered copy, so the inner loops have no branches to vectorise. */
+VECTOR_CLONES
+static void traction_and_shear(const double *restrict smooth, const double *restrict dz, const double per_dz[3],
+                               double compliance, double thickness, double bulge_gain, int rows, int cols,
+                               const double *restrict zeros, double *restrict padded, double *restrict fx,
+                               double *restrict fy, double *restrict fz, double *restrict dx,
+                               double *restrict dy) {
+    padded[0] = padded[cols + 1] = 0.0;
+    for (int r = 0; r < rows; r++) {
+        const Py_ssize_t start = (Py_ssize_t)r * cols;
+        const double *row = smooth + start;
+        const double *up = r + 1 < rows ? row + cols : zeros, *down = r > 0 ? row - cols : zeros;
+        memcpy(padded + 1, row, sizeof(double) * cols);
+        for (int c = 0; c < cols; c++) {
+            const Py_ssize_t i = start + c;
+            fx[i] = dz[i] * per_dz[0];
+            fy[i] = dz[i] * per_dz[1];
+            fz[i] = dz[i] * per_dz[2];
+            dx[i] = min_nan(max_nan(fx[i] * compliance, -thickness), thickness) + bulge_gain * (up[c] - down[c]);
+            dy[i] = min_nan(max_nan(fy[i] * compliance, -thickness), thickness)
+                    + bulge_gain * (padded[c + 2] - padded[c]);
+        }
+    }
+}
+
 /* The sim Xense model of every pad in one pass; see XensePads.measure (numpy) for the same steps in words.
  *
  * xense_measure(sensordata, site_xpos, site_xmat, depth_index (P*R*C,), contact_address (P,), frame_sites (P,),
@@ -270,15 +298,18 @@ static PyObject *xense_measure(PyObject *self, PyObject *const *args, Py_ssize_t
     double *deformation = b[DEFORMATION].view.buf, *force = b[FORCE].view.buf, *wrench = b[WRENCH].view.buf;
     const double depth_scale = params[0], thickness = params[1], compliance = params[2], bulge_gain = params[3];
 
-    /* depth, spectrum, filtered spectrum's half product, smoothed field: (R, C) each */
-    scratch = PyMem_Malloc(sizeof(double) * 4 * taxels + rows);
+    /* depth, spectrum, filtered spectrum's half product, smoothed field: (R, C) each; a zero row and a padded
+     * row (C + 2 each); a flag per row */
+    scratch = PyMem_Malloc(sizeof(double) * (4 * taxels + 2 * (cols + 2)) + rows);
     if (!scratch) {
         PyErr_NoMemory();
         goto done;
     }
     double *depth = scratch, *spectrum = scratch + taxels, *half = scratch + 2 * taxels;
     double *smooth = scratch + 3 * taxels;
-    unsigned char *row_nonzero = (unsigned char *)(scratch + 4 * taxels);
+    double *zeros = scratch + 4 * taxels, *padded = zeros + cols + 2;
+    memset(zeros, 0, sizeof(double) * (cols + 2));
+    unsigned char *row_nonzero = (unsigned char *)(padded + cols + 2);
 
     /* The GIL stays held: another thread could otherwise rewrite the indices checked above. */
     for (Py_ssize_t p = 0; p < pads; p++) {
@@ -326,23 +357,12 @@ static PyObject *xense_measure(PyObject *self, PyObject *const *args, Py_ssize_t
                 w[3 * half_index + j] = total > 0.0 ? v[0] * rot[j] + v[1] * rot[3 + j] + v[2] * rot[6 + j] : 0.0;
             }
         }
-        /* 4. Traction dz * (Fx, Fy, max(Fz, 0)) / sum(dz); shear = traction x compliance, clipped at +-h, plus
-         * the bulge displacement (bulge_gain x central difference of the smoothed field, zero beyond the frame). */
+        /* 4. Traction dz * (Fx, Fy, max(Fz, 0)) / sum(dz); shear and bulge. */
         const double denominator = max_nan(total, DBL_MIN);
         const double per_dz[3] = {w[0] / denominator, w[1] / denominator, max_nan(w[2] / denominator, 0.0)};
         double *fx = force + p * 3 * taxels, *fy = fx + taxels, *fz = fy + taxels;
-        for (int r = 0; r < rows; r++) {
-            for (int c = 0; c < cols; c++) {
-                const Py_ssize_t i = (Py_ssize_t)r * cols + c;
-                fx[i] = dz[i] * per_dz[0];
-                fy[i] = dz[i] * per_dz[1];
-                fz[i] = dz[i] * per_dz[2];
-                const double up = r + 1 < rows ? smooth[i + cols] : 0.0, down = r > 0 ? smooth[i - cols] : 0.0;
-                const double right = c + 1 < cols ? smooth[i + 1] : 0.0, left = c > 0 ? smooth[i - 1] : 0.0;
-                dx[i] = min_nan(max_nan(fx[i] * compliance, -thickness), thickness) + bulge_gain * (up - down);
-                dy[i] = min_nan(max_nan(fy[i] * compliance, -thickness), thickness) + bulge_gain * (right - left);
-            }
-        }
+        traction_and_shear(smooth, dz, per_dz, compliance, thickness, bulge_gain, rows, cols, zeros, padded, fx, fy,
+                           fz, dx, dy);
     }
     result = Py_None;
     Py_INCREF(result);
