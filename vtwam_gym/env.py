@@ -21,6 +21,7 @@ expert hooks (the ``# --- task hooks`` section).
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from typing import Any, ClassVar
 
 import gymnasium as gym
@@ -526,12 +527,17 @@ class CoverageCells:
         self.done_rgba = done_rgba
         self.newly_done = 0
 
-    def mark_near(self, centres_world: np.ndarray, points, radius: float) -> None:
-        """Mark every cell whose centre (N, 3) [m] lies within ``radius`` [m] of one of ``points`` (k, 3)."""
+    def mark_near(self, centres_world: np.ndarray | Callable[[], np.ndarray], points, radius: float) -> None:
+        """Mark every cell whose centre (N, 3) [m] lies within ``radius`` [m] of one of ``points`` (k, 3).
+
+        ``centres_world`` may be a function returning the centres: it is called only when there are points
+        (most control steps have none, and the step is cheaper without placing the cells)."""
         self.newly_done = 0
-        points = np.asarray(points, dtype=float).reshape(-1, 3)
         if len(points) == 0:
             return
+        points = np.asarray(points, dtype=float).reshape(-1, 3)
+        if callable(centres_world):
+            centres_world = centres_world()
         offsets = centres_world[None, :, :] - points[:, None, :]  # (k, N, 3)
         near = (np.einsum("knd,knd->kn", offsets, offsets) < radius * radius).any(axis=0)
         new = near & ~self.done

@@ -158,6 +158,7 @@ class PeelCucumberEnv(SurfaceTaskEnv):
         self.data.mocap_quat[self._fixture_mocap] = _yaw_quat(yaw)
         self.cells = CoverageCells(m, self._skin, done_rgba=FLESH_RGBA)
         self.jammed = False
+        self._jam_force_on = False  # whether _apply_jam left a resisting force in qfrc_applied (reset clears it)
         self.depth = 0.0
 
     def fixture_pose(self) -> tuple[np.ndarray, np.ndarray]:
@@ -181,19 +182,19 @@ class PeelCucumberEnv(SurfaceTaskEnv):
         self.depth = float(contacts.penetrations.max(initial=0.0))
         self.jammed = self.depth > DEPTH_BAND[1]
         in_band = len(contacts) > 0 and DEPTH_BAND[0] <= self.depth <= DEPTH_BAND[1]
-        self.cells.mark_near(self.cells_world(), contacts.positions if in_band else [], PEEL_RADIUS)
+        self.cells.mark_near(self.cells_world, contacts.positions if in_band else [], PEEL_RADIUS)
         self._apply_jam()
 
     def _apply_jam(self) -> None:
         """Resisting force on the peeler while the blade is too deep (acts during the next control step)."""
+        if not (self.jammed or self._jam_force_on):
+            return  # (most steps: no force to apply, none to release)
         dof = slice(self._tool_dofadr, self._tool_dofadr + 3)
-        if not self.jammed:
-            self.data.qfrc_applied[dof] = 0.0
-            return
         velocity = self.data.qvel[dof].copy()
         velocity[2] = 0.0  # the blade bites against its motion along the skin, not against lifting off
         speed = float(np.linalg.norm(velocity))
-        if speed < 1e-9:
+        self._jam_force_on = self.jammed and speed >= 1e-9
+        if not self._jam_force_on:
             self.data.qfrc_applied[dof] = 0.0
             return
         self.data.qfrc_applied[dof] = -JAM_FORCE * min(1.0, speed / JAM_SPEED) * velocity / speed

@@ -159,7 +159,7 @@ class WipeBoardEnv(SurfaceTaskEnv):
         contacts = self._felt_board_contacts()
         force = contacts.normal_force
         in_band = len(contacts) > 0 and WIPE_FORCE_BAND[0] <= force <= WIPE_FORCE_BAND[1]
-        self.cells.mark_near(self.cells_world(), contacts.positions if in_band else [], WIPE_RADIUS)
+        self.cells.mark_near(self.cells_world, contacts.positions if in_band else [], WIPE_RADIUS)
 
     def reward(self) -> float:
         force = self.contact_force()

@@ -148,10 +148,14 @@ class WipeVaseEnv(SurfaceTaskEnv):
     def contact_force(self) -> float:
         return self._head_vase_contacts().normal_force
 
+    def cells_world(self) -> np.ndarray:
+        """Dirt-cell centres (N, 3) in the world frame [m] (the support moves, the vase does not turn)."""
+        return self.cells_local + self.data.mocap_pos[self._support_mocap]
+
     def update_progress(self) -> None:
-        cells_world = self.cells_local + self.data.mocap_pos[self._support_mocap]
         contacts = self._head_vase_contacts()
-        self.cells.mark_near(cells_world, contacts.positions[contacts.normal_forces >= MIN_WIPE_FORCE], WIPE_RADIUS)
+        pressed = contacts.positions[contacts.normal_forces >= MIN_WIPE_FORCE] if len(contacts) else ()
+        self.cells.mark_near(self.cells_world, pressed, WIPE_RADIUS)
 
     def reward(self) -> float:
         force = self.contact_force()
