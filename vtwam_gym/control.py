@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 
-from vtwam_gym.numerics import KERNELS, clip
+from vtwam_gym.numerics import KERNELS, as_basic_index, clip
 from vtwam_gym.robot import JOINT_NAMES
 
 try:
@@ -85,7 +85,7 @@ class CartesianController:
             raise ValueError(f"CartesianController.iterations must be at least 1, got {self.iterations}")
         self._kin = mujoco.MjData(self.model)
         self._site_id = self.model.site(self.site).id
-        self._qadr = _as_slice([self.model.joint(n).qposadr[0] for n in JOINT_NAMES])
+        self._qadr = as_basic_index([self.model.joint(n).qposadr[0] for n in JOINT_NAMES])
         self._dofadr = np.array([self.model.joint(n).dofadr[0] for n in JOINT_NAMES], dtype=np.int64)
         self._qlow = np.array([self.model.joint(n).range[0] for n in JOINT_NAMES])
         self._qhigh = np.array([self.model.joint(n).range[1] for n in JOINT_NAMES])
@@ -218,13 +218,6 @@ class CartesianController:
 _MIN_ROTATION = 1e-12  # [rad]; below it an axis-angle vector is the identity
 
 
-def _as_slice(indices: list[int]) -> slice | np.ndarray:
-    """``indices`` as a slice where they are consecutive (a basic index: cheaper than an index array)."""
-    if indices == list(range(indices[0], indices[0] + len(indices))):
-        return slice(indices[0], indices[0] + len(indices))
-    return np.array(indices)
-
-
 def _axis_angle_to_mat(rotvec: np.ndarray, angle: float | None = None) -> np.ndarray:
     """Rotation matrix (3, 3) of an axis-angle vector (3,) [rad] (``angle``: its norm, if known)."""
     if angle is None:
@@ -250,9 +243,12 @@ def _rotation_error(target: np.ndarray, current: np.ndarray, out: np.ndarray | N
     return vel
 
 
+ROTATION_6D_INDEX = (0, 3, 6, 1, 4, 7)  # the 6-D representation's entries in a row-major (9,) rotation matrix
+
+
 def rotation_6d(mat: np.ndarray) -> np.ndarray:
     """The continuous 6-D rotation representation (first two columns of ``mat`` (3, 3), column-major)."""
-    return np.concatenate([mat[:, 0], mat[:, 1]])
+    return np.asarray(mat).reshape(9)[list(ROTATION_6D_INDEX)]
 
 
 def home_joint_positions(controller: CartesianController, tcp_pos, tcp_mat, q_guess=None) -> np.ndarray:

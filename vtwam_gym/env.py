@@ -32,9 +32,9 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import mujoco  # noqa: E402  (MUJOCO_GL must be set before the first import)
 
 from vtwam_gym.camera import FixedCameraRenderer  # noqa: E402
-from vtwam_gym.control import CartesianController, home_joint_positions, rotation_6d  # noqa: E402
+from vtwam_gym.control import ROTATION_6D_INDEX, CartesianController, home_joint_positions  # noqa: E402
 from vtwam_gym.disturbances import DisturbancePlan, DisturbanceSet, draw_plan  # noqa: E402
-from vtwam_gym.numerics import KERNELS, all_finite, clip  # noqa: E402
+from vtwam_gym.numerics import KERNELS, all_finite, as_basic_index, clip  # noqa: E402
 from vtwam_gym.robot import (  # noqa: E402
     FINGER_JOINT_NAMES,
     IMAGE_SIZE,
@@ -136,11 +136,12 @@ class VTWAMEnv(gym.Env):
         self._nominal = self._snapshot_model()
 
         self.controller = CartesianController(self.model)
-        self._arm_qadr = np.array([self.model.joint(n).qposadr[0] for n in JOINT_NAMES])
+        self._arm_qadr = as_basic_index([self.model.joint(n).qposadr[0] for n in JOINT_NAMES])
         self._arm_dofadr = np.array([self.model.joint(n).dofadr[0] for n in JOINT_NAMES])
         self._finger_qadr = np.array([self.model.joint(n).qposadr[0] for n in FINGER_JOINT_NAMES])
         self._finger_dofadr = np.array([self.model.joint(n).dofadr[0] for n in FINGER_JOINT_NAMES])
         self._tcp = self.model.site("tcp").id
+        self._rotation_6d_index = np.array(ROTATION_6D_INDEX)
         self._tool = self.model.body(self.tool_body).id
         self._tool_qadr = self.model.jnt_qposadr[self.model.body_jntadr[self._tool]]
         self._tool_dofadr = self.model.jnt_dofadr[self.model.body_jntadr[self._tool]]
@@ -403,12 +404,13 @@ class VTWAMEnv(gym.Env):
 
     def proprio(self) -> np.ndarray:
         """Proprioception (17,) float32 in :data:`PROPRIO_LAYOUT` order."""
-        data = self.data
-        mat = data.site_xmat[self._tcp].reshape(3, 3)
-        opening = data.qpos[self._finger_qadr].sum()
-        return np.concatenate(
-            [data.site_xpos[self._tcp], rotation_6d(mat), [opening], data.qpos[self._arm_qadr]]
-        ).astype(np.float32)
+        data, qpos = self.data, self.data.qpos
+        out = np.empty(PROPRIO_DIM, np.float32)  # filled in place: fewer small arrays than a concatenation
+        out[:3] = data.site_xpos[self._tcp]
+        out[3:9] = data.site_xmat[self._tcp][self._rotation_6d_index]
+        out[9] = qpos[self._finger_qadr[0]] + qpos[self._finger_qadr[1]]
+        out[10:] = qpos[self._arm_qadr]
+        return out
 
     def render_wrist(self) -> np.ndarray:
         """The 128×128 wrist-camera image, uint8 (128, 128, 3)."""

@@ -43,3 +43,12 @@ def all_finite(values: np.ndarray) -> bool:
     entry makes the sum NaN or inf; Python floats overflow to inf without numpy's warning); only a sum that is
     not finite needs the exact element-wise check."""
     return math.isfinite(sum(values.tolist())) or bool(np.isfinite(values).all())
+
+
+def as_basic_index(indices: list[int]) -> slice | np.ndarray:
+    """``indices`` as a slice where they are consecutive (a basic index: cheaper than an index array, and it
+    gives views), else as an index array."""
+    indices = [int(i) for i in indices]
+    if indices == list(range(indices[0], indices[0] + len(indices))):
+        return slice(indices[0], indices[0] + len(indices))
+    return np.array(indices)
