@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+import pickle
 import warnings
 
 import gymnasium as gym
@@ -253,3 +255,28 @@ def test_contact_pair_reads_mujocos_contacts_once_per_step():
     with pytest.raises(ValueError, match="overlap"):
         ContactPair(env.model, env._plug_geoms, env._plug_geoms[:1])
     env.close()
+
+
+def test_a_copied_env_steps_its_own_state_never_the_original():
+    """The env keeps views of its MjData's arrays (data_arrays, the controller's and the sensor's): a copy or an
+    unpickled env must view its own MjData, not write into the original's."""
+    env = gym.make("VTWAM/WipeVase-v0", camera=False).unwrapped
+    obs, _ = env.reset(seed=0)
+    for twin in (copy.deepcopy(env), pickle.loads(pickle.dumps(env))):
+        qpos, kin_qpos = env.data.qpos.copy(), env.controller._kin.qpos.copy()
+        for name in ("qpos", "ctrl", "site_xpos", "mocap_pos"):
+            assert np.shares_memory(getattr(twin.data_arrays, name), getattr(twin.data, name)), name
+            assert not np.shares_memory(getattr(twin.data_arrays, name), getattr(env.data, name)), name
+        twin_obs = obs
+        for _ in range(5):
+            twin_obs, *_ = twin.step(np.array([1.0, 0, -1.0, 0, 0, 0, 1.0]))
+        np.testing.assert_array_equal(env.data.qpos, qpos)  # the original did not move
+        np.testing.assert_array_equal(env.controller._kin.qpos, kin_qpos)
+        assert np.abs(twin.data.qpos - qpos).max() > 1e-4  # the copy did
+        assert np.shares_memory(twin.xense._arrays.sensordata, twin.data.sensordata)
+        # and its observation is of its own state: the same as the original stepped the same way
+    reference = copy.deepcopy(env)
+    for _ in range(5):
+        expected, *_ = reference.step(np.array([1.0, 0, -1.0, 0, 0, 0, 1.0]))
+    np.testing.assert_array_equal(twin_obs["proprio"], expected["proprio"])
+    np.testing.assert_array_equal(twin_obs["tactile"], expected["tactile"])

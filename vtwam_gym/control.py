@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 
-from vtwam_gym.numerics import KERNELS, as_basic_index, clip
+from vtwam_gym.numerics import KERNELS, ArrayViews, as_basic_index, clip
 from vtwam_gym.robot import JOINT_NAMES
 
 try:
@@ -84,6 +84,7 @@ class CartesianController:
         if self.iterations < 1:
             raise ValueError(f"CartesianController.iterations must be at least 1, got {self.iterations}")
         self._kin = mujoco.MjData(self.model)
+        self._kin_arrays = ArrayViews(self._kin, ("qpos", "site_xpos", "site_xmat"))
         self._site_id = self.model.site(self.site).id
         self._qadr = as_basic_index([self.model.joint(n).qposadr[0] for n in JOINT_NAMES])
         self._dofadr = np.array([self.model.joint(n).dofadr[0] for n in JOINT_NAMES], dtype=np.int64)
@@ -125,10 +126,11 @@ class CartesianController:
 
     def _forward_views(self, arm_qpos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`forward` as views into the private MjData (valid until its next kinematics call)."""
-        self._kin.qpos[self._qadr] = arm_qpos
+        arrays = self._kin_arrays
+        arrays.qpos[self._qadr] = arm_qpos
         mujoco.mj_kinematics(self.model, self._kin)
         mujoco.mj_comPos(self.model, self._kin)  # the Jacobians need cdof
-        return self._kin.site_xpos[self._site_id], self._kin.site_xmat[self._site_id].reshape(3, 3)
+        return arrays.site_xpos[self._site_id], arrays.site_xmat[self._site_id].reshape(3, 3)
 
     # ---------------------------------------------------------------- control
     def command(self, delta_pos: np.ndarray, delta_rot: np.ndarray, measured_pos: np.ndarray) -> np.ndarray:

@@ -34,7 +34,7 @@ import mujoco  # noqa: E402  (MUJOCO_GL must be set before the first import)
 from vtwam_gym.camera import FixedCameraRenderer  # noqa: E402
 from vtwam_gym.control import ROTATION_6D_INDEX, CartesianController, home_joint_positions  # noqa: E402
 from vtwam_gym.disturbances import DisturbancePlan, DisturbanceSet, draw_plan  # noqa: E402
-from vtwam_gym.numerics import KERNELS, all_finite, as_basic_index, clip  # noqa: E402
+from vtwam_gym.numerics import KERNELS, ArrayViews, all_finite, as_basic_index, clip  # noqa: E402
 from vtwam_gym.robot import (  # noqa: E402
     FINGER_JOINT_NAMES,
     IMAGE_SIZE,
@@ -56,6 +56,9 @@ PROPRIO_LAYOUT: tuple[tuple[str, int], ...] = (
     ("arm_qpos", 7),
 )
 PROPRIO_DIM = sum(n for _, n in PROPRIO_LAYOUT)
+# The fixed-size arrays of MjData that control steps read (VTWAMEnv.data_arrays).
+DATA_ARRAYS = ("qpos", "qvel", "ctrl", "xpos", "xmat", "site_xpos", "site_xmat", "geom_xpos", "geom_xmat",
+               "mocap_pos", "mocap_quat", "qfrc_applied", "xfrc_applied")
 TACTILE_SHAPE = (6, 35, 20)
 ACTION_DIM = 7
 _KERNEL_ACTION_DTYPES = (np.dtype(np.float32), np.dtype(np.float64))  # native byte order: what the kernel reads
@@ -130,6 +133,9 @@ class VTWAMEnv(gym.Env):
         self.build_scene(spec)
         self.model: mujoco.MjModel = spec.compile()
         self.data = mujoco.MjData(self.model)
+        # Views of self.data's arrays made once (an MjData attribute read builds a new array each time).
+        self.data_arrays = ArrayViews(self.data, DATA_ARRAYS)
+        self._model_arrays = ArrayViews(self.model, ("actuator_ctrlrange",))
         self._warning_counts = self.data.warning.number  # a view into the MjData, per mjtWarning
         self.n_substeps = N_SUBSTEPS
         self.dt = self.model.opt.timestep * self.n_substeps
@@ -326,16 +332,16 @@ class VTWAMEnv(gym.Env):
 
     def _apply_action(self, action: np.ndarray) -> None:
         lim = self.controller.limits
-        tcp = self.data.site_xpos[self._tcp]
+        arrays = self.data_arrays
         # |action| ≤ 1 (validated), so the scaled deltas are within the controller's limits exactly.
         q_target = self.controller.command_within_limits(action[:3] * lim.max_delta_pos,
-                                                         action[3:6] * lim.max_delta_rot, tcp)
-        self.data.ctrl[:7] = q_target
-        self.data.ctrl[7:9] = self.gripper_target(action[6])
+                                                         action[3:6] * lim.max_delta_rot, arrays.site_xpos[self._tcp])
+        arrays.ctrl[:7] = q_target
+        arrays.ctrl[7:9] = self.gripper_target(action[6])
 
     def gripper_target(self, command: float) -> float:
         """Per-finger joint target [m] of gripper command ``command`` ∈ [-1, 1] (+1 closed)."""
-        stroke = self.model.actuator_ctrlrange[7, 1] * 2
+        stroke = self._model_arrays.actuator_ctrlrange[7, 1] * 2
         return float((1.0 - command) / 2.0 * stroke / 2.0)
 
     def _simulate(self) -> None:
@@ -346,7 +352,7 @@ class VTWAMEnv(gym.Env):
         model.opt.disableflags &= ~int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
         mujoco.mj_step(model, data)
         self._contacts_now.clear()
-        finite = all_finite(data.qpos) and all_finite(data.qvel)
+        finite = all_finite(self.data_arrays.qpos) and all_finite(self.data_arrays.qvel)
         if self._instability_warnings() > bad_before or not finite:
             self._unstable = True
 
@@ -404,10 +410,11 @@ class VTWAMEnv(gym.Env):
 
     def proprio(self) -> np.ndarray:
         """Proprioception (17,) float32 in :data:`PROPRIO_LAYOUT` order."""
-        data, qpos = self.data, self.data.qpos
+        arrays = self.data_arrays
+        qpos = arrays.qpos
         out = np.empty(PROPRIO_DIM, np.float32)  # filled in place: fewer small arrays than a concatenation
-        out[:3] = data.site_xpos[self._tcp]
-        out[3:9] = data.site_xmat[self._tcp][self._rotation_6d_index]
+        out[:3] = arrays.site_xpos[self._tcp]
+        out[3:9] = arrays.site_xmat[self._tcp][self._rotation_6d_index]
         out[9] = qpos[self._finger_qadr[0]] + qpos[self._finger_qadr[1]]
         out[10:] = qpos[self._arm_qadr]
         return out
@@ -435,9 +442,11 @@ class VTWAMEnv(gym.Env):
 
     def tool_dropped(self) -> bool:
         """Whether the tool has left the grasp (more than 4 cm from the TCP)."""
-        offset = self.data.xpos[self._tool] - self.data.site_xpos[self._tcp]
+        tool_x, tool_y, tool_z = self.data_arrays.xpos[self._tool].tolist()
+        tcp_x, tcp_y, tcp_z = self.data_arrays.site_xpos[self._tcp].tolist()
+        dx, dy, dz = tool_x - tcp_x, tool_y - tcp_y, tool_z - tcp_z
         limit = 0.04 + self._tool_reach
-        return bool(float(offset @ offset) > limit * limit)
+        return dx * dx + dy * dy + dz * dz > limit * limit
 
     # ----------------------------------------------------------- disturbances
     def _snapshot_model(self) -> dict[str, np.ndarray]:

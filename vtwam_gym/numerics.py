@@ -52,3 +52,29 @@ def as_basic_index(indices: list[int]) -> slice | np.ndarray:
     if indices == list(range(indices[0], indices[0] + len(indices))):
         return slice(indices[0], indices[0] + len(indices))
     return np.array(indices)
+
+
+class ArrayViews:
+    """Named arrays of a MuJoCo ``MjData`` or ``MjModel``, read once.
+
+    Every attribute read of an ``MjData`` (``data.qpos``, ``data.site_xpos``, ...) builds a new numpy array over
+    the same memory: about 1.5 µs with the caches cold after a render, and a control step reads some twenty of
+    them.  These views are made once.  Only fixed-size arrays belong here (``data.contact`` and the ``efc_*``
+    arrays change size from step to step).  Copying or pickling the holder makes the views again over the
+    copied source, so a copied environment never writes into the original's state.
+
+    Args:
+        source: the ``MjData`` or ``MjModel``.
+        names: the array attributes to hold.
+    """
+
+    def __init__(self, source, names: tuple[str, ...]) -> None:
+        self._source, self._names = source, tuple(names)
+        for name in self._names:
+            setattr(self, name, getattr(source, name))
+
+    def __getstate__(self) -> dict:
+        return {"source": self._source, "names": self._names}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__init__(state["source"], state["names"])

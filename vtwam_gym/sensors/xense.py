@@ -40,7 +40,7 @@ from dataclasses import dataclass, replace
 import mujoco
 import numpy as np
 
-from vtwam_gym.numerics import KERNELS, clip
+from vtwam_gym.numerics import KERNELS, ArrayViews, clip
 
 
 @dataclass(frozen=True)
@@ -234,6 +234,7 @@ class XensePads:
         self._contact_index = np.stack(contact_index)  # (P, 10) into sensordata
         self.taxel_xy_mm = np.stack(xy)  # (P, rows, cols, 2), taxel centres in each pad's frame
         self._kernel_params_config: XenseConfig | None = None  # the config self._kernel_params were made for
+        self._arrays_of: mujoco.MjData | None = None  # the MjData that self._arrays views
         self.reset(np.random.default_rng(0))
 
     @property
@@ -328,10 +329,13 @@ class XensePads:
             self._kernel_params = np.array([1e3, cfg.gel_thickness_mm, 1.0 / cfg.taxel_shear_stiffness,
                                             -cfg.poisson_ratio * cfg.gel_thickness_mm / (2.0 * cfg.pitch_mm)])
             self._kernel_params_config = cfg
+        if data is not self._arrays_of:  # (views of the MjData's arrays, made once per MjData)
+            self._arrays, self._arrays_of = ArrayViews(data, ("sensordata", "site_xpos", "site_xmat")), data
+        arrays = self._arrays
         deformation = np.empty((self.n_pads, 3, cfg.rows, cfg.cols))
         force = np.empty((self.n_pads, 3, cfg.rows, cfg.cols))
         wrench = np.empty((self.n_pads, 6))
-        KERNELS.xense_measure(data.sensordata, data.site_xpos, data.site_xmat, *self._kernel_constants,
+        KERNELS.xense_measure(arrays.sensordata, arrays.site_xpos, arrays.site_xmat, *self._kernel_constants,
                               self._kernel_params, deformation, force, wrench)
         return XenseReading(deformation.transpose(0, 2, 3, 1), force.transpose(0, 2, 3, 1), wrench)
 

@@ -154,7 +154,7 @@ class SwipeCardEnv(VTWAMEnv):
         """The card's entering edge in the slot frame [m]: its midpoint (3,) and unit direction (3,), as lists
         (the edge point at ``u`` ∈ [−W/2, W/2] along it is ``mid + u · direction``).  Plain floats: the step reads
         this at every control step, where a handful of scalar products beat a dozen small numpy calls."""
-        d = self.data
+        d = self.data_arrays
         m = d.geom_xmat[self._card].tolist()  # row-major (3, 3): column 0 runs along the edge, column 2 up
         c = d.geom_xpos[self._card].tolist()
         o = d.mocap_pos[self._reader_mocap].tolist()
