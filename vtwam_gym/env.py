@@ -440,6 +440,14 @@ class VTWAMEnv(gym.Env):
         info.update(self.task_info())
         return info
 
+    def tool_axis_point(self, distance: float) -> tuple[float, float, float]:
+        """World position [m], as floats, of the point ``distance`` [m] along the tool body's z axis from its
+        origin (the third column of its rotation times the distance: R @ (0, 0, d), to the bit)."""
+        arrays = self.data_arrays
+        x, y, z = arrays.xpos[self._tool].tolist()
+        axis = arrays.xmat[self._tool].tolist()[2::3]
+        return x + distance * axis[0], y + distance * axis[1], z + distance * axis[2]
+
     def tool_dropped(self) -> bool:
         """Whether the tool has left the grasp (more than 4 cm from the TCP)."""
         tool_x, tool_y, tool_z = self.data_arrays.xpos[self._tool].tolist()

@@ -117,15 +117,13 @@ class InsertPlugEnv(VTWAMEnv):
     # ------------------------------------------------------------- progress
     def pin_tip(self) -> np.ndarray:
         """World position (3,) [m] of the centre of the pin's tip face."""
-        # The tool's z axis (the third column of its rotation) times the tip distance: R @ (0, 0, PIN_TIP) to the bit.
-        arrays = self.data_arrays
-        return arrays.xpos[self._tool] + PIN_TIP * arrays.xmat[self._tool][2::3]
+        return np.array(self.tool_axis_point(PIN_TIP))
 
     def insertion_state(self) -> tuple[float, float, bool]:
         """(depth [m] of the pin tip below the socket face, lateral distance [m] of the pin axis from the hole
         axis, whether the tip is inside the hole's footprint)."""
         socket_x, socket_y, socket_z = self.data_arrays.mocap_pos[self._socket_mocap].tolist()
-        tip_x, tip_y, tip_z = self.pin_tip().tolist()
+        tip_x, tip_y, tip_z = self.tool_axis_point(PIN_TIP)  # (pin_tip, as floats)
         return insertion_measures(tip_x - socket_x, tip_y - socket_y, socket_z - tip_z, HOLE_HALF)
 
     def update_progress(self) -> None:

@@ -122,9 +122,7 @@ class InsertTubeEnv(VTWAMEnv):
     # ------------------------------------------------------------- progress
     def tube_tip(self) -> np.ndarray:
         """World position (3,) [m] of the centre of the tube's bottom face."""
-        # The tool's z axis (the third column of its rotation) times the tip distance: R @ (0, 0, TUBE_TIP) to the bit.
-        arrays = self.data_arrays
-        return arrays.xpos[self._tool] + TUBE_TIP * arrays.xmat[self._tool][2::3]
+        return np.array(self.tool_axis_point(TUBE_TIP))
 
     def tube_tilt(self) -> float:
         """Angle [rad] between the tube axis and the vertical."""
@@ -139,7 +137,7 @@ class InsertTubeEnv(VTWAMEnv):
         """(depth [m] of the tube tip below the rim, lateral distance [m] of the tip from the target hole's
         axis, whether the tip is inside that hole's footprint)."""
         rack_x, rack_y, rack_z = self.data_arrays.mocap_pos[self._rack_mocap].tolist()
-        tip_x, tip_y, tip_z = self.tube_tip().tolist()
+        tip_x, tip_y, tip_z = self.tool_axis_point(TUBE_TIP)  # (tube_tip, as floats)
         hole_y = rack_y + _hole_y(self.target_hole)  # (target_hole_pos, without its arrays)
         return insertion_measures(tip_x - rack_x, tip_y - hole_y, rack_z - tip_z, (HOLE_HALF, HOLE_HALF))
 
