@@ -250,6 +250,7 @@ class XensePads:
             raise ValueError(f"XensePads.config: the taxel layout {old.rows}×{old.cols} at {old.pitch_mm} mm is the "
                              f"model's plate; got {value.rows}×{value.cols} at {value.pitch_mm} mm")
         self._config = value
+        self._ideal = not (value.noise_std_mm or value.gain_std or value.bias_std_mm or value.dead_taxel_fraction)
         gel = lambda cfg: (cfg.spread_mm, cfg.poisson_ratio, cfg.gel_thickness_mm)  # noqa: E731
         if old is None or gel(value) != gel(old):
             # The filter's gradients come out as the bulge displacement −ν h ∇dz [mm].
@@ -329,12 +330,12 @@ class XensePads:
             self._kernel_params = np.array([1e3, cfg.gel_thickness_mm, 1.0 / cfg.taxel_shear_stiffness,
                                             -cfg.poisson_ratio * cfg.gel_thickness_mm / (2.0 * cfg.pitch_mm)])
             self._kernel_params_config = cfg
+            self._field_shape = (self.n_pads, 3, cfg.rows, cfg.cols)
         if data is not self._arrays_of:  # (views of the MjData's arrays, made once per MjData)
             self._arrays, self._arrays_of = ArrayViews(data, ("sensordata", "site_xpos", "site_xmat")), data
         arrays = self._arrays
-        deformation = np.empty((self.n_pads, 3, cfg.rows, cfg.cols))
-        force = np.empty((self.n_pads, 3, cfg.rows, cfg.cols))
-        wrench = np.empty((self.n_pads, 6))
+        deformation, force = np.empty(self._field_shape), np.empty(self._field_shape)
+        wrench = np.empty((self._field_shape[0], 6))
         KERNELS.xense_measure(arrays.sensordata, arrays.site_xpos, arrays.site_xmat, *self._kernel_constants,
                               self._kernel_params, deformation, force, wrench)
         return XenseReading(deformation.transpose(0, 2, 3, 1), force.transpose(0, 2, 3, 1), wrench)
@@ -372,11 +373,11 @@ class XensePads:
 
     def read(self, data: mujoco.MjData) -> XenseReading:
         """The reading the sensor reports now: :meth:`measure` with imperfections and latency applied."""
-        cfg = self.config
         self._history.append(self.measure(data))
         reading = self._history[0]
-        if not (cfg.noise_std_mm or cfg.gain_std or cfg.bias_std_mm or cfg.dead_taxel_fraction):
+        if self._ideal:
             return reading
+        cfg = self.config
         deformation = self._gain * reading.deformation + self._bias
         if cfg.noise_std_mm:
             deformation = deformation + cfg.noise_std_mm * self._rng.standard_normal(deformation.shape)
