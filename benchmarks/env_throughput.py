@@ -162,7 +162,9 @@ def breakdown_task(env_id: str, steps: int) -> dict:
         setattr(u, name, timed(name))
     # The IK alone, inside _apply_action (not the 200-iteration solves of a reset), to compare with the same
     # call back to back below.
-    solve_ik, apply_action, ik_in_step = u.controller.solve_ik, u._apply_action, []
+    # (the compiled path's command calls the kernel's IK loop directly, the numpy path solve_ik)
+    ik_method = "_solve_ik_native" if u.controller.native else "solve_ik"
+    solve_ik, apply_action, ik_in_step = getattr(u.controller, ik_method), u._apply_action, []
     inside_step = [False]
 
     def timed_ik(*args):
@@ -179,9 +181,10 @@ def breakdown_task(env_id: str, steps: int) -> dict:
         finally:
             inside_step[0] = False
 
-    u.controller.solve_ik, u._apply_action = timed_ik, flagged_apply_action
+    u._apply_action = flagged_apply_action
+    setattr(u.controller, ik_method, timed_ik)
     timed_steps = _interleaved(env, _random_actions(env, steps))
-    del u.controller.solve_ik
+    delattr(u.controller, ik_method)
     medians = {name: 1e3 * float(np.median(values[-steps:])) for name, values in parts.items()}
     # The sensor model and the IK back to back on the last state, caches warm: what they cost outside the step.
     for name in STEP_PARTS:
