@@ -267,6 +267,10 @@ def test_a_copied_env_steps_its_own_state_never_the_original():
         for name in ("qpos", "ctrl", "site_xpos", "mocap_pos"):
             assert np.shares_memory(getattr(twin.data_arrays, name), getattr(twin.data, name)), name
             assert not np.shares_memory(getattr(twin.data_arrays, name), getattr(env.data, name)), name
+        assert np.shares_memory(twin.data_arrays.warning_number, twin.data.warning.number)
+        twin._model_arrays.opt.disableflags |= 1  # the copy's model options, not the original's
+        assert twin.model.opt.disableflags & 1 and not env.model.opt.disableflags & 1
+        twin._model_arrays.opt.disableflags &= ~1
         twin_obs = obs
         for _ in range(5):
             twin_obs, *_ = twin.step(np.array([1.0, 0, -1.0, 0, 0, 0, 1.0]))

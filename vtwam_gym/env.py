@@ -58,13 +58,14 @@ PROPRIO_LAYOUT: tuple[tuple[str, int], ...] = (
 PROPRIO_DIM = sum(n for _, n in PROPRIO_LAYOUT)
 # The fixed-size arrays of MjData that control steps read (VTWAMEnv.data_arrays).
 DATA_ARRAYS = ("qpos", "qvel", "ctrl", "xpos", "xmat", "site_xpos", "site_xmat", "geom_xpos", "geom_xmat",
-               "mocap_pos", "mocap_quat", "qfrc_applied", "xfrc_applied")
+               "mocap_pos", "mocap_quat", "qfrc_applied", "xfrc_applied", "warning.number")
 TACTILE_SHAPE = (6, 35, 20)
 ACTION_DIM = 7
 _KERNEL_ACTION_DTYPES = (np.dtype(np.float32), np.dtype(np.float64))  # native byte order: what the kernel reads
 # The home orientation: approach axis pointing down, fingers closing along world y, the wrist camera on the
 # robot side of the gripper looking forward and down.
 DOWN = np.array([[-1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0]])
+_SENSORS_OFF = int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
 _BADQPOS, _BADQVEL, _BADQACC = (int(mujoco.mjtWarning.mjWARN_BADQPOS), int(mujoco.mjtWarning.mjWARN_BADQVEL),
                                  int(mujoco.mjtWarning.mjWARN_BADQACC))
 # The dense reward's scale, shared by the tasks (each task documents its progress and contact terms).  Task
@@ -135,8 +136,7 @@ class VTWAMEnv(gym.Env):
         self.data = mujoco.MjData(self.model)
         # Views of self.data's arrays made once (an MjData attribute read builds a new array each time).
         self.data_arrays = ArrayViews(self.data, DATA_ARRAYS)
-        self._model_arrays = ArrayViews(self.model, ("actuator_ctrlrange",))
-        self._warning_counts = self.data.warning.number  # a view into the MjData, per mjtWarning
+        self._model_arrays = ArrayViews(self.model, ("actuator_ctrlrange", "opt"))
         self.n_substeps = N_SUBSTEPS
         self.dt = self.model.opt.timestep * self.n_substeps
         self._nominal = self._snapshot_model()
@@ -341,15 +341,15 @@ class VTWAMEnv(gym.Env):
 
     def gripper_target(self, command: float) -> float:
         """Per-finger joint target [m] of gripper command ``command`` ∈ [-1, 1] (+1 closed)."""
-        stroke = self._model_arrays.actuator_ctrlrange[7, 1] * 2
-        return float((1.0 - command) / 2.0 * stroke / 2.0)
+        stroke = float(self._model_arrays.actuator_ctrlrange[7, 1]) * 2  # (Python floats: the same numbers)
+        return (1.0 - float(command)) / 2.0 * stroke / 2.0
 
     def _simulate(self) -> None:
-        model, data = self.model, self.data
+        model, data, option = self.model, self.data, self._model_arrays.opt
         bad_before = self._instability_warnings()
-        model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
+        option.disableflags |= _SENSORS_OFF
         mujoco.mj_step(model, data, self.n_substeps - 1)
-        model.opt.disableflags &= ~int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
+        option.disableflags &= ~_SENSORS_OFF
         mujoco.mj_step(model, data)
         self._contacts_now.clear()
         finite = all_finite(self.data_arrays.qpos) and all_finite(self.data_arrays.qvel)
@@ -358,8 +358,8 @@ class VTWAMEnv(gym.Env):
 
     def _instability_warnings(self) -> int:
         """Count of MuJoCo's divergence warnings (it resets the state itself when one fires)."""
-        counts = self._warning_counts
-        return int(counts[_BADQPOS]) + int(counts[_BADQVEL]) + int(counts[_BADQACC])
+        counts = self.data_arrays.warning_number.tolist()  # per mjtWarning
+        return counts[_BADQPOS] + counts[_BADQVEL] + counts[_BADQACC]
 
     def _settle(self, seconds: float = 0.25) -> None:
         """Let the grasp and the scene come to rest before the first observation."""

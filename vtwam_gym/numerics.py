@@ -55,7 +55,7 @@ def as_basic_index(indices: list[int]) -> slice | np.ndarray:
 
 
 class ArrayViews:
-    """Named arrays of a MuJoCo ``MjData`` or ``MjModel``, read once.
+    """Named arrays (or option structs) of a MuJoCo ``MjData`` or ``MjModel``, read once.
 
     Every attribute read of an ``MjData`` (``data.qpos``, ``data.site_xpos``, ...) builds a new numpy array over
     the same memory: about 1.5 µs with the caches cold after a render, and a control step reads some twenty of
@@ -65,13 +65,17 @@ class ArrayViews:
 
     Args:
         source: the ``MjData`` or ``MjModel``.
-        names: the array attributes to hold.
+        names: the array attributes to hold; a dotted path is held under its name with ``_`` for ``.``
+            (``"warning.number"`` as ``warning_number``).
     """
 
     def __init__(self, source, names: tuple[str, ...]) -> None:
         self._source, self._names = source, tuple(names)
         for name in self._names:
-            setattr(self, name, getattr(source, name))
+            value = source
+            for part in name.split("."):
+                value = getattr(value, part)
+            setattr(self, name.replace(".", "_"), value)
 
     def __getstate__(self) -> dict:
         return {"source": self._source, "names": self._names}
