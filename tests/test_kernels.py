@@ -138,6 +138,37 @@ def test_xense_kernel_refuses_arguments_that_would_overrun():
     refused(11, lambda a: np.frombuffer(a.tobytes()), "force_out must be a C-contiguous writable")
     with pytest.raises(TypeError, match="13 arguments"):
         kernel(*_kernel_arguments(pads, rig.data)[:-1])
+    shape = (pads.n_pads * 3, pads.config.rows, pads.config.cols)
+    for observation, match in ((np.empty(shape), "must have dtype float32"),
+                               (np.empty(shape, np.float32)[:-1], "must hold 4200 values")):
+        with pytest.raises(ValueError, match=f"observation_out {match}"):
+            kernel(*_kernel_arguments(pads, rig.data), observation)
+    kernel(*_kernel_arguments(pads, rig.data), None)  # None: no observation
+
+
+@needs_kernels
+@pytest.mark.parametrize("config", [XenseConfig(), XenseConfig(noise_std_mm=0.01, latency_frames=1)])
+def test_the_observation_written_by_the_sensor_is_its_reading_in_float32(config):
+    """The kernel writes the tactile observation as it goes (an ideal sensor without latency); otherwise read()
+    converts the reading it reports.  Either way the observation is that reading, cast like numpy casts it."""
+    env = gym.make(vtwam_gym.task_id("InsertPlug"), camera=False)
+    u = env.unwrapped
+    obs, _ = env.reset(seed=1)
+    expert = vtwam_gym.make_expert(env)
+    native = XensePads(u.model, ("left", "right"), config, native=True)
+    reference = XensePads(u.model, ("left", "right"), config, native=False)
+    for pads in (native, reference):
+        pads.reset(np.random.default_rng(7))
+    for _ in range(25):
+        obs, *_ = env.step(expert(obs))
+        for pads in (native, reference):
+            observation = np.full((6, 35, 20), np.nan, np.float32)
+            reading = pads.read(u.data, observation)
+            np.testing.assert_array_equal(observation, xense_module.deformation_observation(reading))
+            channel_first = reading.deformation.transpose(0, 3, 1, 2).reshape(6, 35, 20)
+            np.testing.assert_array_equal(observation, channel_first.astype(np.float32))
+    assert np.abs(observation[2::3]).max() > 0.05  # pressed: the comparison covered a real field
+    env.close()
 
 
 def test_native_sensor_without_kernels_is_refused(monkeypatch):

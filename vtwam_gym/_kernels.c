@@ -224,15 +224,23 @@ static void traction_and_shear(const double *restrict smooth, const double *rest
     }
 }
 
+/* out[i] = (float)values[i]: rounded to nearest, as numpy's astype(float32). */
+VECTOR_CLONES
+static void to_float32(const double *restrict values, float *restrict out, Py_ssize_t n) {
+    for (Py_ssize_t i = 0; i < n; i++) out[i] = (float)values[i];
+}
+
 /* The sim Xense model of every pad in one pass; see XensePads.measure (numpy) for the same steps in words.
  *
  * xense_measure(sensordata, site_xpos, site_xmat, depth_index (P*R*C,), contact_address (P,), frame_sites (P,),
  *               basis_r (R, R), basis_c (C, C), spectral_filter (R, C),
  *               params [depth_scale, gel_thickness, shear_compliance, bulge_gain],
- *               deformation_out (P, 3, R, C), force_out (P, 3, R, C), wrench_out (P, 6)) -> None
+ *               deformation_out (P, 3, R, C), force_out (P, 3, R, C), wrench_out (P, 6)
+ *               [, observation_out (P, 3, R, C) float32 or None]) -> None
  *
  * basis_r and basis_c are the orthonormal sine bases (symmetric); bulge_gain is -nu*h / (2*pitch), the factor
- * on the central difference of the smoothed indentation.  Channels of the outputs: x, y, z.
+ * on the central difference of the smoothed indentation.  Channels of the outputs: x, y, z.  observation_out,
+ * if given, receives deformation_out in float32 (the environment's tactile observation).
  */
 #define XENSE_MAX_SIDE 1024
 #define XENSE_MAX_PADS 64
@@ -244,9 +252,11 @@ static PyObject *xense_measure(PyObject *self, PyObject *const *args, Py_ssize_t
     static const char *names[NBUF] = {"sensordata", "site_xpos", "site_xmat", "depth_index", "contact_address",
                                       "frame_sites", "basis_r", "basis_c", "spectral_filter", "params",
                                       "deformation_out", "force_out", "wrench_out"};
-    if (expect_arguments("xense_measure", nargs, NBUF)) return NULL;
-    Buffer b[NBUF];
+    if (nargs != NBUF + 1 && expect_arguments("xense_measure", nargs, NBUF)) return NULL;
+    Buffer b[NBUF], observation;
     memset(b, 0, sizeof(b));
+    memset(&observation, 0, sizeof(observation));
+    const int with_observation = nargs == NBUF + 1 && args[NBUF] != Py_None;
     double *scratch = NULL;
     PyObject *result = NULL;
     if (get_buffer(args[SITES], &b[SITES], KIND_I64, 0, -1, names[SITES])) goto done;
@@ -278,7 +288,9 @@ static PyObject *xense_measure(PyObject *self, PyObject *const *args, Py_ssize_t
         || get_buffer(args[PARAMS], &b[PARAMS], KIND_F64, 0, 4, names[PARAMS])
         || get_buffer(args[DEFORMATION], &b[DEFORMATION], KIND_F64, 1, pads * 3 * taxels, names[DEFORMATION])
         || get_buffer(args[FORCE], &b[FORCE], KIND_F64, 1, pads * 3 * taxels, names[FORCE])
-        || get_buffer(args[WRENCH], &b[WRENCH], KIND_F64, 1, pads * 6, names[WRENCH]))
+        || get_buffer(args[WRENCH], &b[WRENCH], KIND_F64, 1, pads * 6, names[WRENCH])
+        || (with_observation
+            && get_buffer(args[NBUF], &observation, KIND_F32, 1, pads * 3 * taxels, "observation_out")))
         goto done;
     const Py_ssize_t n_sensordata = count_of(&b[SENSORDATA]);
     if (count_of(&b[XPOS]) % 3 != 0) {
@@ -363,12 +375,14 @@ static PyObject *xense_measure(PyObject *self, PyObject *const *args, Py_ssize_t
         double *fx = force + p * 3 * taxels, *fy = fx + taxels, *fz = fy + taxels;
         traction_and_shear(smooth, dz, per_dz, compliance, thickness, bulge_gain, rows, cols, zeros, padded, fx, fy,
                            fz, dx, dy);
+        if (with_observation) to_float32(dx, (float *)observation.view.buf + p * 3 * taxels, 3 * taxels);
     }
     result = Py_None;
     Py_INCREF(result);
 done:
     PyMem_Free(scratch);
     release_all(b, NBUF);
+    release_all(&observation, 1);
     return result;
 }
 

@@ -397,13 +397,13 @@ class VTWAMEnv(gym.Env):
         mujoco.mj_forward(model, data)
 
     def _read_tactile(self) -> None:
-        reading = self.xense.read(self.data)
-        self.tactile_reading = reading  # both pads (left, right): deformation, force, resultant
-        # (pad, row, col, [dx, dy, dz]) -> (pad·3 + channel, row, col)
-        self._tactile = reading.deformation.transpose(0, 3, 1, 2).reshape(TACTILE_SHAPE).astype(np.float32)
+        # A new array every step, so the observation can hand it out as it is: (pad·3 + channel, row, col)
+        tactile = np.empty(TACTILE_SHAPE, np.float32)
+        self.tactile_reading = self.xense.read(self.data, tactile)  # both pads: deformation, force, resultant
+        self._tactile = tactile
 
     def _observation(self) -> dict[str, np.ndarray]:
-        obs = {"tactile": self._tactile.copy(), "proprio": self.proprio()}
+        obs = {"tactile": self._tactile, "proprio": self.proprio()}  # (made anew by each _read_tactile)
         if self.camera:
             obs = {"wrist_rgb": self.render_wrist(), **obs}
         return obs

@@ -316,13 +316,18 @@ class XensePads:
         np.multiply(depth, 1e3, out=depth)
         return np.minimum(depth, cfg.gel_thickness_mm, out=depth)
 
-    def measure(self, data: mujoco.MjData) -> XenseReading:
+    def measure(self, data: mujoco.MjData, observation_out: np.ndarray | None = None) -> XenseReading:
         """The ideal (noise-free, latency-free) reading (leading pad axis) of the current simulation state.
 
         A pad whose gel is not indented reads exactly zero, resultant included.  Computed by the compiled
-        kernel where :attr:`native` is set, else by :meth:`measure_numpy`; both run the model below."""
+        kernel where :attr:`native` is set, else by :meth:`measure_numpy`; both run the model below.
+        ``observation_out`` (float32, (pads·3, rows, cols)), if given, receives the deformation channel-first
+        (:func:`deformation_observation`), written by the kernel as it goes."""
         if not self.native:
-            return self.measure_numpy(data)
+            reading = self.measure_numpy(data)
+            if observation_out is not None:
+                deformation_observation(reading, out=observation_out)
+            return reading
         cfg = self.config
         if self._kernel_constants is None:
             self._kernel_constants = self._native_constants()
@@ -337,7 +342,7 @@ class XensePads:
         deformation, force = np.empty(self._field_shape), np.empty(self._field_shape)
         wrench = np.empty((self._field_shape[0], 6))
         KERNELS.xense_measure(arrays.sensordata, arrays.site_xpos, arrays.site_xmat, *self._kernel_constants,
-                              self._kernel_params, deformation, force, wrench)
+                              self._kernel_params, deformation, force, wrench, observation_out)
         return XenseReading(deformation.transpose(0, 2, 3, 1), force.transpose(0, 2, 3, 1), wrench)
 
     def measure_numpy(self, data: mujoco.MjData) -> XenseReading:
@@ -371,12 +376,25 @@ class XensePads:
         shear[:, 1] += bulge_y
         return XenseReading(deformation.transpose(0, 2, 3, 1), force.transpose(0, 2, 3, 1), wrench)
 
-    def read(self, data: mujoco.MjData) -> XenseReading:
-        """The reading the sensor reports now: :meth:`measure` with imperfections and latency applied."""
+    def read(self, data: mujoco.MjData, observation_out: np.ndarray | None = None) -> XenseReading:
+        """The reading the sensor reports now: :meth:`measure` with imperfections and latency applied.
+
+        ``observation_out`` (float32, (pads·3, rows, cols)), if given, receives the reported deformation
+        channel-first (:func:`deformation_observation`)."""
+        if self._ideal and self._history.maxlen == 1:  # it reports what it measures now
+            reading = self.measure(data, observation_out)
+            self._history.append(reading)
+            return reading
         self._history.append(self.measure(data))
         reading = self._history[0]
-        if self._ideal:
-            return reading
+        if not self._ideal:
+            reading = self._imperfect(reading)
+        if observation_out is not None:
+            deformation_observation(reading, out=observation_out)
+        return reading
+
+    def _imperfect(self, reading: XenseReading) -> XenseReading:
+        """``reading`` with this episode's gain, bias, noise and dead taxels."""
         cfg = self.config
         deformation = self._gain * reading.deformation + self._bias
         if cfg.noise_std_mm:
@@ -480,6 +498,16 @@ def _taxel_order(model: mujoco.MjModel, surface_geom: str, frame_site: int,
     order[flat] = np.arange(len(flat))
     taxel_xy_mm = np.stack([local[order, 0], local[order, 1]], -1).reshape(cfg.rows, cfg.cols, 2) * 1e3
     return order, taxel_xy_mm
+
+
+def deformation_observation(reading: XenseReading, out: np.ndarray | None = None) -> np.ndarray:
+    """A multi-pad reading's deformation (pads, rows, cols, 3) [mm] as the environment's float32 ``tactile``
+    layout (pads·3, rows, cols): ``[pad0 dx, pad0 dy, pad0 dz, pad1 dx, ...]``; into ``out`` if given."""
+    fields = reading.deformation.transpose(0, 3, 1, 2)  # (pads, 3, rows, cols)
+    if out is None:
+        return fields.reshape((-1,) + fields.shape[2:]).astype(np.float32)
+    np.copyto(out.reshape(fields.shape), fields, casting="same_kind")
+    return out
 
 
 def in_contact(tactile: np.ndarray, threshold_mm: float = XenseConfig.contact_threshold_mm,
