@@ -213,7 +213,7 @@ def robot_xml(cfg: RobotConfig | None = None) -> str:
   <visual>
     <global offwidth="{IMAGE_SIZE}" offheight="{IMAGE_SIZE}"/>
     <!-- numquads="1": a box face is two triangles, not 4×4 quads.  On a software rasteriser the wrist image
-         costs its triangles more than its pixels: this makes it 22-36 % cheaper on every task and changes only
+         costs its triangles more than its pixels: this makes it 18-35 % cheaper on every task and changes only
          the per-vertex shading across box faces (and edge pixels).  benchmarks/render_cost.py measures it. -->
     <quality shadowsize="0" offsamples="0" numslices="12" numstacks="8" numquads="1"/>
     <map znear="0.01"/>
