@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import os
+import platform
+import sys
 from pathlib import Path
 
 
@@ -18,3 +20,15 @@ def emit_report(report: dict, out: str | os.PathLike | None) -> None:
         temporary = path.with_name(path.name + ".tmp")
         temporary.write_text(text + "\n")
         os.replace(temporary, path)
+
+
+def report_header(benchmark: str) -> dict:
+    """The fields every report opens with: which benchmark, the command that ran it, and the machine (the load
+    average before it ran: this machine is shared)."""
+    return {
+        "benchmark": benchmark,
+        "command": " ".join(["python"] + sys.argv),
+        "platform": platform.platform(),
+        "cores": os.cpu_count(),
+        "load_average_1min_before": os.getloadavg()[0],
+    }

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import sys
 import time
 from collections.abc import Callable
@@ -37,7 +36,7 @@ import numpy as np  # noqa: E402
 import vtwam_gym  # noqa: E402, F401  (registers the tasks)
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # benchmarks/_report.py
-from _report import emit_report  # noqa: E402
+from _report import emit_report, report_header  # noqa: E402
 
 
 def _calls() -> list[tuple[str, Callable[[], object]]]:
@@ -102,11 +101,7 @@ def main() -> None:
     parser.add_argument("--out", default=None, help="also write the JSON here")
     args = parser.parse_args()
     report = {
-        "benchmark": "cold_numpy_calls",
-        "command": " ".join(["python"] + sys.argv),
-        "platform": platform.platform(),
-        "cores": os.cpu_count(),
-        "load_average_1min_before": os.getloadavg()[0],
+        **report_header("cold_numpy_calls"),
         "numpy": np.__version__,
         "results": measure(args.rounds),
     }

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import sys
 import time
 
@@ -33,7 +32,7 @@ from vtwam_gym.camera import FixedCameraRenderer  # noqa: E402
 from vtwam_gym.robot import IMAGE_SIZE, WRIST_CAMERA  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # benchmarks/_report.py
-from _report import emit_report  # noqa: E402
+from _report import emit_report, report_header  # noqa: E402
 
 FRAME_SITE_GROUP = 4  # robot.py puts the tcp and pad-frame sites here
 
@@ -98,11 +97,7 @@ def main() -> None:
     parser.add_argument("--out", default=None, help="also write the JSON here")
     args = parser.parse_args()
     report = {
-        "benchmark": "render_cost",
-        "command": " ".join(["python"] + sys.argv),
-        "platform": platform.platform(),
-        "cores": os.cpu_count(),
-        "load_average_1min": os.getloadavg()[0],
+        **report_header("render_cost"),
         "mujoco": mujoco.__version__,
         "mujoco_gl": os.environ.get("MUJOCO_GL"),
         "lp_num_threads": os.environ.get("LP_NUM_THREADS"),
