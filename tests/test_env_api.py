@@ -285,3 +285,18 @@ def test_a_copied_env_steps_its_own_state_never_the_original():
         expected, *_ = reference.step(np.array([1.0, 0, -1.0, 0, 0, 0, 1.0]))
     np.testing.assert_array_equal(twin_obs["proprio"], expected["proprio"])
     np.testing.assert_array_equal(twin_obs["tactile"], expected["tactile"])
+
+
+def test_each_observation_is_new_arrays_that_a_user_may_change():
+    env = gym.make("VTWAM/WipeVase-v0", camera=False)
+    obs, _ = env.reset(seed=0)
+    for _ in range(3):
+        previous = obs
+        previous["tactile"][:] = 99.0  # e.g. normalised in place by the user's pipeline
+        previous["proprio"][:] = 99.0
+        obs, _, _, _, info = env.step(np.array([0.0, 0, 0, 0, 0, 0, 1.0]))
+        for key in ("tactile", "proprio"):
+            assert not np.shares_memory(obs[key], previous[key])
+            assert np.abs(obs[key]).max() < 10.0, key  # the env's state did not take the user's edit
+        assert info["contact"]  # the sponge is held: read from the env's own field
+    env.close()
