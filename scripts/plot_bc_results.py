@@ -17,6 +17,7 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from vtwam_policy.evaluation import EVAL_FILE, read_eval  # noqa: E402
+from vtwam_policy.model import save_figure  # noqa: E402
 
 
 def plot(runs: list[Path], out: Path) -> Path:
@@ -45,11 +46,7 @@ def plot(runs: list[Path], out: Path) -> Path:
     axis.set(ylim=(0, 1.12), ylabel="score / coverage",
              title=f"{first['task']}: {first['trials']} {'disturbed' if first['disturbance'] else 'nominal'} trials")
     axis.legend(fontsize=8, loc="upper right")
-    figure.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    figure.savefig(out, dpi=110)
-    plt.close(figure)
-    return out
+    return save_figure(figure, out, dpi=110)
 
 
 def main() -> None:

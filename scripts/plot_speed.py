@@ -9,9 +9,15 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import sys
 from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from vtwam_policy.model import save_figure  # noqa: E402
 
 
 def _label(report: dict) -> str:
@@ -55,11 +61,7 @@ def plot(reports: list[Path], out: Path) -> Path:
     axis.set_title("128×128 wrist camera + both sensors, one core (× = env ÷ floor, target ≤ 1.3)", fontsize=9)
     axis.legend(fontsize=7, loc="upper right", ncol=2)
     axis.set_ylim(0, max(max(v) for _, v, _ in series) * 1.35)
-    figure.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    figure.savefig(out, dpi=130)
-    plt.close(figure)
-    return out
+    return save_figure(figure, out, dpi=130)
 
 
 def main() -> None:

@@ -810,6 +810,21 @@ def _atomic_write(path: Path, write) -> None:
         raise
 
 
+def save_figure(figure, path: str | os.PathLike, dpi: int = 100) -> Path:
+    """Lay out a matplotlib ``figure``, write it to ``path`` as PNG atomically (folders made as needed) and
+    close it; returns the path."""
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        figure.tight_layout()
+        _atomic_write(path, lambda temporary: figure.savefig(temporary, format="png", dpi=dpi))
+    finally:
+        plt.close(figure)
+    return path
+
+
 def compute_normalization(data: TensorDict | Iterable[TensorDict]) -> dict[str, dict[str, torch.Tensor]]:
     """Per-channel mean/std of ``proprio`` (17,), ``action`` (7,) and ``tactile`` (6,) over one
     training batch or an iterable of them, skipping padded action steps and tactile frames.

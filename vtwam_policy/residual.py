@@ -66,7 +66,7 @@ from vtwam_policy.evaluation import (
     run_trial,
     write_eval,
 )
-from vtwam_policy.model import VTWAM, _atomic_write
+from vtwam_policy.model import VTWAM, _atomic_write, save_figure
 from vtwam_policy.rollout import DEFAULT_EXECUTE_STEPS, ChunkExecutor
 
 CONFIG_FILE = "config.json"
@@ -460,11 +460,7 @@ def plot_learning_curve(run_dir: Path, payload: dict[str, Any]) -> Path:
     ax_score.set(xlabel="frames", ylabel="score", title="score (disturbed)", ylim=(-0.05, 1.05))
     ax_score.legend(fontsize=8)
     ax_return.set(xlabel="frames", ylabel="return", title="training episode return")
-    figure.tight_layout()
-    path = run_dir / PLOT_FILE
-    _atomic_write(path, lambda p: figure.savefig(p, format="png", dpi=100))
-    plt.close(figure)
-    return path
+    return save_figure(figure, run_dir / PLOT_FILE)
 
 
 def save_state(run_dir: Path, write, name: str = CHECKPOINT_DIR) -> Path:

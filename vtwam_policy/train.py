@@ -49,7 +49,7 @@ import torch.distributed as dist
 from torch import nn
 
 from vtwam_policy.config import VARIANTS, VTWAMConfig
-from vtwam_policy.model import VTWAM, _atomic_write
+from vtwam_policy.model import VTWAM, _atomic_write, save_figure
 from vtwam_policy.tokenizers import pretrain_tactile_vae, pretrain_visual_vae
 
 RUN_FORMAT_VERSION = 1
@@ -385,11 +385,7 @@ def plot_losses(run_dir: str | os.PathLike) -> Path:
     title = json.loads(config_path.read_text())["train"]["variant"] if config_path.is_file() else ""
     axis.set_title(f"{title} training loss")
     axis.legend()
-    figure.tight_layout()
-    path = Path(run_dir) / LOSS_PLOT_FILE
-    _atomic_write(path, lambda temporary: figure.savefig(temporary, format="png", dpi=100))
-    plt.close(figure)
-    return path
+    return save_figure(figure, Path(run_dir) / LOSS_PLOT_FILE)
 
 
 # ------------------------------------------------------------------------- tokenizers
