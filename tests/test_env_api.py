@@ -300,3 +300,21 @@ def test_each_observation_is_new_arrays_that_a_user_may_change():
             assert np.abs(obs[key]).max() < 10.0, key  # the env's state did not take the user's edit
         assert info["contact"]  # the sponge is held: read from the env's own field
     env.close()
+
+
+def test_proprio_follows_its_layout():
+    from vtwam_gym.control import rotation_6d
+
+    env = gym.make("VTWAM/WipeVase-v0", camera=False)
+    u = env.unwrapped
+    obs, _ = env.reset(seed=0)
+    obs, *_ = env.step(np.array([0.5, -0.5, 0.2, 0.3, 0, -0.2, 1.0]))
+    d, tcp = u.data, u.model.site("tcp").id
+    fingers = [u.model.joint(n).qposadr[0] for n in ("left_finger", "right_finger")]
+    arm = [u.model.joint(f"joint{i}").qposadr[0] for i in range(1, 8)]
+    expected = np.concatenate([d.site_xpos[tcp], rotation_6d(d.site_xmat[tcp].reshape(3, 3)),
+                               [d.qpos[fingers].sum()], d.qpos[arm]]).astype(np.float32)
+    np.testing.assert_array_equal(obs["proprio"], expected)
+    mat = d.site_xmat[tcp].reshape(3, 3)
+    np.testing.assert_array_equal(rotation_6d(mat), np.concatenate([mat[:, 0], mat[:, 1]]))  # two columns
+    env.close()

@@ -245,12 +245,14 @@ def _rotation_error(target: np.ndarray, current: np.ndarray, out: np.ndarray | N
     return vel
 
 
-ROTATION_6D_INDEX = (0, 3, 6, 1, 4, 7)  # the 6-D representation's entries in a row-major (9,) rotation matrix
+# The 6-D representation's entries in a row-major (9,) rotation matrix: column 0, then column 1.
+ROTATION_6D_INDEX = np.array([0, 3, 6, 1, 4, 7])
+ROTATION_6D_INDEX.flags.writeable = False
 
 
 def rotation_6d(mat: np.ndarray) -> np.ndarray:
     """The continuous 6-D rotation representation (first two columns of ``mat`` (3, 3), column-major)."""
-    return np.asarray(mat).reshape(9)[list(ROTATION_6D_INDEX)]
+    return np.asarray(mat).reshape(9)[ROTATION_6D_INDEX]
 
 
 def home_joint_positions(controller: CartesianController, tcp_pos, tcp_mat, q_guess=None) -> np.ndarray:

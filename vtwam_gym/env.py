@@ -147,7 +147,6 @@ class VTWAMEnv(gym.Env):
         self._finger_qadr = np.array([self.model.joint(n).qposadr[0] for n in FINGER_JOINT_NAMES])
         self._finger_dofadr = np.array([self.model.joint(n).dofadr[0] for n in FINGER_JOINT_NAMES])
         self._tcp = self.model.site("tcp").id
-        self._rotation_6d_index = np.array(ROTATION_6D_INDEX)
         self._tool = self.model.body(self.tool_body).id
         self._tool_qadr = self.model.jnt_qposadr[self.model.body_jntadr[self._tool]]
         self._tool_dofadr = self.model.jnt_dofadr[self.model.body_jntadr[self._tool]]
@@ -414,7 +413,7 @@ class VTWAMEnv(gym.Env):
         qpos = arrays.qpos
         out = np.empty(PROPRIO_DIM, np.float32)  # filled in place: fewer small arrays than a concatenation
         out[:3] = arrays.site_xpos[self._tcp]
-        out[3:9] = arrays.site_xmat[self._tcp][self._rotation_6d_index]
+        out[3:9] = arrays.site_xmat[self._tcp][ROTATION_6D_INDEX]
         out[9] = qpos[self._finger_qadr[0]] + qpos[self._finger_qadr[1]]
         out[10:] = qpos[self._arm_qadr]
         return out

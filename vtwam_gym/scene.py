@@ -144,7 +144,7 @@ class ContactPair:
         if np.intersect1d(geoms_a, geoms_b).size:
             raise ValueError(f"ContactPair: geom sets overlap: {np.intersect1d(geoms_a, geoms_b).tolist()}")
         self.model = model
-        self._side = np.zeros(model.ngeom, np.int8)  # bit 1: in set a, bit 2: in set b
+        self._side = np.zeros(model.ngeom, np.int64)  # bit 1: in set a, bit 2: in set b (the kernel's dtype)
         self._side[geoms_a] = 1
         self._side[geoms_b] = 2
         # With elliptic cones the first efc row of a contact is its normal force; otherwise ask MuJoCo.
@@ -154,7 +154,6 @@ class ContactPair:
         if native and not kernel_fits:
             raise ValueError("ContactPair(native=True) needs the compiled kernels and elliptic friction cones")
         self.native = kernel_fits if native is None else bool(native)
-        self._side_i64 = self._side.astype(np.int64)  # (the kernel's side table)
 
     def read(self, data: mujoco.MjData) -> PairContacts:
         """The active contacts (excluded / inactive ones skipped) between the two sets now."""
@@ -165,7 +164,7 @@ class ContactPair:
         if self.native:
             positions, normal, penetration = np.empty((ncon, 3)), np.empty(ncon), np.empty(ncon)
             count = KERNELS.pair_contacts(contacts.geom, contacts.efc_address, contacts.pos, contacts.dist,
-                                          data.efc_force, self._side_i64, positions, normal, penetration)
+                                          data.efc_force, self._side, positions, normal, penetration)
             if count == 0:
                 return _NO_CONTACTS
             return PairContacts(positions[:count], normal[:count], penetration[:count])

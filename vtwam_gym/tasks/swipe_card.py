@@ -75,12 +75,8 @@ N_EDGE_SAMPLES = 16  # points along the card's edge tested against the read band
 
 
 
-def _edge_offsets(n: int) -> np.ndarray:
-    """``n`` evenly spaced offsets (n,) [m] along the card's entering edge, from its centre, end to end."""
-    return np.linspace(-CARD_WIDTH / 2, CARD_WIDTH / 2, n)
-
-
-_EDGE_SAMPLES = tuple(_edge_offsets(N_EDGE_SAMPLES).tolist())
+# Evenly spaced offsets [m] along the card's entering edge, from its centre, end to end.
+_EDGE_SAMPLES = tuple(np.linspace(-CARD_WIDTH / 2, CARD_WIDTH / 2, N_EDGE_SAMPLES).tolist())
 
 
 class SwipeCardEnv(VTWAMEnv):
@@ -165,11 +161,6 @@ class SwipeCardEnv(VTWAMEnv):
         mid = [rel[0] * r[j] + rel[1] * r[3 + j] + rel[2] * r[6 + j] for j in range(3)]  # rel @ R
         direction = [m[0] * r[j] + m[3] * r[3 + j] + m[6] * r[6 + j] for j in range(3)]  # M[:, 0] @ R
         return mid, direction
-
-    def card_edge_in_slot_frame(self, n: int = 16) -> np.ndarray:
-        """Points (n, 3) along the card's entering edge, in the slot frame [m]."""
-        mid, direction = self.card_edge_line_in_slot_frame()
-        return np.array(mid) + _edge_offsets(n)[:, None] * np.array(direction)
 
     def update_progress(self) -> None:
         mid, direction = self.card_edge_line_in_slot_frame()
