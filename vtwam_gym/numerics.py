@@ -77,6 +77,11 @@ class ArrayViews:
                 value = getattr(value, part)
             setattr(self, name.replace(".", "_"), value)
 
+    @property
+    def source(self):
+        """The MjData or MjModel viewed."""
+        return self._source
+
     def __getstate__(self) -> dict:
         return {"source": self._source, "names": self._names}
 

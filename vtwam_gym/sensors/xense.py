@@ -234,7 +234,7 @@ class XensePads:
         self._contact_index = np.stack(contact_index)  # (P, 10) into sensordata
         self.taxel_xy_mm = np.stack(xy)  # (P, rows, cols, 2), taxel centres in each pad's frame
         self._kernel_params_config: XenseConfig | None = None  # the config self._kernel_params were made for
-        self._arrays_of: mujoco.MjData | None = None  # the MjData that self._arrays views
+        self._arrays: ArrayViews | None = None  # views of the MjData last measured
         self.reset(np.random.default_rng(0))
 
     @property
@@ -336,9 +336,9 @@ class XensePads:
                                             -cfg.poisson_ratio * cfg.gel_thickness_mm / (2.0 * cfg.pitch_mm)])
             self._kernel_params_config = cfg
             self._field_shape = (self.n_pads, 3, cfg.rows, cfg.cols)
-        if data is not self._arrays_of:  # (views of the MjData's arrays, made once per MjData)
-            self._arrays, self._arrays_of = ArrayViews(data, ("sensordata", "site_xpos", "site_xmat")), data
         arrays = self._arrays
+        if arrays is None or arrays.source is not data:  # (views of the MjData's arrays, made once per MjData)
+            arrays = self._arrays = ArrayViews(data, ("sensordata", "site_xpos", "site_xmat"))
         deformation, force = np.empty(self._field_shape), np.empty(self._field_shape)
         wrench = np.empty((self._field_shape[0], 6))
         KERNELS.xense_measure(arrays.sensordata, arrays.site_xpos, arrays.site_xmat, *self._kernel_constants,
