@@ -5,6 +5,10 @@ it builds a camera object, copies and restores the render flags, allocates the i
 A control step of the environment renders the same camera at every step, so :class:`FixedCameraRenderer` sets
 all of that up once and a frame is four MuJoCo calls and one copy.  The pixels are the same as
 ``mujoco.Renderer``'s (same scene, options and GL calls; ``tests/test_camera.py`` checks them bit for bit).
+
+:func:`wrist_camera_renderer` is the environment's wrist camera: it skips the robot parts behind the camera
+(:data:`vtwam_gym.robot.BEHIND_WRIST_CAMERA_GROUP`) and samples textures at the nearest texel
+(:func:`sample_textures_nearest`).
 """
 
 from __future__ import annotations
@@ -13,6 +17,8 @@ import functools
 
 import mujoco
 import numpy as np
+
+from vtwam_gym.robot import BEHIND_WRIST_CAMERA_GROUP, IMAGE_SIZE, WRIST_CAMERA
 
 
 class FixedCameraRenderer:
@@ -23,12 +29,15 @@ class FixedCameraRenderer:
             ``width`` × ``height`` (a larger buffer works but renders slower).
         camera: name of a camera in ``model``.
         height, width: image size [pixels].
+        nearest_textures: sample the model's 2-D textures at the nearest texel (:func:`sample_textures_nearest`)
+            instead of MuJoCo's trilinear mipmapping.
 
     The OpenGL context is created here, in the calling process (create the renderer inside each worker
     process, not before forking).  Call :meth:`close` to free it.
     """
 
-    def __init__(self, model: mujoco.MjModel, camera: str, height: int, width: int) -> None:
+    def __init__(self, model: mujoco.MjModel, camera: str, height: int, width: int,
+                 nearest_textures: bool = False) -> None:
         self._gl_context = self._mjr_context = None  # (close() is safe if the constructor fails below)
         camera_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
         if camera_id < 0:
@@ -54,6 +63,8 @@ class FixedCameraRenderer:
         self._gl_context.make_current()
         self._mjr_context = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150)
         mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._mjr_context)
+        if nearest_textures:
+            sample_textures_nearest(self._mjr_context)
 
     @property
     def option(self) -> mujoco.MjvOption:
@@ -94,6 +105,34 @@ class FixedCameraRenderer:
             self.close()
         except Exception:  # noqa: BLE001  (at interpreter exit the GL library may already be unloaded)
             pass
+
+
+def wrist_camera_renderer(model: mujoco.MjModel) -> FixedCameraRenderer:
+    """The environment's 128×128 wrist camera: the robot parts behind it not drawn, textures sampled nearest."""
+    renderer = FixedCameraRenderer(model, WRIST_CAMERA, IMAGE_SIZE, IMAGE_SIZE, nearest_textures=True)
+    renderer.option.geomgroup[BEHIND_WRIST_CAMERA_GROUP] = 0
+    return renderer
+
+
+def sample_textures_nearest(context: mujoco.MjrContext) -> None:
+    """Make ``context``'s 2-D textures sample the nearest texel, magnified and minified (no mipmaps).
+
+    Call it with ``context``'s GL context current.  Why: on a software rasteriser (Mesa's llvmpipe) MuJoCo's
+    trilinear mipmapped sampling of the table's checker costs about 0.15 ms of a 128×128 frame, as much as the
+    rest of the table.  At the wrist camera's working distances a table texel (4.7 mm) is larger than a pixel's
+    footprint (2–3 mm), so the table is mostly magnified: nearest sampling keeps the checks' edges sharp, like
+    every geometry edge of an image rendered without multisampling, and changes a table pixel by at most the
+    checker's own contrast.  Cube and skybox textures are left as MuJoCo made them.
+    """
+    from OpenGL import GL  # PyOpenGL: a dependency of mujoco, already loaded by its EGL and OSMesa backends
+
+    for index in range(context.ntexture):
+        if context.textureType[index] != mujoco.mjtTexture.mjTEXTURE_2D:
+            continue
+        GL.glBindTexture(GL.GL_TEXTURE_2D, int(context.texture[index]))
+        GL.glTexParameteri(GL.GL_TEXTURE_2D, GL.GL_TEXTURE_MIN_FILTER, GL.GL_NEAREST)
+        GL.glTexParameteri(GL.GL_TEXTURE_2D, GL.GL_TEXTURE_MAG_FILTER, GL.GL_NEAREST)
+    GL.glBindTexture(GL.GL_TEXTURE_2D, 0)
 
 
 @functools.cache

@@ -31,7 +31,7 @@ from gymnasium import spaces
 os.environ.setdefault("MUJOCO_GL", "egl")
 import mujoco  # noqa: E402  (MUJOCO_GL must be set before the first import)
 
-from vtwam_gym.camera import FixedCameraRenderer  # noqa: E402
+from vtwam_gym.camera import FixedCameraRenderer, wrist_camera_renderer  # noqa: E402
 from vtwam_gym.control import ROTATION_6D_INDEX, CartesianController, home_joint_positions  # noqa: E402
 from vtwam_gym.disturbances import DisturbancePlan, DisturbanceSet, draw_plan  # noqa: E402
 from vtwam_gym.numerics import KERNELS, ArrayViews, all_finite, as_basic_index, clip  # noqa: E402
@@ -39,7 +39,6 @@ from vtwam_gym.robot import (  # noqa: E402
     FINGER_JOINT_NAMES,
     IMAGE_SIZE,
     JOINT_NAMES,
-    WRIST_CAMERA,
     RobotConfig,
     build_robot_spec,
 )
@@ -421,7 +420,7 @@ class VTWAMEnv(gym.Env):
     def render_wrist(self) -> np.ndarray:
         """The 128×128 wrist-camera image, uint8 (128, 128, 3)."""
         if self._renderer is None:
-            self._renderer = FixedCameraRenderer(self.model, WRIST_CAMERA, IMAGE_SIZE, IMAGE_SIZE)
+            self._renderer = wrist_camera_renderer(self.model)
         return self._renderer.render(self.data)  # a new array at every call
 
     def _info(self) -> dict[str, Any]:

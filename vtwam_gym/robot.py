@@ -22,6 +22,13 @@ Frames (all right-handed):
 The sites are frames, not objects: they sit in site group 4, which MuJoCo's renderers and viewer hide by
 default, so the wrist camera never sees the TCP marker between the fingers (and skips drawing it).
 
+The arm links, the flange and the camera housing are in geom group :data:`BEHIND_WRIST_CAMERA_GROUP` (2):
+the scene view and MuJoCo's viewer draw them, the wrist camera's renderer skips them.  The camera looks
+along the fingers, away from the arm: the flange and housing are rigid with it and outside its view, and the
+links stay behind it in every task's workspace (``tests/test_camera.py`` renders each task's expert and
+perturbed rollouts with and without them and gets the same pixels).  On a software rasteriser every geom
+drawn costs about 15 µs even when none of it lands in the image.
+
 Tasks start from :func:`build_robot_spec` and attach their scene with ``spec.worldbody.add_body(...)``.
 """
 
@@ -63,6 +70,7 @@ FINGER_JOINT_NAMES: tuple[str, str] = ("left_finger", "right_finger")
 PAD_NAMES: tuple[str, str] = ("left_pad", "right_pad")
 WRIST_CAMERA = "wrist"
 IMAGE_SIZE = 128
+BEHIND_WRIST_CAMERA_GROUP = 2  # geom group of the robot parts the wrist camera cannot see (see above)
 
 
 @dataclass(frozen=True)
@@ -180,7 +188,8 @@ def _gripper_xml(cfg: RobotConfig) -> str:
     return f"""
     <body name="gripper" pos="0 0 0" gravcomp="1">
       <geom class="link" type="cylinder" pos="0 0 0.008" size="0.04 0.008" mass="0.2"/>
-      <geom class="link" type="box" pos="0 0 0.035" size="0.03 0.055 0.02" mass="0.6" rgba="0.15 0.15 0.17 1"/>
+      <geom class="link" type="box" pos="0 0 0.035" size="0.03 0.055 0.02" mass="0.6" rgba="0.15 0.15 0.17 1"
+            group="0"/>  <!-- the palm: in the wrist view -->
       <site name="tcp" pos="0 0 {tcp_z:.6g}" size="0.004" rgba="1 0 0 0.5" group="4"/>
       <camera name="{WRIST_CAMERA}" pos="0.075 0 0.035" xyaxes="0 -1 0 -0.75 0 -0.66" fovy="70"/>
       <geom class="link" type="box" pos="0.06 0 0.03" size="0.02 0.015 0.012" mass="0.05" rgba="0.1 0.1 0.1 1"/>
@@ -228,7 +237,8 @@ def robot_xml(cfg: RobotConfig | None = None) -> str:
     <!-- Arm links: contype 2 / conaffinity 1, so links never collide with each other (their capsules overlap
          at the joints, and MuJoCo only filters parent-child pairs) but do collide with the scene (type 1). -->
     <default class="link">
-      <geom type="capsule" rgba="0.85 0.85 0.88 1" contype="2" conaffinity="1" condim="3"/>
+      <geom type="capsule" rgba="0.85 0.85 0.88 1" contype="2" conaffinity="1" condim="3"
+            group="{BEHIND_WRIST_CAMERA_GROUP}"/>
     </default>
     <default class="finger">
       <geom rgba="0.25 0.25 0.28 1" condim="3"/>
