@@ -1,13 +1,18 @@
-"""What the wrist image costs with the model's visual settings, against the settings it had before.
+"""What each of the wrist camera's visual settings saves, frame by frame along expert rollouts.
 
-Two renderers of the same model and state, timed alternately frame by frame along an expert rollout (so both
-see the same views under the same machine load), and compared by their medians:
+Renderers of the same model and state, timed in turn (in a fresh random order at every frame, after one
+untimed frame, so that none of them always meets the caches the physics left cold) along an expert rollout,
+and compared by their medians:
 
-* ``current``: the model as built (``numquads="1"``: a box face is two triangles; the robot's frame sites in
-  site group 4, which the renderer hides);
-* ``previous``: ``numquads="4"`` (each box face 4×4 quads) and the sites drawn.
+* ``current``: the environment's wrist camera (:func:`vtwam_gym.camera.wrist_camera_renderer`);
+* ``rear_parts_drawn``: the same, drawing the robot parts behind the camera (geom group 2: arm links, flange,
+  camera housing), which are never in its view;
+* ``mipmapped_textures``: the same, sampling textures with MuJoCo's trilinear mipmaps instead of the nearest
+  texel;
+* ``before``: all the earlier settings together: both of the above, boxes drawn as 4×4 quads a face
+  (``numquads="4"`` instead of ``"1"``) and the robot's frame sites drawn.
 
-Also reported: how many pixels of each frame differ between the two, and by how much (0–255).
+Also reported, against ``current``: how many pixels of each frame differ, and by how much (0–255).
 
 Usage::
 
@@ -28,65 +33,80 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
 import vtwam_gym  # noqa: E402
-from vtwam_gym.camera import FixedCameraRenderer  # noqa: E402
-from vtwam_gym.robot import IMAGE_SIZE, WRIST_CAMERA  # noqa: E402
+from vtwam_gym.camera import FixedCameraRenderer, wrist_camera_renderer  # noqa: E402
+from vtwam_gym.robot import BEHIND_WRIST_CAMERA_GROUP, IMAGE_SIZE, WRIST_CAMERA  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # benchmarks/_report.py
 from _report import emit_report, report_header  # noqa: E402
 
 FRAME_SITE_GROUP = 4  # robot.py puts the tcp and pad-frame sites here
+VARIANTS = ("current", "rear_parts_drawn", "mipmapped_textures", "before")
 
 
-def previous_settings_renderer(model: mujoco.MjModel) -> FixedCameraRenderer:
-    """A wrist renderer with the earlier visual settings: boxes drawn as 4×4 quads a face, sites shown."""
-    current = model.vis.quality.numquads
-    model.vis.quality.numquads = 4  # read when the renderer's context builds its meshes
-    try:
+def variant_renderer(model: mujoco.MjModel, variant: str) -> FixedCameraRenderer:
+    """A wrist renderer with the named settings (see the module docstring)."""
+    if variant == "current":
+        return wrist_camera_renderer(model)
+    if variant == "rear_parts_drawn":
+        renderer = wrist_camera_renderer(model)
+        renderer.option.geomgroup[BEHIND_WRIST_CAMERA_GROUP] = 1
+        return renderer
+    if variant == "mipmapped_textures":
         renderer = FixedCameraRenderer(model, WRIST_CAMERA, IMAGE_SIZE, IMAGE_SIZE)
-    finally:
-        model.vis.quality.numquads = current
-    renderer.option.sitegroup[FRAME_SITE_GROUP] = 1
-    return renderer
+        renderer.option.geomgroup[BEHIND_WRIST_CAMERA_GROUP] = 0
+        return renderer
+    if variant == "before":
+        numquads = model.vis.quality.numquads
+        model.vis.quality.numquads = 4  # read when the renderer's context builds its meshes
+        try:
+            renderer = FixedCameraRenderer(model, WRIST_CAMERA, IMAGE_SIZE, IMAGE_SIZE)
+        finally:
+            model.vis.quality.numquads = numquads
+        renderer.option.sitegroup[FRAME_SITE_GROUP] = 1
+        return renderer
+    raise ValueError(f"unknown variant {variant!r}; expected one of {VARIANTS}")
 
 
-def measure_task(env_id: str, steps: int, frames_per_step: int = 3) -> dict:
-    """Median render milliseconds of both settings, and the pixel differences, along an expert rollout."""
+def measure_task(env_id: str, steps: int, frames_per_step: int = 2, seed: int = 0) -> dict:
+    """Median render milliseconds of each variant, and its pixel differences to ``current``, along an expert
+    rollout of ``steps`` control steps (``frames_per_step`` timed frames of each variant per step)."""
     env = gym.make(env_id, camera=True)
     u = env.unwrapped
-    obs, _ = env.reset(seed=0)
+    obs, _ = env.reset(seed=seed)
     expert = u.make_expert()
-    current = FixedCameraRenderer(u.model, WRIST_CAMERA, IMAGE_SIZE, IMAGE_SIZE)
-    previous = previous_settings_renderer(u.model)
-    times: dict[str, list[float]] = {"current": [], "previous": []}
-    changed, largest = [], 0
+    renderers = {name: variant_renderer(u.model, name) for name in VARIANTS}
+    times: dict[str, list[float]] = {name: [] for name in VARIANTS}
+    changed: dict[str, list[int]] = {name: [] for name in VARIANTS[1:]}
+    largest = dict.fromkeys(VARIANTS[1:], 0)
+    order = np.random.default_rng(seed)
     for _ in range(steps):
         obs, _, terminated, truncated, _ = env.step(expert(obs))
+        renderers["current"].render(u.data)  # untimed: the caches as the step left them
+        images = {}
         for _ in range(frames_per_step):
-            start = time.perf_counter()
-            new = current.render(u.data)
-            times["current"].append(time.perf_counter() - start)
-            start = time.perf_counter()
-            old = previous.render(u.data)
-            times["previous"].append(time.perf_counter() - start)
-        difference = np.abs(new.astype(np.int16) - old).max(axis=-1)
-        changed.append(int(np.count_nonzero(difference)))
-        largest = max(largest, int(difference.max()))
+            for name in order.permutation(VARIANTS):
+                start = time.perf_counter()
+                images[name] = renderers[name].render(u.data)
+                times[name].append(time.perf_counter() - start)
+        for name in VARIANTS[1:]:
+            difference = np.abs(images[name].astype(np.int16) - images["current"]).max(axis=-1)
+            changed[name].append(int(np.count_nonzero(difference)))
+            largest[name] = max(largest[name], int(difference.max()))
         if terminated or truncated:
             obs, _ = env.reset()
-    current.close()
-    previous.close()
+    for renderer in renderers.values():
+        renderer.close()
     env.close()
-    current_ms, previous_ms = (1e3 * float(np.median(times[k])) for k in ("current", "previous"))
+    medians = {name: 1e3 * float(np.median(times[name])) for name in VARIANTS}
     return {
         "task": env_id,
         "steps": steps,
-        "render_ms_median_current": current_ms,
-        "render_ms_median_previous": previous_ms,
-        "current_over_previous": current_ms / previous_ms,
-        "changed_pixels_per_frame_median": float(np.median(changed)),
-        "changed_pixels_per_frame_max": int(max(changed)),
-        "pixels_per_frame": IMAGE_SIZE * IMAGE_SIZE,
+        "render_ms_median": medians,
+        "current_over": {name: medians["current"] / medians[name] for name in VARIANTS[1:]},
+        "changed_pixels_per_frame_median": {name: float(np.median(changed[name])) for name in VARIANTS[1:]},
+        "changed_pixels_per_frame_max": {name: int(max(changed[name])) for name in VARIANTS[1:]},
         "largest_pixel_change": largest,
+        "pixels_per_frame": IMAGE_SIZE * IMAGE_SIZE,
     }
 
 

@@ -1,6 +1,7 @@
 """Generate the README pictures from the code: one view per task (scene + both tactile fields, colour = dz,
-arrows = shear) taken mid-wipe / mid-insertion under the scripted expert, and a WipeVase trace showing the
-touch-measured load, the true contact force and the coverage through a support-drop disturbance.
+arrows = shear) taken mid-wipe / mid-insertion under the scripted expert, the six tasks' 128×128 wrist images
+at the same steps (what a policy sees), and a WipeVase trace showing the touch-measured load, the true contact
+force and the coverage through a support-drop disturbance.
 
 Usage::
 
@@ -16,26 +17,50 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
-from PIL import Image  # noqa: E402
+from PIL import Image, ImageDraw  # noqa: E402
 
 import vtwam_gym  # noqa: E402
 from vtwam_gym.experts import axial_load  # noqa: E402
 
 
-def task_view(env_id: str, seed: int = 0, max_steps: int = 400) -> np.ndarray:
-    """The rendered view at the expert's step with the largest tool contact force (a frame that shows touch)."""
-    env = gym.make(env_id, render_mode="rgb_array")
+def task_view(env_id: str, seed: int = 0, max_steps: int = 400) -> tuple[np.ndarray, np.ndarray]:
+    """The rendered view and the wrist image at the expert's step with the largest tool contact force (a frame
+    that shows touch)."""
+    env = gym.make(env_id, render_mode="rgb_array", camera=True)
     expert = vtwam_gym.make_expert(env)
     obs, info = env.reset(seed=seed)
-    best_force, best_frame = -1.0, env.render()
+    best_force, best_frame, best_wrist = -1.0, env.render(), obs["wrist_rgb"]
     for _ in range(max_steps):
         obs, _, terminated, truncated, info = env.step(expert(obs))
         if info["contact_force"] > best_force and not (terminated or truncated):
-            best_force, best_frame = info["contact_force"], env.render()
+            best_force, best_frame, best_wrist = info["contact_force"], env.render(), obs["wrist_rgb"]
         if terminated or truncated:
             break
     env.close()
-    return best_frame
+    return best_frame, best_wrist
+
+
+def wrist_strip(images: dict[str, np.ndarray], scale: int = 2, gap: int = 6, label_px: int = 14) -> np.ndarray:
+    """The wrist images (128, 128, 3) side by side, each enlarged ``scale`` times (nearest pixel: the pixels
+    are the observation's) under its task's name."""
+    tiles = [np.kron(image, np.ones((scale, scale, 1), np.uint8)) for image in images.values()]
+    height, width = tiles[0].shape[:2]
+    strip = np.full((height + label_px, len(tiles) * (width + gap) - gap, 3), 255, np.uint8)
+    for k, tile in enumerate(tiles):
+        strip[label_px:, k * (width + gap): k * (width + gap) + width] = tile
+    picture = Image.fromarray(strip)
+    draw = ImageDraw.Draw(picture)
+    for k, name in enumerate(images):
+        draw.text((k * (width + gap) + 2, 1), name, fill=(0, 0, 0))
+    return np.asarray(picture)
+
+
+def save_png(image: np.ndarray, path: str) -> str:
+    """Write ``image`` as a PNG atomically (a reader never sees half a file); returns ``path``."""
+    partial = f"{path}.partial"
+    Image.fromarray(image).save(partial, format="PNG")
+    os.replace(partial, path)
+    return path
 
 
 def wipe_vase_trace(path: str, seed: int = 1) -> dict:
@@ -90,11 +115,11 @@ def main() -> None:
     parser.add_argument("--out", default="docs/img")
     args = parser.parse_args()
     os.makedirs(args.out, exist_ok=True)
+    wrist_images = {}
     for name in args.tasks:
-        frame = task_view(vtwam_gym.task_id(name))
-        path = os.path.join(args.out, f"{name}.png")
-        Image.fromarray(frame).save(path)
-        print("wrote", path)
+        frame, wrist_images[name] = task_view(vtwam_gym.task_id(name))
+        print("wrote", save_png(frame, os.path.join(args.out, f"{name}.png")))
+    print("wrote", save_png(wrist_strip(wrist_images), os.path.join(args.out, "wrist_views.png")))
     if "WipeVase" in args.tasks:
         path = os.path.join(args.out, "WipeVase_trace.png")
         print("wrote", path, wipe_vase_trace(path))

@@ -83,10 +83,15 @@ def test_speed_plot_draws_the_committed_reports_and_refuses_other_json(tmp_path)
         module.plot([other], tmp_path / "t.png")
 
 
-def test_render_cost_compares_current_and_previous_visual_settings():
-    result = _load_benchmark("render_cost").measure_task("VTWAM/WipeBoard-v0", steps=3)
-    assert result["render_ms_median_current"] > 0 and result["render_ms_median_previous"] > 0
-    assert math.isclose(result["current_over_previous"],
-                        result["render_ms_median_current"] / result["render_ms_median_previous"])
-    # The two settings draw the same scene: only shading across box faces and edge pixels may differ.
-    assert 0 <= result["changed_pixels_per_frame_median"] < 0.1 * result["pixels_per_frame"]
+def test_render_cost_times_each_wrist_setting_against_its_reversal():
+    result = _load_benchmark("render_cost").measure_task("VTWAM/InsertPlug-v0", steps=3)
+    medians = result["render_ms_median"]
+    assert set(medians) == {"current", "rear_parts_drawn", "mipmapped_textures", "before"}
+    assert all(ms > 0 for ms in medians.values())
+    for name, ratio in result["current_over"].items():
+        assert math.isclose(ratio, medians["current"] / medians[name])
+    # Drawing the parts behind the camera changes no pixel; the other settings change few of them.
+    assert result["largest_pixel_change"]["rear_parts_drawn"] == 0
+    assert 0 < result["changed_pixels_per_frame_max"]["mipmapped_textures"] < 0.1 * result["pixels_per_frame"]
+    assert result["largest_pixel_change"]["mipmapped_textures"] <= 20  # the table checker's contrast
+    assert 0 < result["changed_pixels_per_frame_median"]["before"] < 0.2 * result["pixels_per_frame"]
