@@ -25,8 +25,10 @@ def test_env_throughput_reports_env_floor_and_native_sensor_floor():
     for key in ("camera_steps_per_s", "no_camera_steps_per_s", "floor_steps_per_s", "camera_over_floor",
                 "camera_over_floor_with_native_sensors", "floor_with_native_sensors_ms_median"):
         assert math.isfinite(result[key]) and result[key] > 0, key
-    # The ratio is the same two medians divided: floors and the camera step are on one time base.
+    # The ratios are the same medians divided: floors and the camera step are on one time base.
     assert math.isclose(result["camera_over_floor"], result["step_ms_camera_median"] / result["floor_ms_median"])
+    assert math.isclose(result["camera_over_floor_with_native_sensors"],
+                        result["step_ms_camera_median"] / result["floor_with_native_sensors_ms_median"])
     assert result["n_substeps"] == 17
 
 
