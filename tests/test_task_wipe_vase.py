@@ -4,6 +4,7 @@ expert against the open-loop plan when the support drops (the paper's vase exper
 from __future__ import annotations
 
 import gymnasium as gym
+import mujoco
 import numpy as np
 import pytest
 from task_probes import update_progress_touching
@@ -111,3 +112,31 @@ def test_support_drop_defeats_the_open_loop_plan_but_not_the_tactile_expert():
     open_loop, _ = _run("VTWAM/WipeVase-v0", seed=seed, disturbance=True, tactile_feedback=False)
     assert open_loop["score"] < 1.0
     assert sum(open_loop["rewards"]) < sum(tactile["rewards"]) - SUCCESS_BONUS  # however long it stays in contact
+
+
+def test_dirt_patches_lie_tangent_on_the_vase_in_rows_at_every_reset():
+    env = WipeVaseEnv(camera=False)
+    m = env.model
+    for seed in range(8):
+        env.reset(seed=seed)
+        radius, half_height = env.vase_shape
+        centre = m.geom_pos[m.geom("vase").id]
+        for i, cell in enumerate(env.cells_local):
+            gid = m.geom(f"dirt{i}").id
+            frame = np.zeros(9)
+            mujoco.mju_quat2Mat(frame, m.geom_quat[gid])
+            x_axis, z_axis = frame.reshape(3, 3)[:, 0], frame.reshape(3, 3)[:, 2]
+            p = cell - centre
+            normal = np.array([p[0] / radius**2, p[1] / radius**2, p[2] / half_height**2])
+            normal /= np.linalg.norm(normal)
+            assert np.dot(z_axis, normal) > 1 - 1e-9  # the square lies on the surface...
+            assert abs(x_axis[2]) < 1e-9  # ...with one edge along the azimuth (horizontal)
+            # Its centre just outside the cell, and every corner of its underside inside the vase: no gap
+            # shows between the flat square and the curved surface.
+            np.testing.assert_allclose(m.geom_pos[gid] - cell, 0.0006 * normal, atol=1e-12)
+            half_side, _, half_thickness = m.geom_size[gid]
+            for sx, sy in ((1, 1), (1, -1), (-1, 1), (-1, -1)):
+                corner = m.geom_pos[gid] + frame.reshape(3, 3) @ [sx * half_side, sy * half_side, -half_thickness]
+                q = corner - centre
+                assert (q[0] ** 2 + q[1] ** 2) / radius**2 + q[2] ** 2 / half_height**2 <= 1.0
+    env.close()

@@ -2,8 +2,9 @@
 
 Scene: a vase (an ellipsoid body, semi-axes R, R, C) stands on a support plate (a mocap body, so it can
 move).  The target band is a latitude band of the vase's upper half facing the robot, split into
-``N_AZ × N_EL`` cells, each drawn as a dirt patch that disappears when wiped.  The sponge — a handle box
-plus a rounded foam head — starts held between the pads **by friction**.
+``N_AZ × N_EL`` cells, each drawn as a square dirt patch (a thin box tangent to the vase, edges along the
+azimuth and elevation) that disappears when wiped.  The sponge — a round handle plus a foam ball head —
+starts held between the pads **by friction**.
 
 Hidden parameter: the support height varies by ±15 mm per episode (and the vase's size a little), which a
 128×128 wrist camera cannot resolve to the millimetre a gentle wipe needs; with ``disturbance=True`` the
@@ -53,6 +54,7 @@ N_AZ, N_EL = 5, 2
 BAND_AZ = (math.radians(150.0), math.radians(210.0))  # facing the robot (−x)
 BAND_EL = (math.radians(45.0), math.radians(70.0))
 WIPE_RADIUS = 0.014
+DIRT_HALF_SIDE = 0.008  # a dirt patch is a 16 mm square; the cells are about 17 mm apart [m]
 MIN_WIPE_FORCE = 1.0
 GENTLE_FORCE = (1.0, 12.0)
 NOMINAL = {"radius": 0.07, "half_height": 0.055, "support_top": 0.13, "x": 0.50, "y": 0.0}
@@ -91,9 +93,13 @@ class WipeVaseEnv(SurfaceTaskEnv):
         # Dirt patches start at their nominal cells: a geom built at its body's origin would be compiled as
         # "same frame" and ignore the per-episode positions set in reset_task.
         nominal_cells = self._cell_centres(NOMINAL["radius"], NOMINAL["half_height"])
+        # Boxes, not flattened ellipsoids: 12 triangles instead of 192 each, which on a software rasteriser makes
+        # the wrist image about 0.17 ms cheaper (a sixth of it).  2 mm half-thick so that the corners of the
+        # flat 16 mm square still reach into the curved surface, which falls away by up to 1 mm under them
+        # (tests/test_task_wipe_vase.py checks every corner at several resets).
         for i, cell in enumerate(nominal_cells):
-            add_geom(support, f"dirt{i}", type="ellipsoid", size=[0.009, 0.009, 0.001], pos=list(cell),
-                     rgba=[0.45, 0.30, 0.12, 1], contype=0, conaffinity=0, group=1)
+            add_geom(support, f"dirt{i}", type="box", size=[DIRT_HALF_SIDE, DIRT_HALF_SIDE, 0.002],
+                     pos=list(cell), rgba=[0.45, 0.30, 0.12, 1], contype=0, conaffinity=0, group=1)
         tool = add_free_tool(spec)
         add_geom(tool, "sponge_handle", type="capsule", size=[HANDLE_RADIUS, HANDLE_HALF_LENGTH], mass=0.03,
                  rgba=[0.9, 0.75, 0.2, 1], friction=[1.0, 0.01, 0.0005], condim=6)
@@ -122,7 +128,7 @@ class WipeVaseEnv(SurfaceTaskEnv):
             gid = m.geom(f"dirt{i}").id
             normal = _ellipsoid_normal(p - m.geom_pos[vase], radius, half_height)
             m.geom_pos[gid] = p + 0.0006 * normal
-            m.geom_quat[gid] = _quat_z_to(normal)
+            m.geom_quat[gid] = _patch_quat(normal)
         self.cells = CoverageCells(m, [m.geom(f"dirt{i}").id for i in range(N_AZ * N_EL)])
         self._vase = vase
         self._head = m.geom("sponge_head").id
@@ -178,10 +184,14 @@ def _ellipsoid_normal(p: np.ndarray, radius: float, half_height: float) -> np.nd
     return n / np.linalg.norm(n)
 
 
-def _quat_z_to(direction: np.ndarray) -> np.ndarray:
-    """Quaternion rotating +z onto ``direction``."""
+def _patch_quat(normal: np.ndarray) -> np.ndarray:
+    """Quaternion of a dirt patch's frame: z along the surface ``normal`` (3,), x along the azimuth (horizontal,
+    tangent to the surface), so that the square patches line up with the band's rows."""
+    z = np.asarray(normal, float)
+    x = np.array([-z[1], z[0], 0.0])  # e_z × n: horizontal and tangent (the band never reaches the poles)
+    x /= np.linalg.norm(x)
     quat = np.zeros(4)
-    mujoco.mju_quatZ2Vec(quat, np.asarray(direction, float))
+    mujoco.mju_mat2Quat(quat, np.stack([x, np.cross(z, x), z], axis=1).reshape(-1))
     return quat
 
 
