@@ -97,3 +97,33 @@ def test_render_cost_times_each_wrist_setting_against_its_reversal():
     assert 0 < result["changed_pixels_per_frame_max"]["mipmapped_textures"] < 0.1 * result["pixels_per_frame"]
     assert result["largest_pixel_change"]["mipmapped_textures"] <= 20  # the table checker's contrast
     assert 0 < result["changed_pixels_per_frame_median"]["before"] < 0.2 * result["pixels_per_frame"]
+
+
+def test_watch_summary_counts_each_target_over_runs_and_refuses_other_reports(tmp_path):
+    import json
+
+    import pytest
+
+    module = _load_benchmark("watch_summary")
+
+    def row(task, camera_ms, floor_ms, native_ms):
+        return {"task": task, "camera_steps_per_s": 1e3 / camera_ms, "camera_over_floor": camera_ms / floor_ms,
+                "camera_over_floor_with_native_sensors": camera_ms / native_ms,
+                "floor_with_native_sensors_ms_median": native_ms}
+
+    runs = [[row("A", 1.9, 1.4, 1.5), row("B", 2.2, 1.6, 1.8)],  # 526 and 455 steps/s; 1.36, 1.38 sensors off
+            [row("A", 1.5, 1.2, 1.3), row("B", 1.6, 1.3, 1.4)]]
+    for i, results in enumerate(runs):
+        (tmp_path / f"run_{i}.json").write_text(json.dumps({"benchmark": "env_throughput", "results": results}))
+    summary = module.summarise(module.load_runs(tmp_path))
+    assert summary["task_measurements"] == 4 and summary["runs_with_every_task_at_least_500"] == 1
+    assert summary["camera_steps_per_s_at_least_500"]["met"] == 3
+    assert summary["camera_over_floor_with_native_sensors_at_most_1.3"]["met"] == 4
+    assert summary["camera_over_floor_sensors_off_at_most_1.3"]["met"] == 2
+    assert summary["reaching_500_by_floor_band"] == {"500-600": {"reach_500": 0, "of": 1},
+                                                     "600-700": {"reach_500": 1, "of": 1},
+                                                     "700-800": {"reach_500": 2, "of": 2}}
+    assert summary["slowest_task_per_run"] == ["B", "B"]
+    (tmp_path / "other.json").write_text(json.dumps({"benchmark": "render_cost", "results": []}))
+    with pytest.raises(ValueError, match="not a benchmarks/env_throughput.py report"):
+        module.load_runs(tmp_path)
