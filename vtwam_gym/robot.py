@@ -26,8 +26,9 @@ The arm links, the flange and the camera housing are in geom group :data:`BEHIND
 the scene view and MuJoCo's viewer draw them, the wrist camera's renderer skips them.  The camera looks
 along the fingers, away from the arm: the flange and housing are rigid with it and outside its view, and the
 links stay behind it in every task's workspace (``tests/test_camera.py`` renders each task's expert and
-perturbed rollouts with and without them and gets the same pixels).  On a software rasteriser every geom
-drawn costs about 15 µs even when none of it lands in the image.
+perturbed rollouts with and without them and gets the same pixels).  On a software rasteriser their triangles
+(seven link capsules and a cylinder are most of them) cost as much as a sixth of a frame even though none lands
+in the image (``benchmarks/render_cost.py``, variant ``rear_parts_drawn``).
 
 Tasks start from :func:`build_robot_spec` and attach their scene with ``spec.worldbody.add_body(...)``.
 """
