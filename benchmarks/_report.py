@@ -32,3 +32,24 @@ def report_header(benchmark: str) -> dict:
         "cores": os.cpu_count(),
         "load_average_1min_before": os.getloadavg()[0],
     }
+
+
+def cpu_time_counters() -> list[int] | None:
+    """The machine's cumulative CPU time counters (the ``cpu`` line of ``/proc/stat``: user, nice, system, idle,
+    iowait, irq, softirq, steal, ... in clock ticks), or None where there is no ``/proc/stat``."""
+    try:
+        with open("/proc/stat") as stat:
+            fields = stat.readline().split()
+    except OSError:
+        return None
+    return [int(value) for value in fields[1:]] if fields and fields[0] == "cpu" else None
+
+
+def steal_fraction(before: list[int] | None, after: list[int] | None) -> float | None:
+    """The share of CPU time the hypervisor gave to other guests (``steal``) between two
+    :func:`cpu_time_counters` readings, over all cores; None where either is missing.  A shared virtual machine
+    that runs slowly for minutes at a time shows it here."""
+    if before is None or after is None or len(before) < 8 or len(after) < 8:
+        return None
+    total = sum(after[:8]) - sum(before[:8])
+    return (after[7] - before[7]) / total if total > 0 else None

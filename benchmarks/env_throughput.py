@@ -42,7 +42,7 @@ import vtwam_gym  # noqa: E402
 from vtwam_gym.numerics import native_kernels  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # benchmarks/_report.py
-from _report import emit_report  # noqa: E402
+from _report import cpu_time_counters, emit_report, steal_fraction  # noqa: E402
 
 
 def _interleaved(env: gym.Env, actions: np.ndarray) -> dict[str, np.ndarray]:
@@ -237,7 +237,9 @@ def main() -> None:
                         help="also time each part of a camera step (a separate pass, after the main one)")
     args = parser.parse_args()
     load_before = os.getloadavg()[0]  # the machine may be shared: the ratio is what the target is about
+    counters_before = cpu_time_counters()
     results = [measure_task(vtwam_gym.task_id(t), args.steps) for t in args.tasks]
+    counters_after = cpu_time_counters()
     report = {
         "benchmark": "env_throughput",
         "command": " ".join(["python"] + sys.argv),
@@ -245,6 +247,8 @@ def main() -> None:
         "processor": platform.processor(),
         "cores": os.cpu_count(),
         "load_average_1min_before_after": [load_before, os.getloadavg()[0]],
+        # Share of the machine's CPU time the hypervisor gave to other guests during the main pass.
+        "cpu_steal_fraction": steal_fraction(counters_before, counters_after),
         "mujoco": mujoco.__version__,
         "native_kernels": native_kernels(),  # compiled sensor model and IK (else numpy)
         "mujoco_gl": os.environ.get("MUJOCO_GL"),

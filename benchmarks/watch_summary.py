@@ -14,8 +14,9 @@ and summarise them (JSON on stdout)::
     python benchmarks/watch_summary.py benchmarks/results/env_throughput_runs/watch
 
 Reported: per target, the task measurements that meet it and the range of the measured value; the runs in
-which all tasks reach 500 steps/s; and how often 500 is reached per band of the floor's own speed (the floor
-with the model's sensors, the target ratio's floor).
+which all tasks reach 500 steps/s; how often 500 is reached per band of the floor's own speed (the floor
+with the model's sensors, the target ratio's floor); and per run the CPU steal (the hypervisor's share of the
+machine's time) next to the run's slowest floor.
 """
 
 from __future__ import annotations
@@ -70,6 +71,11 @@ def summarise(runs: list[dict]) -> dict:
             for low, hits in sorted(bands.items())
         },
         "slowest_task_per_run": [min(run["results"], key=lambda r: r["camera_steps_per_s"])["task"] for run in runs],
+        # Per run: the hypervisor's share of the machine's CPU time (None in reports without it) and the slowest
+        # floor, to see whether the slow phases are the machine's.
+        "steal_fraction_and_slowest_floor_per_run": [
+            [run.get("cpu_steal_fraction"),
+             min(1e3 / row["floor_with_native_sensors_ms_median"] for row in run["results"])] for run in runs],
     }
 
 

@@ -124,6 +124,17 @@ def test_watch_summary_counts_each_target_over_runs_and_refuses_other_reports(tm
                                                      "600-700": {"reach_500": 1, "of": 1},
                                                      "700-800": {"reach_500": 2, "of": 2}}
     assert summary["slowest_task_per_run"] == ["B", "B"]
+    assert [steal for steal, _ in summary["steal_fraction_and_slowest_floor_per_run"]] == [None, None]
     (tmp_path / "other.json").write_text(json.dumps({"benchmark": "render_cost", "results": []}))
     with pytest.raises(ValueError, match="not a benchmarks/env_throughput.py report"):
         module.load_runs(tmp_path)
+
+
+def test_steal_fraction_is_the_steal_ticks_over_all_ticks():
+    _report = _load_benchmark("_report")
+    before = [100, 0, 50, 800, 0, 0, 0, 50]
+    after = [200, 0, 70, 870, 0, 0, 0, 60]  # 200 ticks, 10 of them stolen
+    assert math.isclose(_report.steal_fraction(before, after), 0.05)
+    assert _report.steal_fraction(None, after) is None and _report.steal_fraction(before, before) is None
+    counters = _report.cpu_time_counters()
+    assert counters is None or (len(counters) >= 8 and all(value >= 0 for value in counters))
