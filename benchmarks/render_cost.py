@@ -9,7 +9,10 @@ and compared by their medians:
   camera housing), which are never in its view;
 * ``mipmapped_textures``: the same, sampling textures with MuJoCo's trilinear mipmaps instead of the nearest
   texel;
-* ``before``: all the earlier settings together: both of the above, boxes drawn as 4×4 quads a face
+* ``round_scene_geoms``: the same, with WipeVase's dirt patches drawn as the flattened ellipsoids (9 × 9 × 1 mm)
+  and the stand posts as the cylinders they were before this round (switched in the model around each of
+  this variant's frames);
+* ``before``: all the earlier settings together: the three above, boxes drawn as 4×4 quads a face
   (``numquads="4"`` instead of ``"1"``) and the robot's frame sites drawn.
 
 Also reported, against ``current``: how many pixels of each frame differ, and by how much (0–255).
@@ -40,12 +43,43 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # benchmarks/_re
 from _report import emit_report, report_header  # noqa: E402
 
 FRAME_SITE_GROUP = 4  # robot.py puts the tcp and pad-frame sites here
-VARIANTS = ("current", "rear_parts_drawn", "mipmapped_textures", "before")
+VARIANTS = ("current", "rear_parts_drawn", "mipmapped_textures", "round_scene_geoms", "before")
+ROUND_GEOM_VARIANTS = ("round_scene_geoms", "before")
+STAND_POSTS = ("support_post", "fixture_post", "board_post")  # vtwam_gym.scene.add_stand_post's, by task
+
+
+def round_scene_geoms(model: mujoco.MjModel) -> list[tuple[int, int, list[float]]]:
+    """(geom id, type, size) of the scene geoms that were round before this round: dirt patches as ellipsoids,
+    stand posts as cylinders."""
+    rounded = []
+    for geom in range(model.ngeom):
+        name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, geom) or ""
+        if name.startswith("dirt"):
+            rounded.append((geom, int(mujoco.mjtGeom.mjGEOM_ELLIPSOID), [0.009, 0.009, 0.001]))
+        elif name in STAND_POSTS:
+            rounded.append((geom, int(mujoco.mjtGeom.mjGEOM_CYLINDER), [0.02, 0.5, 0.0]))
+    return rounded
+
+
+class _SwappedGeoms:
+    """Within the ``with`` block, the given geoms have the given types and sizes (restored after)."""
+
+    def __init__(self, model: mujoco.MjModel, swaps: list[tuple[int, int, list[float]]]) -> None:
+        self.model, self.swaps = model, swaps
+        self.saved = [(int(model.geom_type[g]), model.geom_size[g].copy()) for g, _, _ in swaps]
+
+    def __enter__(self) -> None:
+        for geom, geom_type, size in self.swaps:
+            self.model.geom_type[geom], self.model.geom_size[geom] = geom_type, size
+
+    def __exit__(self, *exc) -> None:
+        for (geom, _, _), (geom_type, size) in zip(self.swaps, self.saved, strict=True):
+            self.model.geom_type[geom], self.model.geom_size[geom] = geom_type, size
 
 
 def variant_renderer(model: mujoco.MjModel, variant: str) -> FixedCameraRenderer:
     """A wrist renderer with the named settings (see the module docstring)."""
-    if variant == "current":
+    if variant in ("current", "round_scene_geoms"):
         return wrist_camera_renderer(model)
     if variant == "rear_parts_drawn":
         renderer = wrist_camera_renderer(model)
@@ -79,15 +113,18 @@ def measure_task(env_id: str, steps: int, frames_per_step: int = 2, seed: int = 
     changed: dict[str, list[int]] = {name: [] for name in VARIANTS[1:]}
     largest = dict.fromkeys(VARIANTS[1:], 0)
     order = np.random.default_rng(seed)
+    swapped = _SwappedGeoms(u.model, round_scene_geoms(u.model))
+    no_swap = _SwappedGeoms(u.model, [])
     for _ in range(steps):
         obs, _, terminated, truncated, _ = env.step(expert(obs))
         renderers["current"].render(u.data)  # untimed: the caches as the step left them
         images = {}
         for _ in range(frames_per_step):
             for name in order.permutation(VARIANTS):
-                start = time.perf_counter()
-                images[name] = renderers[name].render(u.data)
-                times[name].append(time.perf_counter() - start)
+                with swapped if name in ROUND_GEOM_VARIANTS else no_swap:
+                    start = time.perf_counter()
+                    images[name] = renderers[name].render(u.data)
+                    times[name].append(time.perf_counter() - start)
         for name in VARIANTS[1:]:
             difference = np.abs(images[name].astype(np.int16) - images["current"]).max(axis=-1)
             changed[name].append(int(np.count_nonzero(difference)))

@@ -88,7 +88,7 @@ def test_speed_plot_draws_the_committed_reports_and_refuses_other_json(tmp_path)
 def test_render_cost_times_each_wrist_setting_against_its_reversal():
     result = _load_benchmark("render_cost").measure_task("VTWAM/InsertPlug-v0", steps=3)
     medians = result["render_ms_median"]
-    assert set(medians) == {"current", "rear_parts_drawn", "mipmapped_textures", "before"}
+    assert set(medians) == {"current", "rear_parts_drawn", "mipmapped_textures", "round_scene_geoms", "before"}
     assert all(ms > 0 for ms in medians.values())
     for name, ratio in result["current_over"].items():
         assert math.isclose(ratio, medians["current"] / medians[name])
@@ -97,6 +97,22 @@ def test_render_cost_times_each_wrist_setting_against_its_reversal():
     assert 0 < result["changed_pixels_per_frame_max"]["mipmapped_textures"] < 0.1 * result["pixels_per_frame"]
     assert result["largest_pixel_change"]["mipmapped_textures"] <= 20  # the table checker's contrast
     assert 0 < result["changed_pixels_per_frame_median"]["before"] < 0.2 * result["pixels_per_frame"]
+
+
+def test_render_cost_round_geoms_variant_redraws_wipe_vase_dirt_and_restores_the_model():
+    module = _load_benchmark("render_cost")
+    env = __import__("gymnasium").make("VTWAM/WipeVase-v0")
+    model = env.unwrapped.model
+    swaps = module.round_scene_geoms(model)
+    assert len(swaps) == 11  # ten dirt patches and the support's post
+    types, sizes = model.geom_type.copy(), model.geom_size.copy()
+    with module._SwappedGeoms(model, swaps):
+        assert all(model.geom_type[g] != types[g] for g, _, _ in swaps)
+    np.testing.assert_array_equal(model.geom_type, types)
+    np.testing.assert_array_equal(model.geom_size, sizes)
+    env.close()
+    result = module.measure_task("VTWAM/WipeVase-v0", steps=2)
+    assert result["changed_pixels_per_frame_max"]["round_scene_geoms"] > 0  # the dirt is in view
 
 
 def test_watch_summary_counts_each_target_over_runs_and_refuses_other_reports(tmp_path):
@@ -138,3 +154,11 @@ def test_steal_fraction_is_the_steal_ticks_over_all_ticks():
     assert _report.steal_fraction(None, after) is None and _report.steal_fraction(before, before) is None
     counters = _report.cpu_time_counters()
     assert counters is None or (len(counters) >= 8 and all(value >= 0 for value in counters))
+
+
+def test_island_cost_compares_both_settings_from_the_same_states():
+    result = _load_benchmark("island_cost").measure_task("VTWAM/InsertPlug-v0", steps=4)
+    assert result["physics_ms_median_islands_off"] > 0 and result["physics_ms_median_islands_on"] > 0
+    assert math.isclose(result["off_over_on"],
+                        result["physics_ms_median_islands_off"] / result["physics_ms_median_islands_on"])
+    assert result["end_states_bitwise_identical"] is True
