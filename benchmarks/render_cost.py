@@ -25,6 +25,7 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import sys
 import time
@@ -114,14 +115,13 @@ def measure_task(env_id: str, steps: int, frames_per_step: int = 2, seed: int = 
     largest = dict.fromkeys(VARIANTS[1:], 0)
     order = np.random.default_rng(seed)
     swapped = _SwappedGeoms(u.model, round_scene_geoms(u.model))
-    no_swap = _SwappedGeoms(u.model, [])
     for _ in range(steps):
         obs, _, terminated, truncated, _ = env.step(expert(obs))
         renderers["current"].render(u.data)  # untimed: the caches as the step left them
         images = {}
         for _ in range(frames_per_step):
             for name in order.permutation(VARIANTS):
-                with swapped if name in ROUND_GEOM_VARIANTS else no_swap:
+                with swapped if name in ROUND_GEOM_VARIANTS else contextlib.nullcontext():
                     start = time.perf_counter()
                     images[name] = renderers[name].render(u.data)
                     times[name].append(time.perf_counter() - start)

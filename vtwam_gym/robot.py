@@ -219,9 +219,9 @@ def robot_xml(cfg: RobotConfig | None = None) -> str:
 <mujoco model="vtwam_xarm7">
   <compiler angle="radian" autolimits="true"/>
   <!-- island="disable": the arm, the gripper and the held tool are one kinematic tree plus one free body, so
-       MuJoCo's constraint islands would rarely split the problem, and finding them costs about 7 % of each
-       physics substep.  The expert rollouts come out byte for byte the same either way
-       (benchmarks/reference_rollouts.py). -->
+       MuJoCo's constraint islands would rarely split the problem, and finding them costs 2-7 % of each control
+       step's physics (benchmarks/island_cost.py).  The expert rollouts come out byte for byte the same either
+       way (benchmarks/reference_rollouts.py). -->
   <option timestep="{cfg.timestep:.8g}" integrator="implicitfast" cone="elliptic" impratio="10"
           noslip_iterations="0">
     <flag island="disable"/>

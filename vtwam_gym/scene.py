@@ -60,8 +60,8 @@ def add_stand_post(body, name: str) -> None:
     """A visual-only post (no collisions) under a support, fixture or board: a square column 4 cm wide, 1 m long.
 
     Square, not round: a box is 12 triangles, a cylinder about 50 in MuJoCo's rendering, and on a software
-    rasteriser that makes the wrist image about 0.03 ms cheaper even though the post is hidden under the
-    plate in it."""
+    rasteriser a wrist frame pays for every triangle even where the post is hidden under the plate
+    (``benchmarks/render_cost.py``, variant ``round_scene_geoms``)."""
     add_geom(body, name, type="box", size=[0.02, 0.02, 0.5], pos=[0, 0, -0.516], rgba=[0.3, 0.3, 0.32, 1],
              contype=0, conaffinity=0)
 

@@ -93,10 +93,11 @@ class WipeVaseEnv(SurfaceTaskEnv):
         # Dirt patches start at their nominal cells: a geom built at its body's origin would be compiled as
         # "same frame" and ignore the per-episode positions set in reset_task.
         nominal_cells = self._cell_centres(NOMINAL["radius"], NOMINAL["half_height"])
-        # Boxes, not flattened ellipsoids: 12 triangles instead of 192 each, which on a software rasteriser makes
-        # the wrist image about 0.17 ms cheaper (a sixth of it).  2 mm half-thick so that the corners of the
-        # flat 16 mm square still reach into the curved surface, which falls away by up to 1 mm under them
-        # (tests/test_task_wipe_vase.py checks every corner at several resets).
+        # Boxes, not flattened ellipsoids: 12 triangles instead of 192 each.  On a software rasteriser the round
+        # patches and post made a quarter of this task's wrist image (benchmarks/render_cost.py, variant
+        # round_scene_geoms).  2 mm half-thick so that the corners of the flat 16 mm square still reach into
+        # the curved surface, which falls away by up to 1 mm under them (tests/test_task_wipe_vase.py checks
+        # every corner at several resets).
         for i, cell in enumerate(nominal_cells):
             add_geom(support, f"dirt{i}", type="box", size=[DIRT_HALF_SIDE, DIRT_HALF_SIDE, 0.002],
                      pos=list(cell), rgba=[0.45, 0.30, 0.12, 1], contype=0, conaffinity=0, group=1)
