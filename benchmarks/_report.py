@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import platform
@@ -20,6 +21,16 @@ def emit_report(report: dict, out: str | os.PathLike | None) -> None:
         temporary = path.with_name(path.name + ".tmp")
         temporary.write_text(text + "\n")
         os.replace(temporary, path)
+
+
+def add_task_arguments(parser: argparse.ArgumentParser, default_steps: int) -> None:
+    """The arguments of a benchmark that measures each task in turn: ``--tasks`` (short names, default all),
+    ``--steps`` (control steps per task) and ``--out`` (where to write the JSON)."""
+    import vtwam_gym
+
+    parser.add_argument("--tasks", nargs="*", default=list(vtwam_gym.TASK_NAMES))
+    parser.add_argument("--steps", type=int, default=default_steps)
+    parser.add_argument("--out", default=None, help="also write the JSON here")
 
 
 def report_header(benchmark: str) -> dict:

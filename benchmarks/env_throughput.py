@@ -42,7 +42,7 @@ import vtwam_gym  # noqa: E402
 from vtwam_gym.numerics import native_kernels  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # benchmarks/_report.py
-from _report import cpu_time_counters, emit_report, steal_fraction  # noqa: E402
+from _report import add_task_arguments, cpu_time_counters, emit_report, steal_fraction  # noqa: E402
 
 
 def _interleaved(env: gym.Env, actions: np.ndarray) -> dict[str, np.ndarray]:
@@ -230,9 +230,7 @@ def _repeat(call, times: int) -> float:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--tasks", nargs="*", default=[t.split("/")[1][:-3] for t in vtwam_gym.TASKS])
-    parser.add_argument("--steps", type=int, default=300)
-    parser.add_argument("--out", default=None, help="also write the JSON here")
+    add_task_arguments(parser, default_steps=300)
     parser.add_argument("--breakdown", action="store_true",
                         help="also time each part of a camera step (a separate pass, after the main one)")
     args = parser.parse_args()

@@ -74,7 +74,7 @@ def main() -> None:
     import vtwam_gym
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--tasks", nargs="*", default=[t.split("/")[1][:-3] for t in vtwam_gym.TASKS])
+    parser.add_argument("--tasks", nargs="*", default=list(vtwam_gym.TASK_NAMES))
     parser.add_argument("--seeds", type=int, default=20)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--settings", nargs="*", default=list(SETTINGS))

@@ -25,7 +25,7 @@ import numpy as np  # noqa: E402
 import vtwam_gym  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # benchmarks/_report.py
-from _report import emit_report, report_header  # noqa: E402
+from _report import add_task_arguments, emit_report, report_header  # noqa: E402
 
 SENSORS_OFF = int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
 ISLANDS_OFF = int(mujoco.mjtDisableBit.mjDSBL_ISLAND)
@@ -66,9 +66,7 @@ def measure_task(env_id: str, steps: int, seed: int = 0) -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--tasks", nargs="*", default=[t.split("/")[1][:-3] for t in vtwam_gym.TASKS])
-    parser.add_argument("--steps", type=int, default=200)
-    parser.add_argument("--out", default=None, help="also write the JSON here")
+    add_task_arguments(parser, default_steps=200)
     args = parser.parse_args()
     report = {**report_header("island_cost"), "mujoco": mujoco.__version__,
               "results": [measure_task(vtwam_gym.task_id(t), args.steps) for t in args.tasks]}

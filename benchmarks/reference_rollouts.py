@@ -81,7 +81,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--out", help="record into this .npz")
     parser.add_argument("--compare", nargs=2, metavar=("A", "B"), help="compare two recordings")
-    parser.add_argument("--tasks", nargs="*", default=[t.split("/")[1][:-3] for t in vtwam_gym.TASKS])
+    parser.add_argument("--tasks", nargs="*", default=list(vtwam_gym.TASK_NAMES))
     parser.add_argument("--steps", type=int, default=60)
     parser.add_argument("--seed", type=int, default=3)
     parser.add_argument("--camera", action="store_true", help="also record the wrist images")

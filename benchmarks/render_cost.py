@@ -41,7 +41,7 @@ from vtwam_gym.camera import FixedCameraRenderer, wrist_camera_renderer  # noqa:
 from vtwam_gym.robot import BEHIND_WRIST_CAMERA_GROUP, IMAGE_SIZE, WRIST_CAMERA  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # benchmarks/_report.py
-from _report import emit_report, report_header  # noqa: E402
+from _report import add_task_arguments, emit_report, report_header  # noqa: E402
 
 FRAME_SITE_GROUP = 4  # robot.py puts the tcp and pad-frame sites here
 VARIANTS = ("current", "rear_parts_drawn", "mipmapped_textures", "round_scene_geoms", "before")
@@ -149,9 +149,7 @@ def measure_task(env_id: str, steps: int, frames_per_step: int = 2, seed: int = 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--tasks", nargs="*", default=[t.split("/")[1][:-3] for t in vtwam_gym.TASKS])
-    parser.add_argument("--steps", type=int, default=120)
-    parser.add_argument("--out", default=None, help="also write the JSON here")
+    add_task_arguments(parser, default_steps=120)
     args = parser.parse_args()
     report = {
         **report_header("render_cost"),

@@ -18,6 +18,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
+import vtwam_gym  # noqa: E402
 from vtwam_policy.model import save_figure  # noqa: E402
 
 
@@ -58,7 +59,7 @@ def plot(reports: list[Path], out: Path) -> Path:
             if ratio is not None:
                 axis.text(offset, value + 5, f"{ratio:.2f}×", ha="center", va="bottom", fontsize=6.5)
     axis.axhline(500, color="k", lw=0.8, ls="--", label="target 500 steps/s")
-    axis.set_xticks(x, [t.split("/")[1][:-3] for t in tasks], fontsize=8)
+    axis.set_xticks(x, [vtwam_gym.task_name(t) for t in tasks], fontsize=8)
     axis.set_ylabel("camera control steps / s")
     axis.set_title("128×128 wrist camera + both sensors, one core (× = env ÷ floor, target ≤ 1.3)", fontsize=9)
     axis.legend(fontsize=7, loc="upper right", ncol=2)

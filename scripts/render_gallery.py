@@ -111,7 +111,7 @@ def wipe_vase_trace(path: str, seed: int = 1) -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--tasks", nargs="*", default=[t.split("/")[1][:-3] for t in vtwam_gym.TASKS])
+    parser.add_argument("--tasks", nargs="*", default=list(vtwam_gym.TASK_NAMES))
     parser.add_argument("--out", default="docs/img")
     args = parser.parse_args()
     os.makedirs(args.out, exist_ok=True)

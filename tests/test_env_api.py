@@ -35,8 +35,11 @@ def env(request):
 def test_registered_ids():
     assert all(t.startswith("VTWAM/") and t.endswith("-v0") for t in TASKS)
     assert vtwam_gym.task_id("WipeVase") == "VTWAM/WipeVase-v0"
-    with pytest.raises(ValueError, match="unknown task"):
+    with pytest.raises(ValueError, match="unknown task 'NoSuchTask'; known: WipeVase, WipeBoard"):
         vtwam_gym.task_id("NoSuchTask")
+    # Short names and ids map both ways.
+    assert [vtwam_gym.task_id(name) for name in vtwam_gym.TASK_NAMES] == list(TASKS)
+    assert [vtwam_gym.task_name(t) for t in TASKS] == list(vtwam_gym.TASK_NAMES)
 
 
 def test_spaces_and_metadata(env):

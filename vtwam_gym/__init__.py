@@ -51,16 +51,24 @@ def make_expert(env: gym.Env, tactile_feedback: bool = True):
     return env.unwrapped.make_expert(tactile_feedback=tactile_feedback)
 
 
+def task_name(env_id: str) -> str:
+    """Short name of a task id (``"VTWAM/WipeVase-v0"`` → ``"WipeVase"``); the inverse of :func:`task_id`."""
+    return env_id.split("/")[-1].removesuffix("-v0")
+
+
+TASK_NAMES: tuple[str, ...] = tuple(task_name(t) for t in TASKS)
+
+
 def task_id(name: str) -> str:
     """Full id for a short task name (``"WipeVase"`` → ``"VTWAM/WipeVase-v0"``); full ids pass through."""
     if name in TASK_ENTRY_POINTS:
         return name
     full = f"VTWAM/{name}-v0"
     if full not in TASK_ENTRY_POINTS:
-        raise ValueError(f"unknown task {name!r}; known: {', '.join(t.split('/')[1][:-3] for t in TASKS)}")
+        raise ValueError(f"unknown task {name!r}; known: {', '.join(TASK_NAMES)}")
     return full
 
 
 _register()
 
-__all__ = ["TASKS", "make_expert", "task_id"]
+__all__ = ["TASKS", "TASK_NAMES", "make_expert", "task_id", "task_name"]

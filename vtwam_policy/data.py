@@ -467,7 +467,7 @@ def _write_metadata(out: Path, settings: dict, kept: dict[int, dict], failed: di
     metadata = {
         "format_version": FORMAT_VERSION,
         "env_id": env_id,
-        "task": env_id.split("/")[-1].removesuffix("-v0"),
+        "task": vtwam_gym.task_name(env_id),
         "instruction": _instruction(env_id),
         "control_hz": 30,
         "collection": settings,

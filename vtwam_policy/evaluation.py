@@ -117,7 +117,7 @@ def evaluate_policy(
         env.close()
     scores = [r["score"] for r in records]
     return {
-        "task": env_id.split("/")[-1].removesuffix("-v0"),
+        "task": vtwam_gym.task_name(env_id),
         "variant": model.config.variant,
         "mode": mode,
         "trials": trials,

@@ -262,6 +262,8 @@ def evaluate_residual(env, residual_fn, trials: int, label: str, checkpoint: str
     """
     from tqdm import tqdm
 
+    import vtwam_gym
+
     seeds = evaluation_seeds(trials, seed_base)
     executor = _ResidualExecutor(env, residual_fn)
     env.reset(seed=0)  # a new env's first reset differs from later ones (see vtwam_policy/evaluation.py)
@@ -271,7 +273,7 @@ def evaluate_residual(env, residual_fn, trials: int, label: str, checkpoint: str
     scores = [r["score"] for r in records]
     model = env.base_policy.model
     return {
-        "task": env.unwrapped.task_name or env.spec.id.split("/")[-1].removesuffix("-v0"),
+        "task": env.unwrapped.task_name or vtwam_gym.task_name(env.spec.id),
         "variant": model.config.variant + ("" if residual_fn is None else "+residual"),
         "mode": env.base_policy.mode,
         "trials": trials,
