@@ -3,15 +3,16 @@
 The floor is what no implementation of the same scene can avoid, measured in the same run on the same model
 and state, in two versions:
 
-* ``floor_with_native_sensors``: the model's physics substeps (``mj_step`` × ``n_substeps``) with the model's
-  sensors evaluated once, in the last substep, as the environment runs them (MuJoCo's tactile sensors are
-  part of the model; evaluating them once per control step is the least any implementation can do), plus one
-  128×128 render of the wrist camera.  This is the issue's floor ("the model's physics substeps plus one
-  render"), and ``camera_over_floor_with_native_sensors`` ≤ 1.3 is the target: what the environment adds
-  in Python and in its own kernels.
-* ``floor``: the same with the sensors off in every substep: stricter, it also counts MuJoCo's tactile
-  sensor as the environment's time.  Earlier reports called only this one the floor; ``camera_over_floor``
-  keeps that meaning.
+* ``floor``: the model's physics substeps (``mj_step`` × ``n_substeps``) with MuJoCo's sensors off, plus one
+  128×128 render of the wrist camera: the issue's floor ("the model's physics substeps plus one render").
+  ``camera_over_floor`` ≤ 1.3 is the target: everything the environment does besides physics and the render
+  counts as its own, the whole tactile sensor included (MuJoCo's pad contact sensors, the taxel indentation of
+  ``vtwam_gym.sensors.indentation`` and the Xense model).
+* ``floor_with_native_sensors``: the same with the model's MuJoCo sensors evaluated once, in the last substep,
+  as the environment runs them.  Earlier rounds' target: the model then carried MuJoCo's native tactile
+  sensors (85–165 µs per control step), which this floor counted as the floor's.  Since the indentation is
+  computed without them (the same depths, a tenth of the time), the model's sensors are only the pads'
+  contact sensors and the two floors differ by microseconds; the ratio to this one is kept for comparison.
 
 The ratios are robust to the machine being shared and noisy because both sides are timed in one process,
 alternating step by step, and compared by their medians.
@@ -54,9 +55,9 @@ def _interleaved(env: gym.Env, actions: np.ndarray) -> dict[str, np.ndarray]:
     by the env's own renderer (one GL context per process, as in the env).  Alternating the two at every
     step puts them under the same machine load, so their ratio holds on a shared, noisy machine.
 
-    Also returned: ``floor_native_sensors``, the same floor with MuJoCo's own sensor evaluation (the native
-    tactile and contact sensors in the last substep, as the env runs them) included, so the ratio to it is the
-    Python side of the environment alone.
+    Also returned: ``floor_native_sensors``, the same floor with the model's MuJoCo sensors (the pads' contact
+    sensors; the native tactile sensors where the model has them) evaluated in the last substep, as the env runs
+    them.
     """
     u = env.unwrapped
     model = u.model
@@ -251,11 +252,12 @@ def main() -> None:
         "native_kernels": native_kernels(),  # compiled sensor model and IK (else numpy)
         "mujoco_gl": os.environ.get("MUJOCO_GL"),
         "lp_num_threads": os.environ.get("LP_NUM_THREADS"),
-        "targets": {"camera_steps_per_s": ">= 500", "camera_over_floor_with_native_sensors": "<= 1.3"},
+        "targets": {"camera_steps_per_s": ">= 500", "camera_over_floor": "<= 1.3"},
         "floors": {
-            "floor_with_native_sensors": "n_substeps x mj_step with the model's sensors evaluated in the last "
-                                         "substep (as the env runs them) + one wrist render",
-            "floor": "the same with the sensors off (stricter: MuJoCo's tactile sensor counted as the env's)",
+            "floor": "n_substeps x mj_step with MuJoCo's sensors off + one wrist render (the target's floor: the "
+                     "whole tactile sensor counted as the env's)",
+            "floor_with_native_sensors": "the same with the model's MuJoCo sensors (the pads' contact sensors) "
+                                         "evaluated in the last substep, as the env runs them",
         },
         "results": results,
     }

@@ -14,9 +14,9 @@ and summarise them (JSON on stdout)::
     python benchmarks/watch_summary.py benchmarks/results/env_throughput_runs/watch
 
 Reported: per target, the task measurements that meet it and the range of the measured value; the runs in
-which all tasks reach 500 steps/s; how often 500 is reached per band of the floor's own speed (the floor
-with the model's sensors, the target ratio's floor); and per run the CPU steal (the hypervisor's share of the
-machine's time) next to the run's slowest floor.
+which all tasks reach 500 steps/s; how often 500 is reached per band of the floor's own speed (physics with
+MuJoCo's sensors off plus one render: the target ratio's floor); and per run the CPU steal (the hypervisor's
+share of the machine's time) next to the run's slowest floor.
 """
 
 from __future__ import annotations
@@ -51,7 +51,7 @@ def summarise(runs: list[dict]) -> dict:
     """Counts and ranges over every task measurement of ``runs`` (see the module docstring)."""
     rows = [row for run in runs for row in run["results"]]
     camera = [row["camera_steps_per_s"] for row in rows]
-    floor = [1e3 / row["floor_with_native_sensors_ms_median"] for row in rows]
+    floor = [1e3 / row["floor_ms_median"] for row in rows]
     bands: dict[int, list[bool]] = {}
     for steps, floor_steps in zip(camera, floor, strict=True):
         bands.setdefault(int(floor_steps // FLOOR_BAND) * FLOOR_BAND, []).append(steps >= STEPS_TARGET)
@@ -61,11 +61,11 @@ def summarise(runs: list[dict]) -> dict:
         "camera_steps_per_s_at_least_500": _count_range(camera, lambda v: v >= STEPS_TARGET),
         "runs_with_every_task_at_least_500": sum(
             all(row["camera_steps_per_s"] >= STEPS_TARGET for row in run["results"]) for run in runs),
+        "camera_over_floor_at_most_1.3": _count_range(
+            [row["camera_over_floor"] for row in rows], lambda v: v <= RATIO_TARGET),
         "camera_over_floor_with_native_sensors_at_most_1.3": _count_range(
             [row["camera_over_floor_with_native_sensors"] for row in rows], lambda v: v <= RATIO_TARGET),
-        "camera_over_floor_sensors_off_at_most_1.3": _count_range(
-            [row["camera_over_floor"] for row in rows], lambda v: v <= RATIO_TARGET),
-        "floor_with_native_sensors_steps_per_s": {"min": min(floor), "max": max(floor)},
+        "floor_steps_per_s": {"min": min(floor), "max": max(floor)},
         "reaching_500_by_floor_band": {
             f"{low}-{low + FLOOR_BAND}": {"reach_500": sum(hits), "of": len(hits)}
             for low, hits in sorted(bands.items())
@@ -75,7 +75,7 @@ def summarise(runs: list[dict]) -> dict:
         # floor, to see whether the slow phases are the machine's.
         "steal_fraction_and_slowest_floor_per_run": [
             [run.get("cpu_steal_fraction"),
-             min(1e3 / row["floor_with_native_sensors_ms_median"] for row in run["results"])] for run in runs],
+             min(1e3 / row["floor_ms_median"] for row in run["results"])] for run in runs],
     }
 
 

@@ -1,5 +1,5 @@
 """Plot control steps per second per task from benchmarks/env_throughput.py JSON files: the floor (physics
-with the model's sensors evaluated once, and one render), the environment with its compiled kernels and
+substeps and one render), the environment with its compiled kernels and
 without them (numpy), all with the camera.
 
     python scripts/plot_speed.py benchmarks/results/env_throughput.json \
@@ -27,8 +27,9 @@ def _label(report: dict) -> str:
 
 
 def plot(reports: list[Path], out: Path) -> Path:
-    """Grouped bars per task: the first report's floor (with the model's sensors), then each report's camera
-    steps/s (labelled by whether it ran with the compiled kernels), with its camera ÷ floor ratio on the bar."""
+    """Grouped bars per task: the first report's floor (physics with MuJoCo's sensors off + render), then each
+    report's camera steps/s (labelled by whether it ran with the compiled kernels), with its camera ÷ floor
+    ratio on the bar."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -39,15 +40,15 @@ def plot(reports: list[Path], out: Path) -> Path:
         if report.get("benchmark") != "env_throughput":
             raise ValueError(f"{path} is not a benchmarks/env_throughput.py report")
     tasks = [r["task"] for r in loaded[0]["results"]]
-    series = [("floor (physics with its sensors + render)",
-               [1e3 / r["floor_with_native_sensors_ms_median"] for r in loaded[0]["results"]], None)]
+    series = [("floor (physics + render)",
+               [1e3 / r["floor_ms_median"] for r in loaded[0]["results"]], None)]
     for report in loaded:
         by_task = {r["task"]: r for r in report["results"]}
         missing = [t for t in tasks if t not in by_task]
         if missing:
             raise ValueError(f"a report lacks the tasks {missing}")
         series.append((_label(report), [by_task[t]["camera_steps_per_s"] for t in tasks],
-                       [by_task[t]["camera_over_floor_with_native_sensors"] for t in tasks]))
+                       [by_task[t]["camera_over_floor"] for t in tasks]))
     figure, axis = plt.subplots(figsize=(8.0, 3.6))
     x = np.arange(len(tasks))
     width = 0.8 / len(series)

@@ -6,7 +6,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
-from vtwam_gym.robot import RobotConfig, pad_contact_sensors_xml
+from vtwam_gym.robot import RobotConfig, native_tactile_sensors_xml, pad_contact_sensors_xml
 from vtwam_gym.sensors.xense import XenseConfig, XenseSensor
 
 
@@ -42,6 +42,7 @@ def rig_xml(indenter: str, two_pads: bool = False, friction: float = 1.0) -> str
     if two_pads:
         pads += _pad_xml("right", "0 0 0.04", "1 0 0 0", cfg)
     z0 = 0.02
+    sides = ("left", "right") if two_pads else ("left",)
     return f"""
 <mujoco>
   <option timestep="{cfg.timestep}" cone="elliptic" impratio="10" integrator="implicitfast" gravity="0 0 0"/>
@@ -59,9 +60,8 @@ def rig_xml(indenter: str, two_pads: bool = False, friction: float = 1.0) -> str
     <motor name="fx" joint="ix"/><motor name="fy" joint="iy"/><motor name="fz" joint="iz"/>
   </actuator>
   <sensor>
-    <tactile name="left_tactile" geom="left_pad_surface" mesh="plate"/>
-    {'<tactile name="right_tactile" geom="right_pad_surface" mesh="plate"/>' if two_pads else ''}
-    {pad_contact_sensors_xml(("left", "right") if two_pads else ("left",))}
+    {native_tactile_sensors_xml(sides, mesh="plate")}
+    {pad_contact_sensors_xml(sides)}
   </sensor>
 </mujoco>"""
 

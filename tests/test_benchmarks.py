@@ -124,7 +124,7 @@ def test_watch_summary_counts_each_target_over_runs_and_refuses_other_reports(tm
 
     def row(task, camera_ms, floor_ms, native_ms):
         return {"task": task, "camera_steps_per_s": 1e3 / camera_ms, "camera_over_floor": camera_ms / floor_ms,
-                "camera_over_floor_with_native_sensors": camera_ms / native_ms,
+                "camera_over_floor_with_native_sensors": camera_ms / native_ms, "floor_ms_median": floor_ms,
                 "floor_with_native_sensors_ms_median": native_ms}
 
     runs = [[row("A", 1.9, 1.4, 1.5), row("B", 2.2, 1.6, 1.8)],  # 526 and 455 steps/s; 1.36, 1.38 sensors off
@@ -134,11 +134,12 @@ def test_watch_summary_counts_each_target_over_runs_and_refuses_other_reports(tm
     summary = module.summarise(module.load_runs(tmp_path))
     assert summary["task_measurements"] == 4 and summary["runs_with_every_task_at_least_500"] == 1
     assert summary["camera_steps_per_s_at_least_500"]["met"] == 3
+    assert summary["camera_over_floor_at_most_1.3"]["met"] == 2
     assert summary["camera_over_floor_with_native_sensors_at_most_1.3"]["met"] == 4
-    assert summary["camera_over_floor_sensors_off_at_most_1.3"]["met"] == 2
-    assert summary["reaching_500_by_floor_band"] == {"500-600": {"reach_500": 0, "of": 1},
-                                                     "600-700": {"reach_500": 1, "of": 1},
-                                                     "700-800": {"reach_500": 2, "of": 2}}
+    # bands of the target's floor (sensors off): 714, 625, 833 and 769 steps/s
+    assert summary["reaching_500_by_floor_band"] == {"600-700": {"reach_500": 0, "of": 1},
+                                                     "700-800": {"reach_500": 2, "of": 2},
+                                                     "800-900": {"reach_500": 1, "of": 1}}
     assert summary["slowest_task_per_run"] == ["B", "B"]
     assert [steal for steal, _ in summary["steal_fraction_and_slowest_floor_per_run"]] == [None, None]
     (tmp_path / "other.json").write_text(json.dumps({"benchmark": "render_cost", "results": []}))

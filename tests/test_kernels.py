@@ -110,7 +110,8 @@ def test_native_sensor_equals_numpy_reference_along_an_expert_rollout(task):
 def _kernel_arguments(pads: XensePads, data) -> list:
     pads.measure(data)  # makes the kernel's constants
     cfg = pads.config
-    return [data.sensordata, data.site_xpos, data.site_xmat, *pads._kernel_constants,
+    raw_depth = pads.indentation.depths(data)
+    return [data.sensordata, raw_depth, data.site_xpos, data.site_xmat, *pads._kernel_constants,
             np.array([1e3, cfg.gel_thickness_mm, 1.0 / cfg.taxel_shear_stiffness, -0.625]),
             np.empty((pads.n_pads, 3, cfg.rows, cfg.cols)), np.empty((pads.n_pads, 3, cfg.rows, cfg.cols)),
             np.empty((pads.n_pads, 6))]
@@ -129,10 +130,11 @@ def test_xense_kernel_refuses_arguments_that_would_overrun():
         with pytest.raises(ValueError, match=match):
             kernel(*args)
 
-    refused(0, lambda a: a[:-10], "outside")  # a shorter sensordata: indices now out of range
-    refused(3, lambda a: np.where(np.arange(a.size) == 5, -1, a), r"depth_index\[5\] = -1")
+    refused(0, lambda a: a[:5], "outside")  # a shorter sensordata: the contact sensors' addresses out of range
+    refused(1, lambda a: a.ravel()[:-1], "raw_depth must hold 1400 values")
+    refused(4, lambda a: np.where(np.arange(a.size) == 1, -1, a), r"contact_address\[1\] = -1")
     refused(5, lambda a: a + 10_000, "frame_sites")
-    refused(3, lambda a: a.astype(np.int32), "depth_index must have dtype int64")
+    refused(4, lambda a: a.astype(np.int32), "contact_address must have dtype int64")
     refused(10, lambda a: a[:, :2], "deformation_out")  # too small an output
     refused(12, lambda a: a[:, ::2], "wrench_out must be a C-contiguous")
     refused(11, lambda a: np.frombuffer(a.tobytes()), "force_out must be a C-contiguous writable")

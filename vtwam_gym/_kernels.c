@@ -232,13 +232,14 @@ static void to_float32(const double *restrict values, float *restrict out, Py_ss
 
 /* The sim Xense model of every pad in one pass; see XensePads.measure (numpy) for the same steps in words.
  *
- * xense_measure(sensordata, site_xpos, site_xmat, depth_index (P*R*C,), contact_address (P,), frame_sites (P,),
+ * xense_measure(sensordata, raw_depth (P, R, C), site_xpos, site_xmat, contact_address (P,), frame_sites (P,),
  *               basis_r (R, R), basis_c (C, C), spectral_filter (R, C),
  *               params [depth_scale, gel_thickness, shear_compliance, bulge_gain],
  *               deformation_out (P, 3, R, C), force_out (P, 3, R, C), wrench_out (P, 6)
  *               [, observation_out (P, 3, R, C) float32 or None]) -> None
  *
- * basis_r and basis_c are the orthonormal sine bases (symmetric); bulge_gain is -nu*h / (2*pitch), the factor
+ * raw_depth: the taxels' penetration depths in the pads' row-major order (taxel_depths) [m]; sensordata: for the
+ * pads' contact sensors.  basis_r and basis_c are the orthonormal sine bases (symmetric); bulge_gain is -nu*h / (2*pitch), the factor
  * on the central difference of the smoothed indentation.  Channels of the outputs: x, y, z.  observation_out,
  * if given, receives deformation_out in float32 (the environment's tactile observation).
  */
@@ -247,9 +248,9 @@ static void to_float32(const double *restrict values, float *restrict out, Py_ss
 
 static PyObject *xense_measure(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
     (void)self;
-    enum { SENSORDATA, XPOS, XMAT, DEPTH_INDEX, CONTACT, SITES, BASIS_R, BASIS_C, FILTER, PARAMS,
+    enum { SENSORDATA, RAW_DEPTH, XPOS, XMAT, CONTACT, SITES, BASIS_R, BASIS_C, FILTER, PARAMS,
            DEFORMATION, FORCE, WRENCH, NBUF };
-    static const char *names[NBUF] = {"sensordata", "site_xpos", "site_xmat", "depth_index", "contact_address",
+    static const char *names[NBUF] = {"sensordata", "raw_depth", "site_xpos", "site_xmat", "contact_address",
                                       "frame_sites", "basis_r", "basis_c", "spectral_filter", "params",
                                       "deformation_out", "force_out", "wrench_out"};
     if (nargs != NBUF + 1 && expect_arguments("xense_measure", nargs, NBUF)) return NULL;
@@ -282,7 +283,7 @@ static PyObject *xense_measure(PyObject *self, PyObject *const *args, Py_ssize_t
     if (get_buffer(args[SENSORDATA], &b[SENSORDATA], KIND_F64, 0, -1, names[SENSORDATA])
         || get_buffer(args[XPOS], &b[XPOS], KIND_F64, 0, -1, names[XPOS])
         || get_buffer(args[XMAT], &b[XMAT], KIND_F64, 0, 3 * count_of(&b[XPOS]), names[XMAT])
-        || get_buffer(args[DEPTH_INDEX], &b[DEPTH_INDEX], KIND_I64, 0, pads * taxels, names[DEPTH_INDEX])
+        || get_buffer(args[RAW_DEPTH], &b[RAW_DEPTH], KIND_F64, 0, pads * taxels, names[RAW_DEPTH])
         || get_buffer(args[CONTACT], &b[CONTACT], KIND_I64, 0, pads, names[CONTACT])
         || get_buffer(args[FILTER], &b[FILTER], KIND_F64, 0, taxels, names[FILTER])
         || get_buffer(args[PARAMS], &b[PARAMS], KIND_F64, 0, 4, names[PARAMS])
@@ -297,15 +298,15 @@ static PyObject *xense_measure(PyObject *self, PyObject *const *args, Py_ssize_t
         PyErr_SetString(PyExc_ValueError, "site_xpos must hold (nsite, 3) values");
         goto done;
     }
-    if (indices_within(&b[DEPTH_INDEX], n_sensordata, names[DEPTH_INDEX])
-        || indices_within(&b[CONTACT], n_sensordata - 9, names[CONTACT])  /* 10 values from each address */
+    if (indices_within(&b[CONTACT], n_sensordata - 9, names[CONTACT])  /* 10 values from each address */
         || indices_within(&b[SITES], count_of(&b[XPOS]) / 3, names[SITES]))
         goto done;
 
     const double *sensordata = b[SENSORDATA].view.buf, *site_xpos = b[XPOS].view.buf;
     const double *site_xmat = b[XMAT].view.buf, *basis_r = b[BASIS_R].view.buf, *basis_c = b[BASIS_C].view.buf;
     const double *spectral_filter = b[FILTER].view.buf, *params = b[PARAMS].view.buf;
-    const long long *depth_index = b[DEPTH_INDEX].view.buf, *contact = b[CONTACT].view.buf;
+    const double *raw_depth = b[RAW_DEPTH].view.buf;
+    const long long *contact = b[CONTACT].view.buf;
     const long long *sites = b[SITES].view.buf;
     double *deformation = b[DEFORMATION].view.buf, *force = b[FORCE].view.buf, *wrench = b[WRENCH].view.buf;
     const double depth_scale = params[0], thickness = params[1], compliance = params[2], bulge_gain = params[3];
@@ -326,12 +327,12 @@ static PyObject *xense_measure(PyObject *self, PyObject *const *args, Py_ssize_t
     /* The GIL stays held: another thread could otherwise rewrite the indices checked above. */
     for (Py_ssize_t p = 0; p < pads; p++) {
         /* 1. Indentation [mm], clipped at the gel thickness. */
-        const long long *index = depth_index + p * taxels;
+        const double *pad_depth = raw_depth + p * taxels;
         for (int r = 0; r < rows; r++) {
             unsigned char any = 0;
             for (int c = 0; c < cols; c++) {
                 const Py_ssize_t i = (Py_ssize_t)r * cols + c;
-                depth[i] = min_nan(sensordata[index[i]] * depth_scale, thickness);
+                depth[i] = min_nan(pad_depth[i] * depth_scale, thickness);
                 any |= depth[i] != 0.0;
             }
             row_nonzero[r] = any;
@@ -383,6 +384,222 @@ done:
     PyMem_Free(scratch);
     release_all(b, NBUF);
     release_all(&observation, 1);
+    return result;
+}
+
+/* ------------------------------------------------------- taxel indentation */
+
+/* The depth channel of MuJoCo's native tactile sensor (mj_computeSensorAcc, mjSENS_TACTILE), without its two
+ * slip-speed channels: at every taxel (a vertex of the pad's plate mesh) the penetration depth into each geom
+ * in contact with the pad's weld body, by that geom's analytic signed distance.  MuJoCo evaluates the relative
+ * velocity and three rotated frame vectors at every penetrating taxel for the slip channels, which the Xense
+ * model does not use; without them the depth costs a tenth.  The arithmetic is MuJoCo's, operation for
+ * operation (matrix-vector products summed left to right, mju_min/mju_max/mju_clip comparisons, 1/norm
+ * scaling), so the depths are bit for bit the native sensor's: tests/test_indentation.py holds them to it. */
+
+/* mjtGeom values of the shapes the distance covers; SHAPE_SKIPPED for geoms the native sensor skips too. */
+enum { SHAPE_SKIPPED = -1, SHAPE_PLANE = 0, SHAPE_SPHERE = 2, SHAPE_CAPSULE = 3, SHAPE_ELLIPSOID = 4,
+       SHAPE_CYLINDER = 5, SHAPE_BOX = 6 };
+
+static inline double lesser(double a, double b) { return a < b ? a : b; }  /* mju_min */
+static inline double greater(double a, double b) { return a > b ? a : b; }  /* mju_max */
+
+/* Signed distance [m] of point (x, y, z) (the geom's frame) to a primitive of half-sizes `size`: negative
+ * inside.  Outside a box it is the Euclidean distance; inside, MuJoCo's field that turns from radial at the
+ * centre to the face normals at the faces.  Branch-free where MuJoCo branches (both sides computed, one kept),
+ * so the loops over taxels vectorise; the kept side's operations are MuJoCo's. */
+static inline double box_distance(const double *size, double x, double y, double z) {
+    const double ax = fabs(x) - size[0], ay = fabs(y) - size[1], az = fabs(z) - size[2];
+    const double bx = greater(ax, 0), by = greater(ay, 0), bz = greater(az, 0);
+    const double outer = sqrt(bx * bx + by * by + bz * bz) + lesser(greater(ax, greater(ay, az)), 0);
+    double fx = -size[0] / ax, fy = -size[1] / ay, fz = -size[2] / az;
+    const double inverse = 1 / sqrt(fx * fx + fy * fy + fz * fz);  /* the norm is >= 1 inside the box */
+    fx = x < 0 ? -(fx * inverse) : fx * inverse;
+    fy = y < 0 ? -(fy * inverse) : fy * inverse;
+    fz = z < 0 ? -(fz * inverse) : fz * inverse;
+    const double tx = -ax / fabs(fx), ty = -ay / fabs(fy), tz = -az / fabs(fz);
+    const double inner = -lesser(tx, lesser(ty, tz)) * sqrt(fx * fx + fy * fy + fz * fz);
+    return (ax >= 0 || ay >= 0 || az >= 0) ? outer : inner;
+}
+
+static inline double signed_distance(int shape, const double *size, double x, double y, double z) {
+    switch (shape) {
+    case SHAPE_PLANE:
+        return z;
+    case SHAPE_SPHERE:
+        return sqrt(x * x + y * y + z * z) - size[0];
+    case SHAPE_CAPSULE: {
+        const double along = z < -size[1] ? -size[1] : z > size[1] ? size[1] : z;  /* mju_clip */
+        const double dz = z - along;
+        return sqrt(x * x + y * y + dz * dz) - size[0];
+    }
+    case SHAPE_ELLIPSOID: {
+        const double ax = x / size[0], ay = y / size[1], az = z / size[2];
+        const double bx = ax / size[0], by = ay / size[1], bz = az / size[2];
+        const double k0 = sqrt(ax * ax + ay * ay + az * az), k1 = sqrt(bx * bx + by * by + bz * bz);
+        return k0 * (k0 - 1.0) / k1;
+    }
+    case SHAPE_CYLINDER: {
+        const double radial = sqrt(x * x + y * y) - size[0], axial = fabs(z) - size[1];
+        const double out_r = greater(radial, 0), out_a = greater(axial, 0);
+        return lesser(greater(radial, axial), 0) + sqrt(out_r * out_r + out_a * out_a);
+    }
+    default:
+        return box_distance(size, x, y, z);
+    }
+}
+
+/* Radius [m] of a sphere about the geom's origin that holds the primitive (none for a plane: infinite). */
+static double bounding_radius(int shape, const double *size) {
+    switch (shape) {
+    case SHAPE_SPHERE: return size[0];
+    case SHAPE_CAPSULE: return size[0] + size[1];
+    case SHAPE_ELLIPSOID: return greater(size[0], greater(size[1], size[2]));
+    case SHAPE_CYLINDER: return sqrt(size[0] * size[0] + size[1] * size[1]);
+    case SHAPE_BOX: return sqrt(size[0] * size[0] + size[1] * size[1] + size[2] * size[2]);
+    default: return INFINITY;
+    }
+}
+
+/* out[j] = the penetration of taxel j (world position (wx, wy, wz)[j]) into geom `shape` at (pos, mat), where
+ * it penetrates; other taxels keep their value.  One loop per shape (the switch is outside the loop). */
+#define PENETRATE_LOOP(SHAPE)                                                                                  \
+    for (Py_ssize_t j = 0; j < n; j++) {                                                                       \
+        const double ox = wx[j] - pos[0], oy = wy[j] - pos[1], oz = wz[j] - pos[2];                            \
+        const double lx = mat[0] * ox + mat[3] * oy + mat[6] * oz;                                             \
+        const double ly = mat[1] * ox + mat[4] * oy + mat[7] * oz;                                             \
+        const double lz = mat[2] * ox + mat[5] * oy + mat[8] * oz;                                             \
+        const double dist = lesser(signed_distance(SHAPE, size, lx, ly, lz), 0);                               \
+        out[j] = dist != 0 ? -dist : out[j];                                                                   \
+    }
+
+VECTOR_CLONES
+static void penetrate(int shape, const double *restrict size, const double *restrict pos,
+                      const double *restrict mat, const double *restrict wx, const double *restrict wy,
+                      const double *restrict wz, Py_ssize_t n, double *restrict out) {
+    switch (shape) {
+    case SHAPE_PLANE: PENETRATE_LOOP(SHAPE_PLANE) break;
+    case SHAPE_SPHERE: PENETRATE_LOOP(SHAPE_SPHERE) break;
+    case SHAPE_CAPSULE: PENETRATE_LOOP(SHAPE_CAPSULE) break;
+    case SHAPE_ELLIPSOID: PENETRATE_LOOP(SHAPE_ELLIPSOID) break;
+    case SHAPE_CYLINDER: PENETRATE_LOOP(SHAPE_CYLINDER) break;
+    case SHAPE_BOX: PENETRATE_LOOP(SHAPE_BOX) break;
+    default: break;
+    }
+}
+#undef PENETRATE_LOOP
+
+/* taxel_depths(contact_geom (ncon, 2) int32, geom_weld (ngeom,) int64, geom_shape (ngeom,) int64,
+ *              geom_size (ngeom, 3), geom_xpos (ngeom, 3), geom_xmat (ngeom, 9), plate_geoms (P,) int64,
+ *              vertices (P, N, 3), depth_out (P, N)) -> None
+ *
+ * depth_out[p, j] >= 0 [m]: the penetration of plate p's vertex j (vertices in the plate geom's frame, as
+ * float64 of the mesh's float32 vertices) into the geoms in contact with the plate's weld body (geom_weld:
+ * body_weldid of each geom's body), in the order the contacts first name them; where several penetrate, the
+ * last one's depth (as the native sensor writes them).  geom_shape: mjtGeom of each geom, or -1 to skip it.
+ * contact_geom is mjData.contact.geom as it is (a strided view of the contact structs). */
+static PyObject *taxel_depths(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    enum { CONTACT, WELD, SHAPE, SIZE, XPOS, XMAT, PLATES, VERTICES, DEPTH, NBUF };
+    static const char *names[NBUF] = {"contact_geom", "geom_weld", "geom_shape", "geom_size", "geom_xpos",
+                                      "geom_xmat", "plate_geoms", "vertices", "depth_out"};
+    if (expect_arguments("taxel_depths", nargs, NBUF)) return NULL;
+    Buffer b[NBUF];
+    memset(b, 0, sizeof(b));
+    int *touching = NULL;
+    PyObject *result = NULL;
+    if (get_strided(args[CONTACT], &b[CONTACT], KIND_I32, 2, -1, 2, names[CONTACT])
+        || get_buffer(args[WELD], &b[WELD], KIND_I64, 0, -1, names[WELD]))
+        goto done;
+    const Py_ssize_t ncon = b[CONTACT].view.shape[0], ngeom = count_of(&b[WELD]);
+    if (get_buffer(args[SHAPE], &b[SHAPE], KIND_I64, 0, ngeom, names[SHAPE])
+        || get_buffer(args[SIZE], &b[SIZE], KIND_F64, 0, 3 * ngeom, names[SIZE])
+        || get_buffer(args[XPOS], &b[XPOS], KIND_F64, 0, 3 * ngeom, names[XPOS])
+        || get_buffer(args[XMAT], &b[XMAT], KIND_F64, 0, 9 * ngeom, names[XMAT])
+        || get_buffer(args[PLATES], &b[PLATES], KIND_I64, 0, -1, names[PLATES])
+        || get_buffer(args[DEPTH], &b[DEPTH], KIND_F64, 1, -1, names[DEPTH]))
+        goto done;
+    const Py_ssize_t plates = count_of(&b[PLATES]);
+    if (plates < 1 || count_of(&b[DEPTH]) % plates != 0) {
+        PyErr_Format(PyExc_ValueError, "depth_out must hold the same number of taxels for each of the %zd plates",
+                     plates);
+        goto done;
+    }
+    const Py_ssize_t taxels = count_of(&b[DEPTH]) / plates;
+    if (get_buffer(args[VERTICES], &b[VERTICES], KIND_F64, 0, 3 * plates * taxels, names[VERTICES])
+        || indices_within(&b[PLATES], ngeom, names[PLATES]))
+        goto done;
+    for (Py_ssize_t k = 0; k < ncon; k++) {
+        int g[2];
+        memcpy(&g[0], item_at(&b[CONTACT], k, 0), sizeof(int));
+        memcpy(&g[1], item_at(&b[CONTACT], k, 1), sizeof(int));
+        if (g[0] < 0 || g[0] >= ngeom || g[1] < 0 || g[1] >= ngeom) {
+            PyErr_Format(PyExc_ValueError, "contact_geom[%zd] = (%d, %d) is outside [0, %zd)", k, g[0], g[1], ngeom);
+            goto done;
+        }
+    }
+    /* the touching geoms (at most two per contact), then the taxels' world positions (x, y, z: N each) */
+    touching = PyMem_Malloc(sizeof(int) * (2 * ncon + 1) + sizeof(double) * 3 * taxels + sizeof(double));
+    if (!touching) {
+        PyErr_NoMemory();
+        goto done;
+    }
+    const long long *weld = b[WELD].view.buf, *shape = b[SHAPE].view.buf, *plate_geoms = b[PLATES].view.buf;
+    const double *size = b[SIZE].view.buf, *geom_xpos = b[XPOS].view.buf, *geom_xmat = b[XMAT].view.buf;
+    const double *vertices = b[VERTICES].view.buf;
+    double *depth = b[DEPTH].view.buf;
+    /* (doubles after the ints, aligned to 8 bytes) */
+    double *wx = (double *)((char *)touching + ((sizeof(int) * (2 * ncon + 1) + 7) / 8) * 8);
+    double *wy = wx + taxels, *wz = wy + taxels;
+    for (Py_ssize_t p = 0; p < plates; p++) {
+        const long long plate = plate_geoms[p], plate_weld = weld[plate];
+        double *out = depth + p * taxels;
+        memset(out, 0, sizeof(double) * taxels);
+        /* The other geom of every contact of the plate's weld body, once each, in contact order. */
+        int n_touching = 0;
+        for (Py_ssize_t k = 0; k < ncon; k++) {
+            int g[2];
+            memcpy(&g[0], item_at(&b[CONTACT], k, 0), sizeof(int));
+            memcpy(&g[1], item_at(&b[CONTACT], k, 1), sizeof(int));
+            for (int side = 0; side < 2; side++) {
+                if (weld[g[side]] != plate_weld) continue;
+                const int other = g[1 - side];
+                int known = 0;
+                for (int i = 0; i < n_touching && !known; i++) known = touching[i] == other;
+                if (!known) touching[n_touching++] = other;
+            }
+        }
+        if (n_touching == 0) continue;
+        /* The taxels in the world (once per plate; MuJoCo's order: rotate, then add the plate's position), and
+         * the radius about the plate's origin that holds them all. */
+        const double *plate_pos = geom_xpos + 3 * plate, *plate_mat = geom_xmat + 9 * plate;
+        double reach = 0;
+        for (Py_ssize_t j = 0; j < taxels; j++) {
+            const double *v = vertices + 3 * (p * taxels + j);
+            wx[j] = plate_mat[0] * v[0] + plate_mat[1] * v[1] + plate_mat[2] * v[2] + plate_pos[0];
+            wy[j] = plate_mat[3] * v[0] + plate_mat[4] * v[1] + plate_mat[5] * v[2] + plate_pos[1];
+            wz[j] = plate_mat[6] * v[0] + plate_mat[7] * v[1] + plate_mat[8] * v[2] + plate_pos[2];
+            reach = greater(reach, sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]));
+        }
+        for (int i = 0; i < n_touching; i++) {
+            const int geom = touching[i];
+            const int kind = (int)shape[geom];
+            if (kind == SHAPE_SKIPPED) continue;
+            const double *pos = geom_xpos + 3 * geom, *mat = geom_xmat + 9 * geom, *half = size + 3 * geom;
+            /* A geom whose bounding sphere misses every taxel (with a micrometre to spare for rounding) leaves
+             * them all at a positive distance: no taxel would change. */
+            const double apart[3] = {pos[0] - plate_pos[0], pos[1] - plate_pos[1], pos[2] - plate_pos[2]};
+            if (sqrt(apart[0] * apart[0] + apart[1] * apart[1] + apart[2] * apart[2])
+                > bounding_radius(kind, half) + reach + 1e-6)
+                continue;
+            penetrate(kind, half, pos, mat, wx, wy, wz, taxels, out);
+        }
+    }
+    result = Py_None;
+    Py_INCREF(result);
+done:
+    PyMem_Free(touching);
+    release_all(b, NBUF);
     return result;
 }
 
@@ -753,6 +970,8 @@ done:
 static PyMethodDef methods[] = {
     {"xense_measure", (PyCFunction)(void (*)(void))xense_measure, METH_FASTCALL,
      "The sim Xense model of every pad in one pass (see vtwam_gym.sensors.xense.XensePads)."},
+    {"taxel_depths", (PyCFunction)(void (*)(void))taxel_depths, METH_FASTCALL,
+     "The penetration depth at every taxel of the pads' plates (see vtwam_gym.sensors.indentation)."},
     {"command_pose", (PyCFunction)(void (*)(void))command_pose, METH_FASTCALL,
      "Move a commanded TCP pose by a delta (see vtwam_gym.control.CartesianController.command_within_limits)."},
     {"contact_taxels", (PyCFunction)(void (*)(void))contact_taxels, METH_FASTCALL,

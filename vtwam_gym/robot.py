@@ -7,8 +7,9 @@ Every joint is position controlled; :mod:`vtwam_gym.control` turns Cartesian com
 
 The gripper is a Robotiq 2F-85-like parallel gripper: two fingers on slide joints with an 85 mm total stroke
 (0 to 42.5 mm each), a force-limited position actuator per finger, and a compliant gel pad on the inner face
-of each finger.  Each pad carries a ``builtin="plate"`` mesh with one vertex per taxel for MuJoCo's native
-tactile sensor (see :mod:`vtwam_gym.sensors.xense`).
+of each finger.  Each pad carries a ``builtin="plate"`` mesh with one vertex per taxel, where the sim Xense
+sensor measures the indentation (see :mod:`vtwam_gym.sensors.indentation`; MuJoCo's native tactile sensor on
+the same plates with ``RobotConfig(native_tactile_sensors=True)``).
 
 Frames (all right-handed):
 
@@ -96,6 +97,10 @@ class RobotConfig:
     pad_solimp: tuple[float, float, float, float, float] = (0.6, 0.95, 0.001, 0.5, 2.0)
     finger_length: float = 0.045
     timestep: float = 1.0 / 510.0
+    # MuJoCo's native tactile sensor on each plate (left_tactile, right_tactile).  The Xense model computes the
+    # same depths itself at a tenth of the cost (vtwam_gym.sensors.indentation), so they are off by default; on,
+    # they cost 85-165 µs per control step and serve to compare, or to see MuJoCo's taxel shading in its viewer.
+    native_tactile_sensors: bool = False
 
     @property
     def pad_half_length(self) -> float:
@@ -281,11 +286,16 @@ def robot_xml(cfg: RobotConfig | None = None) -> str:
               ctrlrange="0 {cfg.gripper_stroke / 2:.6g}" forcerange="-{cfg.finger_force} {cfg.finger_force}"/>
   </actuator>
   <sensor>
-    <tactile name="left_tactile" geom="left_pad_surface" mesh="taxel_plate"/>
-    <tactile name="right_tactile" geom="right_pad_surface" mesh="taxel_plate"/>
+    {native_tactile_sensors_xml() if cfg.native_tactile_sensors else ""}
     {pad_contact_sensors_xml()}
   </sensor>
 </mujoco>"""
+
+
+def native_tactile_sensors_xml(sides: tuple[str, ...] = ("left", "right"), mesh: str = "taxel_plate") -> str:
+    """MJCF of MuJoCo's native tactile sensor ``{side}_tactile`` on each pad's taxel plate (see
+    ``RobotConfig.native_tactile_sensors``)."""
+    return "\n    ".join(f'<tactile name="{side}_tactile" geom="{side}_pad_surface" mesh="{mesh}"/>' for side in sides)
 
 
 def pad_contact_sensors_xml(sides: tuple[str, ...] = ("left", "right")) -> str:

@@ -3,9 +3,10 @@
 
 Model, per pad (pad frame: x along the finger, y across it, z into the gel; see :mod:`vtwam_gym.robot`):
 
-1. **Normal indentation** ``d ≥ 0`` at each taxel: MuJoCo's native ``tactile`` sensor on a ``builtin="plate"``
-   mesh with one vertex per taxel reports the raw penetration depth of the other geom at that taxel.
-   Clipped at the gel thickness.
+1. **Normal indentation** ``d ≥ 0`` at each taxel (a vertex of a ``builtin="plate"`` mesh): the raw penetration
+   depth of the touching geoms there, as MuJoCo's native ``tactile`` sensor reports it, bit for bit, computed
+   without the native sensor's slip channels (:mod:`vtwam_gym.sensors.indentation`).  Clipped at the gel
+   thickness.
 2. **Elastomer coupling**: the gel spreads a point load into a smooth bump and is clamped at its frame.
    ``dz = (I − ℓ²∇²)⁻¹ d`` with zero (clamped) border — a screened-Poisson smoothing with spread length ℓ,
    solved exactly in the sine basis of the Dirichlet Laplacian (four small matrix products).  The
@@ -23,13 +24,14 @@ the per-taxel traction force; ``resultant`` (6,) ``[Fx, Fy, Fz, Mx, My, Mz]`` in
 centre, in the pad frame.  Sign convention: the force is the one the object exerts *on* the pad, so pressing
 gives ``Fz > 0, dz > 0`` and an object dragged toward +x gives ``Fx > 0, dx > 0``.
 
-Cost: the native sensor runs inside ``mj_step``; the environment disables sensors (``mjDSBL_SENSOR``) for
-all but the last physics substep of a control step, so the depth, the contact forces and the field are
-computed once per control step and describe the same instant.  :class:`XensePads` evaluates the model of
-both fingers in one call of a compiled kernel (``xense_measure`` in ``vtwam_gym/_kernels.c``, built at
-install where there is a C compiler), or, without it, in one vectorised numpy pass (:meth:`XensePads.
-measure_numpy`, the reference the kernel is tested against; the two agree to ~1e-15 mm).  Times:
-``benchmarks/env_throughput.py --breakdown`` (``read_tactile``).
+Cost: the environment reads the sensor after the last physics substep of a control step (MuJoCo's sensors,
+here the pads' contact sensors, are disabled with ``mjDSBL_SENSOR`` in the others), so the depth, the contact
+forces and the field are computed once per control step and describe the same instant.  :class:`XensePads`
+evaluates the indentation and the model of both fingers in two calls of compiled kernels (``taxel_depths``
+and ``xense_measure`` in ``vtwam_gym/_kernels.c``, built at install where there is a C compiler), or, without
+them, in vectorised numpy (:meth:`XensePads.measure_numpy`, the reference the kernels are tested against; the
+model agrees to ~1e-15 mm, the depths bit for bit).  Times: ``benchmarks/env_throughput.py --breakdown``
+(``read_tactile``).
 """
 
 from __future__ import annotations
@@ -41,6 +43,7 @@ import mujoco
 import numpy as np
 
 from vtwam_gym.numerics import KERNELS, ArrayViews, clip
+from vtwam_gym.sensors.indentation import TaxelIndentation
 
 
 @dataclass(frozen=True)
@@ -193,7 +196,8 @@ class XensePads:
 
     Args:
         model: compiled model with, for each side, geoms ``{side}_pad`` (collision) and ``{side}_pad_surface``
-            (taxel plate), site ``{side}_pad_frame`` and a tactile sensor ``{side}_tactile``.
+            (taxel plate: a mesh with one vertex per taxel), site ``{side}_pad_frame`` and a contact sensor
+            ``{side}_pad_contact`` (:func:`vtwam_gym.robot.pad_contact_sensors_xml`).
         sides: the pads, e.g. ``("left", "right")``.
         config: sensor parameters, shared by the pads.
         native: compute the model with the compiled kernel (``vtwam_gym/_kernels.c``) or, if False, with numpy;
@@ -217,20 +221,17 @@ class XensePads:
         self.pad_geoms = np.array([model.geom(f"{side}_pad").id for side in self.sides])
         self.frame_sites = np.array([model.site(f"{side}_pad_frame").id for side in self.sides])
         n_taxel = cfg.rows * cfg.cols
-        depth_index, contact_index, xy = [], [], []
+        plates, orders, contact_index, xy = [], [], [], []
         for side, site in zip(self.sides, self.frame_sites, strict=True):
-            sensor = model.sensor(f"{side}_tactile")
-            if int(sensor.dim[0]) != 3 * n_taxel:
-                raise ValueError(
-                    f"tactile sensor {side}_tactile has {sensor.dim[0] // 3} taxels, config expects "
-                    f"{cfg.rows}×{cfg.cols}"
-                )
-            order, taxel_xy_mm = _taxel_order(model, f"{side}_pad_surface", int(site), cfg)
-            # The native sensor's first n_taxel values are the depths, in the plate mesh's vertex order.
-            depth_index.append(int(sensor.adr[0]) + order)
+            plate = _taxel_plate(model, side, n_taxel, cfg)
+            order, taxel_xy_mm = _taxel_order(model, plate, int(site), cfg)
+            plates.append(plate)
+            orders.append(order)
             contact_index.append(_pad_contact_sensor_address(model, side) + np.arange(_PAD_CONTACT_DIM))
             xy.append(taxel_xy_mm)
-        self._depth_index = np.concatenate(depth_index)
+        # The indentation of every taxel, in row-major pad order (row along x, col along y).
+        self.indentation = TaxelIndentation(model, plates, np.stack(orders), native=self.native)
+        self._raw_depth = np.empty((self.n_pads, cfg.rows, cfg.cols))  # the kernel's input, rewritten each step
         self._contact_index = np.stack(contact_index)  # (P, 10) into sensordata
         self.taxel_xy_mm = np.stack(xy)  # (P, rows, cols, 2), taxel centres in each pad's frame
         self._kernel_params_config: XenseConfig | None = None  # the config self._kernel_params were made for
@@ -267,7 +268,7 @@ class XensePads:
             if not np.array_equal(basis, basis.T):
                 raise AssertionError("the Dirichlet sine basis must be exactly symmetric")
         as_int64 = lambda values: np.ascontiguousarray(values, dtype=np.int64)  # noqa: E731
-        return (as_int64(self._depth_index), as_int64(self._contact_index[:, 0]), as_int64(self.frame_sites),
+        return (as_int64(self._contact_index[:, 0]), as_int64(self.frame_sites),
                 np.ascontiguousarray(filt.basis_r), np.ascontiguousarray(filt.basis_c),
                 np.ascontiguousarray(filt.filter))
 
@@ -310,9 +311,10 @@ class XensePads:
         return (force_moment @ frame_mat).reshape(-1, 6)  # row vectors times R: into each pad's frame
 
     def raw_depth_mm(self, data: mujoco.MjData) -> np.ndarray:
-        """MuJoCo's raw penetration depth (P, rows, cols) [mm], clipped at the gel thickness."""
+        """The raw penetration depth (P, rows, cols) [mm] (:mod:`vtwam_gym.sensors.indentation`: the native
+        tactile sensor's depth channel), clipped at the gel thickness."""
         cfg = self.config
-        depth = data.sensordata[self._depth_index].reshape(self.n_pads, cfg.rows, cfg.cols)  # (a copy)
+        depth = self.indentation.depths(data).reshape(self.n_pads, cfg.rows, cfg.cols)
         np.multiply(depth, 1e3, out=depth)
         return np.minimum(depth, cfg.gel_thickness_mm, out=depth)
 
@@ -341,7 +343,9 @@ class XensePads:
             arrays = self._arrays = ArrayViews(data, ("sensordata", "site_xpos", "site_xmat"))
         deformation, force = np.empty(self._field_shape), np.empty(self._field_shape)
         wrench = np.empty((self._field_shape[0], 6))
-        KERNELS.xense_measure(arrays.sensordata, arrays.site_xpos, arrays.site_xmat, *self._kernel_constants,
+        self.indentation.depths(data, self._raw_depth)
+        KERNELS.xense_measure(arrays.sensordata, self._raw_depth, arrays.site_xpos, arrays.site_xmat,
+                              *self._kernel_constants,
                               self._kernel_params, deformation, force, wrench, observation_out)
         return XenseReading(deformation.transpose(0, 2, 3, 1), force.transpose(0, 2, 3, 1), wrench)
 
@@ -430,7 +434,7 @@ class XenseSensor:
 
     Args:
         model: compiled model with geoms ``{side}_pad`` (collision) and ``{side}_pad_surface`` (taxel plate),
-            site ``{side}_pad_frame`` and a tactile sensor ``{side}_tactile``.
+            site ``{side}_pad_frame`` and a contact sensor ``{side}_pad_contact``.
         side: ``"left"`` or ``"right"``.
         config: sensor parameters.
         native: the compiled kernel or numpy, as in :class:`XensePads`.
@@ -461,7 +465,7 @@ class XenseSensor:
         return self._pads.pad_wrenches(data)[0]
 
     def raw_depth_mm(self, data: mujoco.MjData) -> np.ndarray:
-        """MuJoCo's raw penetration depth (rows, cols) [mm], clipped at the gel thickness."""
+        """The raw penetration depth (rows, cols) [mm], clipped at the gel thickness."""
         return self._pads.raw_depth_mm(data)[0]
 
     def measure(self, data: mujoco.MjData) -> XenseReading:
@@ -473,13 +477,28 @@ class XenseSensor:
         return self._pads.read(data).pad(0)
 
 
-def _taxel_order(model: mujoco.MjModel, surface_geom: str, frame_site: int,
+def _taxel_plate(model: mujoco.MjModel, side: str, n_taxel: int, cfg: XenseConfig) -> int:
+    """Id of pad ``side``'s taxel plate geom ``{side}_pad_surface``: a mesh with one vertex per taxel."""
+    name = f"{side}_pad_surface"
+    try:
+        geom = model.geom(name).id
+    except KeyError as err:
+        raise ValueError(f"the model has no taxel plate geom {name!r}") from err
+    if model.geom_type[geom] != mujoco.mjtGeom.mjGEOM_MESH:
+        raise ValueError(f"taxel plate {name!r} must be a mesh geom")
+    count = int(model.mesh_vertnum[model.geom_dataid[geom]])
+    if count != n_taxel:
+        raise ValueError(f"taxel plate {name!r} has {count} vertices, config expects {cfg.rows}×{cfg.cols}")
+    return geom
+
+
+def _taxel_order(model: mujoco.MjModel, gid: int, frame_site: int,
                  cfg: XenseConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Permutation (rows·cols,) from the plate mesh's vertex order to row-major (row along x, col along y)
-    pad-frame order, and the taxel centres (rows, cols, 2) [mm] in the pad frame."""
+    """Permutation (rows·cols,): the plate mesh's vertex at each row-major (row along x, col along y) pad-frame
+    taxel, and the taxel centres (rows, cols, 2) [mm] in the pad frame."""
     data = mujoco.MjData(model)
     mujoco.mj_kinematics(model, data)
-    gid = model.geom(surface_geom).id
+    surface_geom = model.geom(gid).name
     mesh = model.geom_dataid[gid]
     start, count = model.mesh_vertadr[mesh], model.mesh_vertnum[mesh]
     verts = model.mesh_vert[start : start + count]
