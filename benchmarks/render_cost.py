@@ -9,10 +9,11 @@ and compared by their medians:
   camera housing), which are never in its view;
 * ``mipmapped_textures``: the same, sampling textures with MuJoCo's trilinear mipmaps instead of the nearest
   texel;
+* ``stencil_kept``: the same, rendering into MuJoCo's depth-stencil buffer instead of a depth buffer alone;
 * ``round_scene_geoms``: the same, with WipeVase's dirt patches drawn as the flattened ellipsoids (9 × 9 × 1 mm)
-  and the stand posts as the cylinders they were before this round (switched in the model around each of
+  and the stand posts as the cylinders they were in earlier rounds (switched in the model around each of
   this variant's frames);
-* ``before``: all the earlier settings together: the three above, boxes drawn as 4×4 quads a face
+* ``before``: all the earlier settings together: the four above, boxes drawn as 4×4 quads a face
   (``numquads="4"`` instead of ``"1"``) and the robot's frame sites drawn.
 
 Also reported, against ``current``: how many pixels of each frame differ, and by how much (0–255).
@@ -44,13 +45,13 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # benchmarks/_re
 from _report import add_task_arguments, emit_report, report_header  # noqa: E402
 
 FRAME_SITE_GROUP = 4  # robot.py puts the tcp and pad-frame sites here
-VARIANTS = ("current", "rear_parts_drawn", "mipmapped_textures", "round_scene_geoms", "before")
+VARIANTS = ("current", "rear_parts_drawn", "mipmapped_textures", "stencil_kept", "round_scene_geoms", "before")
 ROUND_GEOM_VARIANTS = ("round_scene_geoms", "before")
 STAND_POSTS = ("support_post", "fixture_post", "board_post")  # vtwam_gym.scene.add_stand_post's, by task
 
 
 def round_scene_geoms(model: mujoco.MjModel) -> list[tuple[int, int, list[float]]]:
-    """(geom id, type, size) of the scene geoms that were round before this round: dirt patches as ellipsoids,
+    """(geom id, type, size) of the scene geoms that were round in earlier rounds: dirt patches as ellipsoids,
     stand posts as cylinders."""
     rounded = []
     for geom in range(model.ngeom):
@@ -87,7 +88,11 @@ def variant_renderer(model: mujoco.MjModel, variant: str) -> FixedCameraRenderer
         renderer.option.geomgroup[BEHIND_WRIST_CAMERA_GROUP] = 1
         return renderer
     if variant == "mipmapped_textures":
-        renderer = FixedCameraRenderer(model, WRIST_CAMERA, IMAGE_SIZE, IMAGE_SIZE)
+        renderer = FixedCameraRenderer(model, WRIST_CAMERA, IMAGE_SIZE, IMAGE_SIZE, stencil=False)
+        renderer.option.geomgroup[BEHIND_WRIST_CAMERA_GROUP] = 0
+        return renderer
+    if variant == "stencil_kept":
+        renderer = FixedCameraRenderer(model, WRIST_CAMERA, IMAGE_SIZE, IMAGE_SIZE, nearest_textures=True)
         renderer.option.geomgroup[BEHIND_WRIST_CAMERA_GROUP] = 0
         return renderer
     if variant == "before":

@@ -88,12 +88,14 @@ def test_speed_plot_draws_the_committed_reports_and_refuses_other_json(tmp_path)
 def test_render_cost_times_each_wrist_setting_against_its_reversal():
     result = _load_benchmark("render_cost").measure_task("VTWAM/InsertPlug-v0", steps=3)
     medians = result["render_ms_median"]
-    assert set(medians) == {"current", "rear_parts_drawn", "mipmapped_textures", "round_scene_geoms", "before"}
+    assert set(medians) == {"current", "rear_parts_drawn", "mipmapped_textures", "stencil_kept", "round_scene_geoms",
+                            "before"}
     assert all(ms > 0 for ms in medians.values())
     for name, ratio in result["current_over"].items():
         assert math.isclose(ratio, medians["current"] / medians[name])
-    # Drawing the parts behind the camera changes no pixel; the other settings change few of them.
+    # Drawing the parts behind the camera or keeping the stencil changes no pixel; the others change few.
     assert result["largest_pixel_change"]["rear_parts_drawn"] == 0
+    assert result["largest_pixel_change"]["stencil_kept"] == 0
     assert 0 < result["changed_pixels_per_frame_max"]["mipmapped_textures"] < 0.1 * result["pixels_per_frame"]
     assert result["largest_pixel_change"]["mipmapped_textures"] <= 20  # the table checker's contrast
     assert 0 < result["changed_pixels_per_frame_median"]["before"] < 0.2 * result["pixels_per_frame"]
@@ -163,3 +165,20 @@ def test_island_cost_compares_both_settings_from_the_same_states():
     assert math.isclose(result["off_over_on"],
                         result["physics_ms_median_islands_off"] / result["physics_ms_median_islands_on"])
     assert result["end_states_bitwise_identical"] is True
+
+
+def test_paired_runs_summary_gives_each_task_its_speedup_per_pair():
+    module = _load_benchmark("paired_runs")
+
+    def report(speeds):
+        return {"results": [{"task": task, "camera_steps_per_s": v} for task, v in speeds.items()]}
+
+    pairs = [(report({"A": 400, "B": 500}), report({"A": 440, "B": 500})),
+             (report({"A": 300, "B": 450}), report({"A": 360, "B": 540})),
+             (report({"A": 500, "B": 400}), report({"A": 525, "B": 400}))]
+    summary = module.summarise(pairs)
+    assert summary["A"]["baseline_camera_steps_per_s"] == [400, 300, 500]
+    assert summary["A"]["this_tree_camera_steps_per_s"] == [440, 360, 525]
+    assert math.isclose(summary["A"]["speedup_median"], 1.1)
+    assert math.isclose(summary["A"]["speedup_min"], 1.05) and math.isclose(summary["A"]["speedup_max"], 1.2)
+    assert math.isclose(summary["B"]["speedup_median"], 1.0) and math.isclose(summary["B"]["speedup_max"], 1.2)

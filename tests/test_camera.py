@@ -1,5 +1,6 @@
 """The wrist camera's renderer: the same pixels as mujoco.Renderer with the same settings, with several GL
-contexts in one process; the robot parts it skips are never in its view; nearest texture sampling."""
+contexts in one process; the robot parts it skips are never in its view, and its depth buffer without a
+stencil changes no pixel; nearest texture sampling."""
 
 import gymnasium as gym
 import mujoco
@@ -92,40 +93,46 @@ def test_wrist_camera_draws_objects_not_the_robot_frame_sites():
     env.close()
 
 
-def _wrist_frames_with_and_without_rear_parts(env_id: str, seed: int, steps: int, noise: float):
-    """Yield (wrist image, the same view with the rear robot parts drawn, the geoms in each of the two scenes)
-    along an expert rollout whose actions get Gaussian noise of std ``noise`` (the arm strays from the expert's
-    poses)."""
+def _wrist_frames_with_rear_parts_and_stencil(env_id: str, seed: int, steps: int, noise: float):
+    """Yield (wrist image, the same view with the rear robot parts drawn, the same view in MuJoCo's depth-stencil
+    buffer, the geoms in the first two scenes) along an expert rollout whose actions get Gaussian noise of std
+    ``noise`` (the arm strays from the expert's poses)."""
     env = gym.make(env_id, camera=True, disturbance=True)
     u = env.unwrapped
     obs, _ = env.reset(seed=seed)
     expert = u.make_expert()
     drawn = wrist_camera_renderer(u.model)
     drawn.option.geomgroup[BEHIND_WRIST_CAMERA_GROUP] = 1
+    with_stencil = FixedCameraRenderer(u.model, WRIST_CAMERA, IMAGE_SIZE, IMAGE_SIZE, nearest_textures=True)
+    with_stencil.option.geomgroup[BEHIND_WRIST_CAMERA_GROUP] = 0
+    assert not u._renderer.stencil and with_stencil.stencil  # the two buffers under comparison
     rng = np.random.default_rng(seed)
     for _ in range(steps):
         action = np.clip(expert(obs) + rng.normal(0.0, noise, 7), -1, 1).astype(np.float32)
         obs, _, terminated, truncated, _ = env.step(action)
         with_rear_parts = drawn.render(u.data)
         # Both scenes as just drawn: the rear parts are really skipped, not drawn out of view.
-        yield obs["wrist_rgb"], with_rear_parts, u._renderer.scene.ngeom, drawn.scene.ngeom
+        yield obs["wrist_rgb"], with_rear_parts, with_stencil.render(u.data), u._renderer.scene.ngeom, \
+            drawn.scene.ngeom
         if terminated or truncated:
             break
     drawn.close()
+    with_stencil.close()
     env.close()
 
 
 @pytest.mark.parametrize("env_id", vtwam_gym.TASKS)
-def test_robot_parts_the_wrist_camera_skips_are_never_in_its_view(env_id):
+def test_robot_parts_the_wrist_camera_skips_are_never_in_its_view_nor_does_its_stencil_show(env_id):
     model = gym.make(env_id).unwrapped.model
     skipped = np.flatnonzero(model.geom_group == BEHIND_WRIST_CAMERA_GROUP)
     bodies = {mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, b) for b in model.geom_bodyid[skipped]}
     assert bodies == {"base", *(f"link{i}" for i in range(1, 8)), "gripper"}  # the arm, the flange, the housing
     frames = 0
     for seed, noise in ((0, 0.0), (1, 0.6)):
-        for image, with_rear_parts, ngeom, ngeom_drawn in _wrist_frames_with_and_without_rear_parts(
+        for image, with_rear_parts, with_stencil, ngeom, ngeom_drawn in _wrist_frames_with_rear_parts_and_stencil(
                 env_id, seed, 60, noise):
             np.testing.assert_array_equal(image, with_rear_parts)
+            np.testing.assert_array_equal(image, with_stencil)
             assert ngeom + len(skipped) == ngeom_drawn
             frames += 1
     assert frames >= 60
@@ -155,4 +162,15 @@ def test_nearest_texture_sampling_changes_only_the_table_and_by_less_than_its_ch
     assert changed > 0  # the setting takes effect
     for renderer in (mipmapped, segmentation):
         renderer.close()
+    env.close()
+
+
+def test_a_model_with_a_reflective_material_keeps_the_stencil():
+    """MuJoCo draws reflections through the stencil: the depth-only buffer is for models without them."""
+    env = gym.make("VTWAM/WipeVase-v0", camera=True)
+    model = env.unwrapped.model
+    model.mat_reflectance[model.material("table").id] = 0.3
+    renderer = wrist_camera_renderer(model)
+    assert renderer.stencil
+    renderer.close()
     env.close()

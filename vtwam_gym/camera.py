@@ -7,8 +7,8 @@ all of that up once and a frame is four MuJoCo calls and one copy.  The pixels a
 ``mujoco.Renderer``'s (same scene, options and GL calls; ``tests/test_camera.py`` checks them bit for bit).
 
 :func:`wrist_camera_renderer` is the environment's wrist camera: it skips the robot parts behind the camera
-(:data:`vtwam_gym.robot.BEHIND_WRIST_CAMERA_GROUP`) and samples textures at the nearest texel
-(:func:`sample_textures_nearest`).
+(:data:`vtwam_gym.robot.BEHIND_WRIST_CAMERA_GROUP`), samples textures at the nearest texel
+(:func:`sample_textures_nearest`) and renders into a depth buffer without a stencil (:func:`drop_stencil`).
 """
 
 from __future__ import annotations
@@ -31,13 +31,15 @@ class FixedCameraRenderer:
         height, width: image size [pixels].
         nearest_textures: sample the model's 2-D textures at the nearest texel (:func:`sample_textures_nearest`)
             instead of MuJoCo's trilinear mipmapping.
+        stencil: keep MuJoCo's depth-stencil buffer; False renders into a depth buffer alone (:func:`drop_stencil`:
+            the same pixels, cheaper on a software rasteriser), where the model has no reflective material.
 
     The OpenGL context is created here, in the calling process (create the renderer inside each worker
     process, not before forking).  Call :meth:`close` to free it.
     """
 
     def __init__(self, model: mujoco.MjModel, camera: str, height: int, width: int,
-                 nearest_textures: bool = False) -> None:
+                 nearest_textures: bool = False, stencil: bool = True) -> None:
         self._gl_context = self._mjr_context = None  # (close() is safe if the constructor fails below)
         camera_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
         if camera_id < 0:
@@ -65,6 +67,7 @@ class FixedCameraRenderer:
         mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._mjr_context)
         if nearest_textures:
             sample_textures_nearest(self._mjr_context)
+        self.stencil = stencil or not drop_stencil(self._mjr_context, model)
 
     @property
     def option(self) -> mujoco.MjvOption:
@@ -108,8 +111,10 @@ class FixedCameraRenderer:
 
 
 def wrist_camera_renderer(model: mujoco.MjModel) -> FixedCameraRenderer:
-    """The environment's 128×128 wrist camera: the robot parts behind it not drawn, textures sampled nearest."""
-    renderer = FixedCameraRenderer(model, WRIST_CAMERA, IMAGE_SIZE, IMAGE_SIZE, nearest_textures=True)
+    """The environment's 128×128 wrist camera: the robot parts behind it not drawn, textures sampled nearest, no
+    stencil."""
+    renderer = FixedCameraRenderer(model, WRIST_CAMERA, IMAGE_SIZE, IMAGE_SIZE, nearest_textures=True,
+                                   stencil=False)
     renderer.option.geomgroup[BEHIND_WRIST_CAMERA_GROUP] = 0
     return renderer
 
@@ -133,6 +138,39 @@ def sample_textures_nearest(context: mujoco.MjrContext) -> None:
         GL.glTexParameteri(GL.GL_TEXTURE_2D, GL.GL_TEXTURE_MIN_FILTER, GL.GL_NEAREST)
         GL.glTexParameteri(GL.GL_TEXTURE_2D, GL.GL_TEXTURE_MAG_FILTER, GL.GL_NEAREST)
     GL.glBindTexture(GL.GL_TEXTURE_2D, 0)
+
+
+def drop_stencil(context: mujoco.MjrContext, model: mujoco.MjModel) -> bool:
+    """Give ``context``'s offscreen framebuffer a 32-bit float depth buffer alone in place of MuJoCo's 32-bit
+    float depth + 8-bit stencil buffer; whether it did.
+
+    Call it with ``context``'s GL context current.  Why: Mesa's llvmpipe tests and writes depth faster in a
+    depth-only buffer than in the combined format (about 0.05 ms of a 128×128 wrist frame, on every task), and
+    the depth values, their precision and every depth test are the same, so the pixels are
+    (``tests/test_camera.py`` compares every task's rollouts).  MuJoCo needs the stencil only to draw
+    reflections, so a model with a reflective material keeps it; so does a multisampled buffer, or one whose
+    format is not the one described here (another MuJoCo version): nothing is changed then.
+    """
+    from OpenGL import GL
+
+    if context.offSamples != 0 or bool(np.any(model.mat_reflectance > 0)):
+        return False
+    GL.glBindRenderbuffer(GL.GL_RENDERBUFFER, context.offDepthStencil)
+    internal_format = int(GL.glGetRenderbufferParameteriv(GL.GL_RENDERBUFFER, GL.GL_RENDERBUFFER_INTERNAL_FORMAT))
+    if internal_format != GL.GL_DEPTH32F_STENCIL8:
+        return False
+    width = int(GL.glGetRenderbufferParameteriv(GL.GL_RENDERBUFFER, GL.GL_RENDERBUFFER_WIDTH))
+    height = int(GL.glGetRenderbufferParameteriv(GL.GL_RENDERBUFFER, GL.GL_RENDERBUFFER_HEIGHT))
+    GL.glBindFramebuffer(GL.GL_FRAMEBUFFER, context.offFBO)
+    GL.glFramebufferRenderbuffer(GL.GL_FRAMEBUFFER, GL.GL_DEPTH_STENCIL_ATTACHMENT, GL.GL_RENDERBUFFER, 0)
+    GL.glRenderbufferStorage(GL.GL_RENDERBUFFER, GL.GL_DEPTH_COMPONENT32F, width, height)
+    GL.glFramebufferRenderbuffer(GL.GL_FRAMEBUFFER, GL.GL_DEPTH_ATTACHMENT, GL.GL_RENDERBUFFER,
+                                 context.offDepthStencil)
+    status = GL.glCheckFramebufferStatus(GL.GL_FRAMEBUFFER)
+    GL.glBindRenderbuffer(GL.GL_RENDERBUFFER, 0)
+    if status != GL.GL_FRAMEBUFFER_COMPLETE:
+        raise RuntimeError(f"the wrist camera's framebuffer is incomplete without a stencil (status {status:#x})")
+    return True
 
 
 @functools.cache
