@@ -48,6 +48,20 @@ def test_wrist_images_equal_mujoco_renderer_bit_for_bit_while_contexts_alternate
     env.close()
 
 
+def test_the_wrist_renderer_takes_its_context_back_from_another_renderer():
+    """It skips making its GL context current when it already is; after another renderer's frame it is not."""
+    env = gym.make("VTWAM/WipeVase-v0", camera=True)
+    u = env.unwrapped
+    env.reset(seed=0)
+    first = u.render_wrist()
+    other = mujoco.Renderer(u.model, 64, 64)  # another GL context, with a smaller offscreen buffer
+    other.update_scene(u.data)
+    other.render()  # (its context is now the current one)
+    np.testing.assert_array_equal(u.render_wrist(), first)  # the same state drawn into its own buffer again
+    other.close()
+    env.close()
+
+
 def test_each_frame_is_a_new_array():
     env = gym.make("VTWAM/WipeVase-v0", camera=True)
     env.reset(seed=0)

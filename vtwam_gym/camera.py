@@ -14,6 +14,8 @@ all of that up once and a frame is four MuJoCo calls and one copy.  The pixels a
 from __future__ import annotations
 
 import functools
+import sys
+from collections.abc import Callable
 
 import mujoco
 import numpy as np
@@ -63,6 +65,7 @@ class FixedCameraRenderer:
                                "before mujoco is first imported")
         self._gl_context = _renderer_owned(context_class)(width, height)
         self._gl_context.make_current()
+        self._is_current = _current_context_check(self._gl_context)
         self._mjr_context = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150)
         mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._mjr_context)
         if nearest_textures:
@@ -85,7 +88,9 @@ class FixedCameraRenderer:
         if self._mjr_context is None:
             raise RuntimeError("FixedCameraRenderer.render called after close()")
         # Another renderer in this process (the env's scene view, a user's) may have made its context current.
-        self._gl_context.make_current()
+        # (eglMakeCurrent through PyOpenGL costs ~10 µs even when nothing changes; the check, ~2 µs.)
+        if self._is_current is None or not self._is_current():
+            self._gl_context.make_current()
         mujoco.mjv_updateScene(self.model, data, self._option, None, self._camera, mujoco.mjtCatBit.mjCAT_ALL,
                                self._scene)
         mujoco.mjr_render(self._rect, self._scene, self._mjr_context)
@@ -171,6 +176,22 @@ def drop_stencil(context: mujoco.MjrContext, model: mujoco.MjModel) -> bool:
     if status != GL.GL_FRAMEBUFFER_COMPLETE:
         raise RuntimeError(f"the wrist camera's framebuffer is incomplete without a stencil (status {status:#x})")
     return True
+
+
+def _current_context_check(gl_context) -> Callable[[], bool] | None:
+    """A function telling whether ``gl_context`` (a ``mujoco.GLContext``) is the calling thread's current context,
+    where the backend has a cheap way to ask (EGL); None elsewhere (then the renderer makes it current at every
+    frame)."""
+    egl = sys.modules.get("mujoco.egl")  # (imported by mujoco where MUJOCO_GL=egl; never imported here)
+    if egl is None or not isinstance(gl_context, egl.GLContext):
+        return None
+    own = gl_context._context.address
+
+    def is_current() -> bool:
+        current = egl.EGL.eglGetCurrentContext()
+        return bool(current) and current.address == own
+
+    return is_current
 
 
 @functools.cache
