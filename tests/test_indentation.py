@@ -38,6 +38,12 @@ def plates(model: mujoco.MjModel, sides=("left", "right")) -> list[int]:
     return [model.geom(f"{side}_pad_surface").id for side in sides]
 
 
+def computed(indentation: TaxelIndentation, data: mujoco.MjData) -> np.ndarray:
+    """The depths by the compiled kernel, or by the numpy implementation (not read from the native sensors that
+    these models carry to compare against)."""
+    return indentation.depths(data) if indentation.native else indentation.depths_numpy(data)
+
+
 @pytest.mark.parametrize("native", IMPLEMENTATIONS)
 @pytest.mark.parametrize("task", vtwam_gym.TASKS)
 def test_depths_are_the_native_sensors_along_a_perturbed_expert_rollout(task, native):
@@ -56,7 +62,7 @@ def test_depths_are_the_native_sensors_along_a_perturbed_expert_rollout(task, na
             action = np.clip(action + 0.6 * rng.standard_normal(7), -1, 1)
         obs, _, terminated, truncated, _ = env.step(action.astype(np.float32))
         expected = native_depths(model, data)
-        assert_bitwise_equal(indentation.depths(data), expected)
+        assert_bitwise_equal(computed(indentation, data), expected)
         touched += int(np.count_nonzero(expected) > 20)
         if terminated or truncated:
             obs, _ = env.reset(seed=100 + step)
@@ -88,7 +94,7 @@ def test_every_primitive_pressed_on_a_pad_gives_the_native_depths(shape, native)
     for force in (1.0, 4.0, 12.0):
         rig.settle([0.0, 0.0, -force])
         expected = native_depths(rig.model, rig.data, ("left",))
-        assert_bitwise_equal(indentation.depths(rig.data), expected)
+        assert_bitwise_equal(computed(indentation, rig.data), expected)
         assert np.count_nonzero(expected) >= 9  # a patch of taxels, not one
         deepest.append(float(expected.max()))
     assert deepest[0] < deepest[1] < deepest[2]  # deeper with the load
@@ -120,9 +126,34 @@ def test_a_pad_pressed_on_a_plane_gives_the_native_depths(native):
     for _ in range(60):
         mujoco.mj_step(model, data, 5)
         expected = native_depths(model, data, ("left",))
-        assert_bitwise_equal(indentation.depths(data), expected)
+        assert_bitwise_equal(computed(indentation, data), expected)
         compared_pressed += int(np.count_nonzero(expected) > 0)
     assert compared_pressed > 20
+
+
+def test_without_the_kernels_the_robot_carries_native_sensors_and_the_depths_come_from_them(monkeypatch):
+    """numpy would cost about three times MuJoCo's sensor, so a robot built without the kernels carries it."""
+    from vtwam_gym import robot
+
+    assert RobotConfig(native_tactile_sensors=True).with_native_tactile_sensors
+    assert not RobotConfig(native_tactile_sensors=False).with_native_tactile_sensors
+    monkeypatch.setattr(robot, "native_kernels", lambda: False)
+    assert RobotConfig().with_native_tactile_sensors
+    env = gym.make("VTWAM/InsertPlug-v0", camera=False)
+    model, data = env.unwrapped.model, env.unwrapped.data
+    assert {model.sensor(i).name for i in range(model.nsensor)} >= {"left_tactile", "right_tactile"}
+    indentation = TaxelIndentation(model, plates(model), native=False)
+    assert indentation.native_sensor_index is not None
+    obs, _ = env.reset(seed=0)
+    expert = vtwam_gym.make_expert(env)
+    for _ in range(20):
+        obs, *_ = env.step(expert(obs))
+        from_sensors = indentation.depths(data)
+        assert np.count_nonzero(from_sensors) > 20
+        assert_bitwise_equal(from_sensors, indentation.depths_numpy(data))
+    env.close()
+    monkeypatch.setattr(robot, "native_kernels", lambda: True)
+    assert not RobotConfig().with_native_tactile_sensors
 
 
 def test_geoms_without_an_analytic_distance_are_refused_where_they_can_touch_a_pad():

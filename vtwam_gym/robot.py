@@ -9,7 +9,8 @@ The gripper is a Robotiq 2F-85-like parallel gripper: two fingers on slide joint
 (0 to 42.5 mm each), a force-limited position actuator per finger, and a compliant gel pad on the inner face
 of each finger.  Each pad carries a ``builtin="plate"`` mesh with one vertex per taxel, where the sim Xense
 sensor measures the indentation (see :mod:`vtwam_gym.sensors.indentation`; MuJoCo's native tactile sensor on
-the same plates with ``RobotConfig(native_tactile_sensors=True)``).
+the same plates with ``RobotConfig(native_tactile_sensors=True)``, and by default where the compiled kernels are
+missing).
 
 Frames (all right-handed):
 
@@ -41,6 +42,8 @@ from dataclasses import dataclass
 
 import mujoco
 import numpy as np
+
+from vtwam_gym.numerics import native_kernels
 
 # UFACTORY xArm7 modified-DH parameters, one row per joint i: (a_{i-1} [m], alpha_{i-1} [rad], d_i [m]).
 XARM7_MDH: tuple[tuple[float, float, float], ...] = (
@@ -97,10 +100,18 @@ class RobotConfig:
     pad_solimp: tuple[float, float, float, float, float] = (0.6, 0.95, 0.001, 0.5, 2.0)
     finger_length: float = 0.045
     timestep: float = 1.0 / 510.0
-    # MuJoCo's native tactile sensor on each plate (left_tactile, right_tactile).  The Xense model computes the
-    # same depths itself at a tenth of the cost (vtwam_gym.sensors.indentation), so they are off by default; on,
-    # they cost 85-165 µs per control step and serve to compare, or to see MuJoCo's taxel shading in its viewer.
-    native_tactile_sensors: bool = False
+    # MuJoCo's native tactile sensor on each plate (left_tactile, right_tactile): 85-165 µs per control step.
+    # The compiled kernel computes the same depths at a tenth of that (vtwam_gym.sensors.indentation), numpy at
+    # about three times it; so None (the default) adds them only where the compiled kernels are missing, and the
+    # numpy path reads its depths from them.  True also serves to compare, or to see MuJoCo's taxel shading.
+    native_tactile_sensors: bool | None = None
+
+    @property
+    def with_native_tactile_sensors(self) -> bool:
+        """Whether the model carries MuJoCo's native tactile sensors (``native_tactile_sensors`` resolved)."""
+        if self.native_tactile_sensors is None:
+            return not native_kernels()
+        return bool(self.native_tactile_sensors)
 
     @property
     def pad_half_length(self) -> float:
@@ -286,7 +297,7 @@ def robot_xml(cfg: RobotConfig | None = None) -> str:
               ctrlrange="0 {cfg.gripper_stroke / 2:.6g}" forcerange="-{cfg.finger_force} {cfg.finger_force}"/>
   </actuator>
   <sensor>
-    {native_tactile_sensors_xml() if cfg.native_tactile_sensors else ""}
+    {native_tactile_sensors_xml() if cfg.with_native_tactile_sensors else ""}
     {pad_contact_sensors_xml()}
   </sensor>
 </mujoco>"""

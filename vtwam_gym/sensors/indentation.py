@@ -9,8 +9,11 @@ analytic signed distances of the primitives (plane, sphere, capsule, ellipsoid, 
 operation.  The depths are the native sensor's bit for bit (``tests/test_indentation.py`` compares them along
 every task's rollouts), at about a tenth of its cost.
 
-The robot therefore carries no native tactile sensor by default; ``RobotConfig(native_tactile_sensors=True)``
-adds them (to compare, or to see MuJoCo's own taxel shading in its viewer).
+The robot therefore carries no native tactile sensor where the compiled kernels are built;
+``RobotConfig(native_tactile_sensors=True)`` adds them (to compare, or to see MuJoCo's own taxel shading in its
+viewer).  Without the kernels the numpy implementation would cost about three times the native sensor, so there
+the robot carries the native sensors by default and :meth:`TaxelIndentation.depths` reads the same depths from
+them.
 
 Geoms the native sensor cannot evaluate analytically (height fields, SDF plugins, meshes with an SDF octree)
 are refused where they can touch a pad; meshes without an octree are skipped, as the native sensor skips them.
@@ -38,8 +41,10 @@ class TaxelIndentation:
         model: compiled model.
         plate_geoms: (P,) ids of mesh geoms whose vertices are the taxels (e.g. ``{side}_pad_surface``).
         vertex_order: (P, N) the vertex index of each output taxel, per plate (None: the mesh's own order).
-        native: the compiled kernel (``taxel_depths`` in ``vtwam_gym/_kernels.c``) or numpy; the two give the
-            same bits.  None: the kernel where it was built.
+        native: the compiled kernel (``taxel_depths`` in ``vtwam_gym/_kernels.c``) or not: then the model's
+            native tactile sensors on the plates where it has them (their sensordata, from the last ``mj_step`` or
+            ``mj_forward`` with sensors on), else numpy.  All three give the same bits.  None: the kernel where it
+            was built.
 
     Raises:
         ValueError: a plate is not a mesh geom, the plates' meshes differ in size, or a geom that can touch a
@@ -58,6 +63,7 @@ class TaxelIndentation:
         self.geom_shape = _geom_shapes(model, self.geom_weld[self.plate_geoms])
         self._model_arrays = ArrayViews(model, ("geom_size",))
         self._arrays: ArrayViews | None = None
+        self.native_sensor_index = _native_sensor_depth_index(model, self.plate_geoms, vertex_order)  # or None
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -70,7 +76,10 @@ class TaxelIndentation:
         if out is None:
             out = np.empty(self.shape)
         if not self.native:
-            out[...] = self.depths_numpy(data)
+            if self.native_sensor_index is not None:
+                np.take(data.sensordata, self.native_sensor_index, out=out)
+            else:
+                out[...] = self.depths_numpy(data)
             return out
         arrays = self._arrays
         if arrays is None or arrays.source is not data:
@@ -183,6 +192,21 @@ def _plate_vertices(model: mujoco.MjModel, plate_geoms: np.ndarray, vertex_order
     if len({len(v) for v in plates}) != 1:
         raise ValueError(f"the taxel plates must have the same number of vertices, got {[len(v) for v in plates]}")
     return np.ascontiguousarray(np.stack(plates))
+
+
+def _native_sensor_depth_index(model: mujoco.MjModel, plate_geoms: np.ndarray,
+                               vertex_order: np.ndarray | None) -> np.ndarray | None:
+    """(P, N) sensordata indices of each plate's depths in the model's native tactile sensors (their first N
+    values, in mesh vertex order), or None unless every plate has one."""
+    rows = []
+    for p, geom in enumerate(plate_geoms.tolist()):
+        sensors = [s for s in range(model.nsensor)
+                   if model.sensor_type[s] == mujoco.mjtSensor.mjSENS_TACTILE and model.sensor_refid[s] == geom]
+        if not sensors:
+            return None
+        order = np.arange(model.mesh_vertnum[model.geom_dataid[geom]]) if vertex_order is None else vertex_order[p]
+        rows.append(model.sensor_adr[sensors[0]] + np.asarray(order))
+    return np.stack(rows).astype(np.intp)
 
 
 def _geom_shapes(model: mujoco.MjModel, plate_welds: np.ndarray) -> np.ndarray:

@@ -15,7 +15,8 @@ Model, per pad (pad frame: x along the finger, y across it, z into the gel; see 
    ``mjData.efc_force`` of the pad's contacts, rotated into the pad frame) is spread over the taxels in
    proportion to the local pressure ``dz`` and divided by the per-taxel shear stiffness ``G·A/h``.  MuJoCo's
    friction cone gives stick (shear holds under a static tangential load) and slip (shear capped at μ·Fn).
-   MuJoCo's own tactile speed channels are unsigned slip speeds, not displacements, and are not used.
+   (MuJoCo's native tactile sensor also reports unsigned slip speeds, not displacements; step 1 does not compute
+   them.)
 4. **Imperfections** (all off by default, seeded per episode): white noise, per-episode gain and bias,
    dead taxels, and a latency of whole frames.
 
