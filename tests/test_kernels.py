@@ -11,6 +11,7 @@ import sys
 import sysconfig
 
 import gymnasium as gym
+import mujoco
 import numpy as np
 import pytest
 from pad_rig import Rig
@@ -527,3 +528,51 @@ def test_native_contact_selection_without_kernels_is_refused(wipe_vase, monkeypa
     with pytest.raises(ValueError, match="compiled kernels"):
         scene.ContactPair(wipe_vase.unwrapped.model, 0, 1, native=True)
     assert not scene.ContactPair(wipe_vase.unwrapped.model, 0, 1).native
+
+
+def _coverage_cases(seed: int, cases: int):
+    """Random cells and points, with points placed on a cell's radius (the boundary the rounding decides)."""
+    rng = np.random.default_rng(seed)
+    for _ in range(cases):
+        cells, points = int(rng.integers(1, 40)), int(rng.integers(1, 5))
+        centres = rng.uniform(-0.05, 0.05, (cells, 3))
+        pressed = centres[rng.integers(0, cells, points)] + rng.normal(0.0, 0.004, (points, 3))
+        radius = float(np.linalg.norm(pressed[0] - centres[rng.integers(0, cells)]))  # exactly at a distance
+        done = rng.random(cells) < 0.3
+        yield centres, pressed, radius * float(rng.choice([1.0, 1.0 + 1e-15, 1.0 - 1e-15])), done
+
+
+@needs_kernels
+def test_coverage_cells_are_marked_alike_by_the_kernel_and_numpy(monkeypatch):
+    from vtwam_gym import env as env_module
+    from vtwam_gym.env import CoverageCells
+
+    model = mujoco.MjModel.from_xml_string("<mujoco><worldbody>" + "".join(
+        f'<geom name="m{i}" type="sphere" size="0.001"/>' for i in range(40)) + "</worldbody></mujoco>")
+    marked = 0
+    for centres, pressed, radius, done in _coverage_cases(0, 400):
+        results = []
+        for kernels in (numerics.KERNELS, None):
+            monkeypatch.setattr(env_module, "KERNELS", kernels)
+            cells = CoverageCells(model, np.arange(len(centres)))
+            cells.done[:] = done
+            cells.mark_near(lambda c=centres: c, pressed, radius)
+            results.append((cells.done.copy(), cells.newly_done))
+        np.testing.assert_array_equal(results[0][0], results[1][0])
+        assert results[0][1] == results[1][1] == int(np.count_nonzero(results[0][0] & ~done))
+        marked += results[0][1]
+    assert marked > 100  # the cases mark cells, boundary ones included
+
+
+@needs_kernels
+def test_cells_near_refuses_mismatched_arguments():
+    kernel = numerics.KERNELS.cells_near
+    centres, points = np.zeros((4, 3)), np.zeros((2, 3))
+    done, new = np.zeros(4, bool), np.zeros(4, bool)
+    assert kernel(centres, points, 1e-4, done, new) == 4 and new.all()
+    with pytest.raises(ValueError, match="done must hold 4 values"):
+        kernel(centres, points, 1e-4, done[:3].copy(), new)
+    with pytest.raises(ValueError, match="new_out must have dtype bool"):
+        kernel(centres, points, 1e-4, done, np.zeros(4, np.uint8))
+    with pytest.raises(ValueError, match=r"\(n, 3\)"):
+        kernel(centres.ravel()[:-1].copy(), points, 1e-4, done, new)

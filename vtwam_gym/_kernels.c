@@ -18,7 +18,7 @@
 
 /* ------------------------------------------------------------------ buffers */
 
-enum { KIND_F64, KIND_I64, KIND_F32, KIND_I32 };
+enum { KIND_F64, KIND_I64, KIND_F32, KIND_I32, KIND_BOOL };
 
 typedef struct {
     Py_buffer view;
@@ -32,12 +32,14 @@ static int format_is(const Py_buffer *view, int kind) {
     case KIND_F64: return view->itemsize == 8 && strcmp(fmt, "d") == 0;
     case KIND_F32: return view->itemsize == 4 && strcmp(fmt, "f") == 0;
     case KIND_I32: return view->itemsize == 4 && strcmp(fmt, "i") == 0;
+    case KIND_BOOL: return view->itemsize == 1 && strcmp(fmt, "?") == 0;
     default: return view->itemsize == 8 && (strcmp(fmt, "l") == 0 || strcmp(fmt, "q") == 0);
     }
 }
 
 static const char *kind_name(int kind) {
-    return kind == KIND_F64 ? "float64" : kind == KIND_F32 ? "float32" : kind == KIND_I32 ? "int32" : "int64";
+    return kind == KIND_F64 ? "float64" : kind == KIND_F32 ? "float32" : kind == KIND_I32 ? "int32"
+           : kind == KIND_BOOL ? "bool" : "int64";
 }
 
 /* Get a C-contiguous buffer of `kind` holding `expected` items (or any count when expected < 0). */
@@ -965,6 +967,56 @@ done:
     return result;
 }
 
+/* ------------------------------------------------------------ coverage cells */
+
+/* cells_near(centres (N, 3), points (k, 3), radius_squared, done (N,) bool, new_out (N,) bool) -> count
+ *
+ * new_out[n] = the cell is not done and some point lies within the radius of its centre: squared distance
+ * (dx*dx + dz*dz) + dy*dy < radius_squared, the order in which numpy's einsum("knd,knd->kn") sums the three
+ * squares on this machine (so the decisions are the ones the numpy path made before it spelled the order
+ * out).  Returns how many cells are new. */
+static PyObject *cells_near(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    enum { CENTRES, POINTS, DONE, NEW_OUT, NBUF };
+    static const char *names[NBUF] = {"centres", "points", "done", "new_out"};
+    if (expect_arguments("cells_near", nargs, 5)) return NULL;
+    double radius_squared;
+    if (double_argument(args[2], &radius_squared)) return NULL;
+    PyObject *buffers[NBUF] = {args[0], args[1], args[3], args[4]};
+    Buffer b[NBUF];
+    memset(b, 0, sizeof(b));
+    PyObject *result = NULL;
+    if (get_buffer(buffers[CENTRES], &b[CENTRES], KIND_F64, 0, -1, names[CENTRES])
+        || get_buffer(buffers[POINTS], &b[POINTS], KIND_F64, 0, -1, names[POINTS]))
+        goto done;
+    if (count_of(&b[CENTRES]) % 3 != 0 || count_of(&b[POINTS]) % 3 != 0) {
+        PyErr_SetString(PyExc_ValueError, "centres and points must hold (n, 3) values");
+        goto done;
+    }
+    const Py_ssize_t cells = count_of(&b[CENTRES]) / 3, points = count_of(&b[POINTS]) / 3;
+    if (get_buffer(buffers[DONE], &b[DONE], KIND_BOOL, 0, cells, names[DONE])
+        || get_buffer(buffers[NEW_OUT], &b[NEW_OUT], KIND_BOOL, 1, cells, names[NEW_OUT]))
+        goto done;
+    const double *centre = b[CENTRES].view.buf, *point = b[POINTS].view.buf;
+    const unsigned char *is_done = b[DONE].view.buf;
+    unsigned char *is_new = b[NEW_OUT].view.buf;
+    long count = 0;
+    for (Py_ssize_t n = 0; n < cells; n++) {
+        int near = 0;
+        for (Py_ssize_t k = 0; k < points && !near; k++) {
+            const double dx = centre[3 * n] - point[3 * k], dy = centre[3 * n + 1] - point[3 * k + 1];
+            const double dz = centre[3 * n + 2] - point[3 * k + 2];
+            near = (dx * dx + dz * dz) + dy * dy < radius_squared;
+        }
+        is_new[n] = near && !is_done[n];
+        count += is_new[n];
+    }
+    result = PyLong_FromLong(count);
+done:
+    release_all(b, NBUF);
+    return result;
+}
+
 /* ------------------------------------------------------------------ module */
 
 static PyMethodDef methods[] = {
@@ -980,6 +1032,8 @@ static PyMethodDef methods[] = {
      "Clip float32/float64 values into a float64 output; False if any is not finite."},
     {"pair_contacts", (PyCFunction)(void (*)(void))pair_contacts, METH_FASTCALL,
      "The active contacts between two geom sets (see vtwam_gym.scene.ContactPair.read)."},
+    {"cells_near", (PyCFunction)(void (*)(void))cells_near, METH_FASTCALL,
+     "The coverage cells that points newly reach (see vtwam_gym.env.CoverageCells.mark_near)."},
     {"ik_step", (PyCFunction)(void (*)(void))ik_step, METH_FASTCALL,
      "One damped-least-squares IK iteration (see vtwam_gym.control.CartesianController.solve_ik)."},
     {NULL, NULL, 0, NULL},

@@ -548,17 +548,25 @@ class CoverageCells:
         """Mark every cell whose centre (N, 3) [m] lies within ``radius`` [m] of one of ``points`` (k, 3).
 
         ``centres_world`` may be a function returning the centres: it is called only when there are points
-        (most control steps have none, and the step is cheaper without placing the cells)."""
+        (most control steps have none, and the step is cheaper without placing the cells).  A cell is near a
+        point when the squared distance ``(dx² + dz²) + dy²`` is below ``radius²`` (the summation order numpy's
+        einsum used here, spelled out so that the compiled kernel and numpy decide alike on every machine)."""
         self.newly_done = 0
         if len(points) == 0:
             return
-        points = np.asarray(points, dtype=float).reshape(-1, 3)
+        points = np.ascontiguousarray(points, dtype=float).reshape(-1, 3)
         if callable(centres_world):
             centres_world = centres_world()
-        offsets = centres_world[None, :, :] - points[:, None, :]  # (k, N, 3)
-        near = (np.einsum("knd,knd->kn", offsets, offsets) < radius * radius).any(axis=0)
-        new = near & ~self.done
-        self.newly_done = int(np.count_nonzero(new))
+        if KERNELS is not None:
+            new = np.empty(len(self.done), bool)
+            self.newly_done = KERNELS.cells_near(np.ascontiguousarray(centres_world, dtype=float), points,
+                                                 radius * radius, self.done, new)
+        else:
+            offsets = centres_world[None, :, :] - points[:, None, :]  # (k, N, 3)
+            dx, dy, dz = offsets[..., 0], offsets[..., 1], offsets[..., 2]
+            near = ((dx * dx + dz * dz) + dy * dy < radius * radius).any(axis=0)
+            new = near & ~self.done
+            self.newly_done = int(np.count_nonzero(new))
         if self.newly_done:
             self.done |= new
             if self.done_rgba is None:
