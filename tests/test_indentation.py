@@ -195,7 +195,8 @@ def test_kernel_refuses_arguments_that_would_overrun():
     def arguments():
         model, data = rig.model, rig.data
         return [data.contact.geom, indentation.geom_weld, indentation.geom_shape, model.geom_size, data.geom_xpos,
-                data.geom_xmat, indentation.plate_geoms, indentation.vertices, np.empty(indentation.shape)]
+                data.geom_xmat, indentation.plate_geoms, indentation._reach, indentation._vertex_rows,
+                np.empty(indentation.shape)]
 
     kernel(*arguments())  # the valid call
     assert rig.data.ncon > 0
@@ -211,6 +212,8 @@ def test_kernel_refuses_arguments_that_would_overrun():
     refused(2, lambda shapes: shapes[:-1], "geom_shape must hold")
     refused(4, lambda xpos: xpos[:-1], "geom_xpos must hold")
     refused(6, lambda ids: ids + 10_000, "plate_geoms")
-    refused(7, lambda vertices: np.ascontiguousarray(vertices[:, :-1]), "vertices must hold")
-    refused(8, lambda out: np.empty(out.size + 1), "same number of taxels")
-    refused(8, lambda out: out.astype(np.float32), "depth_out must have dtype float64")
+    refused(7, lambda reach: reach[:1].copy(), "plate_reach must hold 2 values")
+    refused(8, lambda vertices: np.ascontiguousarray(vertices[:, :, :-1]), "vertices must hold")
+    refused(8, lambda vertices: vertices.astype(np.float64), "vertices must have dtype float32")
+    refused(9, lambda out: np.empty(out.size + 1), "same number of taxels")
+    refused(9, lambda out: out.astype(np.float32), "depth_out must have dtype float64")

@@ -395,9 +395,10 @@ done:
  * slip-speed channels: at every taxel (a vertex of the pad's plate mesh) the penetration depth into each geom
  * in contact with the pad's weld body, by that geom's analytic signed distance.  MuJoCo evaluates the relative
  * velocity and three rotated frame vectors at every penetrating taxel for the slip channels, which the Xense
- * model does not use; without them the depth costs a tenth.  The arithmetic is MuJoCo's, operation for
- * operation (matrix-vector products summed left to right, mju_min/mju_max/mju_clip comparisons, 1/norm
- * scaling), so the depths are bit for bit the native sensor's: tests/test_indentation.py holds them to it. */
+ * model does not use; without them the depth costs a fifth to a third (benchmarks/indentation_cost.py).  The
+ * arithmetic is MuJoCo's, operation for operation (matrix-vector products summed left to right,
+ * mju_min/mju_max/mju_clip comparisons, 1/norm scaling), so the depths are bit for bit the native sensor's:
+ * tests/test_indentation.py holds them to it. */
 
 /* mjtGeom values of the shapes the distance covers; SHAPE_SKIPPED for geoms the native sensor skips too. */
 enum { SHAPE_SKIPPED = -1, SHAPE_PLANE = 0, SHAPE_SPHERE = 2, SHAPE_CAPSULE = 3, SHAPE_ELLIPSOID = 4,
@@ -463,11 +464,18 @@ static double bounding_radius(int shape, const double *size) {
     }
 }
 
-/* out[j] = the penetration of taxel j (world position (wx, wy, wz)[j]) into geom `shape` at (pos, mat), where
- * it penetrates; other taxels keep their value.  One loop per shape (the switch is outside the loop). */
+/* out[j] = the penetration of taxel j into geom `shape` at (pos, mat), where it penetrates; other taxels keep
+ * their value.  Taxel j is the plate vertex (vx, vy, vz)[j] (float32, as MuJoCo stores mesh vertices) in the
+ * plate geom's frame (plate_pos, plate_mat): MuJoCo's order, rotate into the world, add the plate's position,
+ * subtract the geom's, rotate into the geom's frame.  One loop per shape (the switch is outside the loop);
+ * the vertices are read as they are, no world-position scratch (a step's caches are cold after the render). */
 #define PENETRATE_LOOP(SHAPE)                                                                                  \
     for (Py_ssize_t j = 0; j < n; j++) {                                                                       \
-        const double ox = wx[j] - pos[0], oy = wy[j] - pos[1], oz = wz[j] - pos[2];                            \
+        const double x = vx[j], y = vy[j], z = vz[j];                                                          \
+        const double wx = pm[0] * x + pm[1] * y + pm[2] * z + pp[0];                                           \
+        const double wy = pm[3] * x + pm[4] * y + pm[5] * z + pp[1];                                           \
+        const double wz = pm[6] * x + pm[7] * y + pm[8] * z + pp[2];                                           \
+        const double ox = wx - pos[0], oy = wy - pos[1], oz = wz - pos[2];                                     \
         const double lx = mat[0] * ox + mat[3] * oy + mat[6] * oz;                                             \
         const double ly = mat[1] * ox + mat[4] * oy + mat[7] * oz;                                             \
         const double lz = mat[2] * ox + mat[5] * oy + mat[8] * oz;                                             \
@@ -477,8 +485,9 @@ static double bounding_radius(int shape, const double *size) {
 
 VECTOR_CLONES
 static void penetrate(int shape, const double *restrict size, const double *restrict pos,
-                      const double *restrict mat, const double *restrict wx, const double *restrict wy,
-                      const double *restrict wz, Py_ssize_t n, double *restrict out) {
+                      const double *restrict mat, const double *restrict pp, const double *restrict pm,
+                      const float *restrict vx, const float *restrict vy, const float *restrict vz, Py_ssize_t n,
+                      double *restrict out) {
     switch (shape) {
     case SHAPE_PLANE: PENETRATE_LOOP(SHAPE_PLANE) break;
     case SHAPE_SPHERE: PENETRATE_LOOP(SHAPE_SPHERE) break;
@@ -493,18 +502,19 @@ static void penetrate(int shape, const double *restrict size, const double *rest
 
 /* taxel_depths(contact_geom (ncon, 2) int32, geom_weld (ngeom,) int64, geom_shape (ngeom,) int64,
  *              geom_size (ngeom, 3), geom_xpos (ngeom, 3), geom_xmat (ngeom, 9), plate_geoms (P,) int64,
- *              vertices (P, N, 3), depth_out (P, N)) -> None
+ *              plate_reach (P,), vertices (P, 3, N) float32, depth_out (P, N)) -> None
  *
- * depth_out[p, j] >= 0 [m]: the penetration of plate p's vertex j (vertices in the plate geom's frame, as
- * float64 of the mesh's float32 vertices) into the geoms in contact with the plate's weld body (geom_weld:
+ * depth_out[p, j] >= 0 [m]: the penetration of plate p's vertex j (vertices: x, y, z rows of N, in the plate
+ * geom's frame, the mesh's float32 values) into the geoms in contact with the plate's weld body (geom_weld:
  * body_weldid of each geom's body), in the order the contacts first name them; where several penetrate, the
  * last one's depth (as the native sensor writes them).  geom_shape: mjtGeom of each geom, or -1 to skip it.
- * contact_geom is mjData.contact.geom as it is (a strided view of the contact structs). */
+ * plate_reach: at least the largest |vertex| of each plate [m] (to skip geoms out of reach).  contact_geom is
+ * mjData.contact.geom as it is (a strided view of the contact structs). */
 static PyObject *taxel_depths(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
     (void)self;
-    enum { CONTACT, WELD, SHAPE, SIZE, XPOS, XMAT, PLATES, VERTICES, DEPTH, NBUF };
+    enum { CONTACT, WELD, SHAPE, SIZE, XPOS, XMAT, PLATES, REACH, VERTICES, DEPTH, NBUF };
     static const char *names[NBUF] = {"contact_geom", "geom_weld", "geom_shape", "geom_size", "geom_xpos",
-                                      "geom_xmat", "plate_geoms", "vertices", "depth_out"};
+                                      "geom_xmat", "plate_geoms", "plate_reach", "vertices", "depth_out"};
     if (expect_arguments("taxel_depths", nargs, NBUF)) return NULL;
     Buffer b[NBUF];
     memset(b, 0, sizeof(b));
@@ -528,7 +538,8 @@ static PyObject *taxel_depths(PyObject *self, PyObject *const *args, Py_ssize_t 
         goto done;
     }
     const Py_ssize_t taxels = count_of(&b[DEPTH]) / plates;
-    if (get_buffer(args[VERTICES], &b[VERTICES], KIND_F64, 0, 3 * plates * taxels, names[VERTICES])
+    if (get_buffer(args[REACH], &b[REACH], KIND_F64, 0, plates, names[REACH])
+        || get_buffer(args[VERTICES], &b[VERTICES], KIND_F32, 0, 3 * plates * taxels, names[VERTICES])
         || indices_within(&b[PLATES], ngeom, names[PLATES]))
         goto done;
     for (Py_ssize_t k = 0; k < ncon; k++) {
@@ -540,19 +551,16 @@ static PyObject *taxel_depths(PyObject *self, PyObject *const *args, Py_ssize_t 
             goto done;
         }
     }
-    /* the touching geoms (at most two per contact), then the taxels' world positions (x, y, z: N each) */
-    touching = PyMem_Malloc(sizeof(int) * (2 * ncon + 1) + sizeof(double) * 3 * taxels + sizeof(double));
+    touching = PyMem_Malloc(sizeof(int) * (2 * ncon + 1));  /* the touching geoms: at most two per contact */
     if (!touching) {
         PyErr_NoMemory();
         goto done;
     }
     const long long *weld = b[WELD].view.buf, *shape = b[SHAPE].view.buf, *plate_geoms = b[PLATES].view.buf;
     const double *size = b[SIZE].view.buf, *geom_xpos = b[XPOS].view.buf, *geom_xmat = b[XMAT].view.buf;
-    const double *vertices = b[VERTICES].view.buf;
+    const double *reach = b[REACH].view.buf;
+    const float *vertices = b[VERTICES].view.buf;
     double *depth = b[DEPTH].view.buf;
-    /* (doubles after the ints, aligned to 8 bytes) */
-    double *wx = (double *)((char *)touching + ((sizeof(int) * (2 * ncon + 1) + 7) / 8) * 8);
-    double *wy = wx + taxels, *wz = wy + taxels;
     for (Py_ssize_t p = 0; p < plates; p++) {
         const long long plate = plate_geoms[p], plate_weld = weld[plate];
         double *out = depth + p * taxels;
@@ -571,18 +579,8 @@ static PyObject *taxel_depths(PyObject *self, PyObject *const *args, Py_ssize_t 
                 if (!known) touching[n_touching++] = other;
             }
         }
-        if (n_touching == 0) continue;
-        /* The taxels in the world (once per plate; MuJoCo's order: rotate, then add the plate's position), and
-         * the radius about the plate's origin that holds them all. */
         const double *plate_pos = geom_xpos + 3 * plate, *plate_mat = geom_xmat + 9 * plate;
-        double reach = 0;
-        for (Py_ssize_t j = 0; j < taxels; j++) {
-            const double *v = vertices + 3 * (p * taxels + j);
-            wx[j] = plate_mat[0] * v[0] + plate_mat[1] * v[1] + plate_mat[2] * v[2] + plate_pos[0];
-            wy[j] = plate_mat[3] * v[0] + plate_mat[4] * v[1] + plate_mat[5] * v[2] + plate_pos[1];
-            wz[j] = plate_mat[6] * v[0] + plate_mat[7] * v[1] + plate_mat[8] * v[2] + plate_pos[2];
-            reach = greater(reach, sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]));
-        }
+        const float *vx = vertices + 3 * p * taxels, *vy = vx + taxels, *vz = vy + taxels;
         for (int i = 0; i < n_touching; i++) {
             const int geom = touching[i];
             const int kind = (int)shape[geom];
@@ -592,9 +590,9 @@ static PyObject *taxel_depths(PyObject *self, PyObject *const *args, Py_ssize_t 
              * them all at a positive distance: no taxel would change. */
             const double apart[3] = {pos[0] - plate_pos[0], pos[1] - plate_pos[1], pos[2] - plate_pos[2]};
             if (sqrt(apart[0] * apart[0] + apart[1] * apart[1] + apart[2] * apart[2])
-                > bounding_radius(kind, half) + reach + 1e-6)
+                > bounding_radius(kind, half) + reach[p] + 1e-6)
                 continue;
-            penetrate(kind, half, pos, mat, wx, wy, wz, taxels, out);
+            penetrate(kind, half, pos, mat, plate_pos, plate_mat, vx, vy, vz, taxels, out);
         }
     }
     result = Py_None;

@@ -2,16 +2,17 @@
 
 MuJoCo's native ``tactile`` sensor reports, at each vertex of a plate mesh, the penetration depth into the geoms
 in contact with the plate's body, and two slip speeds.  Its slip channels cost most of its time: at every
-penetrating taxel it transforms both bodies' velocities and rotates three frame vectors (85–165 µs per control
+penetrating taxel it transforms both bodies' velocities and rotates three frame vectors (56–140 µs per control
 step for the two 35×20 pads).  The Xense model uses only the depth, so :class:`TaxelIndentation` computes that
 channel alone, with MuJoCo's own arithmetic: the same geoms in the same order, the same transforms and the same
 analytic signed distances of the primitives (plane, sphere, capsule, ellipsoid, cylinder, box), operation for
 operation.  The depths are the native sensor's bit for bit (``tests/test_indentation.py`` compares them along
-every task's rollouts), at about a tenth of its cost.
+every task's rollouts), in a fifth to a third of its time (``benchmarks/indentation_cost.py``: 17–31 µs against
+56–140 µs per control step, caches as cold as in a step).
 
 The robot therefore carries no native tactile sensor where the compiled kernels are built;
 ``RobotConfig(native_tactile_sensors=True)`` adds them (to compare, or to see MuJoCo's own taxel shading in its
-viewer).  Without the kernels the numpy implementation would cost about three times the native sensor, so there
+viewer).  Without the kernels the numpy implementation would cost 6–8 times the native sensor, so there
 the robot carries the native sensors by default and :meth:`TaxelIndentation.depths` reads the same depths from
 them.
 
@@ -59,6 +60,10 @@ class TaxelIndentation:
         self.model = model
         self.plate_geoms = np.array([int(g) for g in plate_geoms], dtype=np.int64)
         self.vertices = _plate_vertices(model, self.plate_geoms, vertex_order)  # (P, N, 3) float64
+        # The kernel's copy: x, y, z rows (P, 3, N) in float32, the mesh's own values (exact either way), half
+        # the memory of float64; and each plate's reach, the largest |vertex| [m] (a bound for skipping geoms).
+        self._vertex_rows = np.ascontiguousarray(self.vertices.transpose(0, 2, 1), dtype=np.float32)
+        self._reach = np.sqrt((self.vertices**2).sum(axis=2)).max(axis=1)
         self.geom_weld = np.ascontiguousarray(model.body_weldid[model.geom_bodyid], dtype=np.int64)
         self.geom_shape = _geom_shapes(model, self.geom_weld[self.plate_geoms])
         self._model_arrays = ArrayViews(model, ("geom_size",))
@@ -85,7 +90,8 @@ class TaxelIndentation:
         if arrays is None or arrays.source is not data:
             arrays = self._arrays = ArrayViews(data, ("geom_xpos", "geom_xmat"))
         KERNELS.taxel_depths(data.contact.geom, self.geom_weld, self.geom_shape, self._model_arrays.geom_size,
-                             arrays.geom_xpos, arrays.geom_xmat, self.plate_geoms, self.vertices, out)
+                             arrays.geom_xpos, arrays.geom_xmat, self.plate_geoms, self._reach, self._vertex_rows,
+                             out)
         return out
 
     def depths_numpy(self, data: mujoco.MjData) -> np.ndarray:
