@@ -299,11 +299,12 @@ def test_native_command_equals_numpy_reference(wipe_vase):
 def test_command_kernel_refuses_bad_arguments():
     kernel = numerics.KERNELS.command_pose
     args = [np.zeros(3), np.eye(3), np.zeros(3), np.zeros(3), np.zeros(3), -np.ones(3), np.ones(3),
-            np.array([0.025, 1e-12])]
+            np.array([0.025, 1e-12, 1.0, 1.0])]
     kernel(*args)
     for index, value, match in [(0, np.zeros(4), "target_pos must hold 3 values"),
+                                (7, np.array([0.025, 1e-12]), "params must hold 4 values"),
                                 (1, np.frombuffer(np.eye(3).tobytes()), "target_mat must be a C-contiguous writable"),
-                                (7, np.zeros(2, np.float32), "params must have dtype float64")]:
+                                (7, np.zeros(4, np.float32), "params must have dtype float64")]:
         bad = list(args)
         bad[index] = value
         with pytest.raises(ValueError, match=match):
@@ -576,3 +577,59 @@ def test_cells_near_refuses_mismatched_arguments():
         kernel(centres, points, 1e-4, done, np.zeros(4, np.uint8))
     with pytest.raises(ValueError, match=r"\(n, 3\)"):
         kernel(centres.ravel()[:-1].copy(), points, 1e-4, done, new)
+
+
+@needs_kernels
+def test_command_action_is_command_within_limits_of_the_scaled_action():
+    """The environment's call scales the action inside the kernel: the same pose and joint targets, bit for bit,
+    as scaling it in numpy first (and, on the numpy path, as command_within_limits)."""
+    env = gym.make("VTWAM/WipeVase-v0", camera=False)
+    env.reset(seed=0)
+    u = env.unwrapped
+    rng = np.random.default_rng(2)
+    scaled, fused = CartesianController(u.model, native=True), CartesianController(u.model, native=True)
+    numpy_scaled, numpy_fused = CartesianController(u.model, native=False), CartesianController(u.model, native=False)
+    controllers = (scaled, fused, numpy_scaled, numpy_fused)
+    for controller in controllers:
+        controller.reset(u.data.qpos[u._arm_qadr])
+    lim = scaled.limits
+    for _ in range(30):
+        action = rng.uniform(-1, 1, 7)
+        measured = u.data.site_xpos[u._tcp] + rng.normal(0, 0.003, 3)
+        expected = scaled.command_within_limits(action[:3] * lim.max_delta_pos, action[3:6] * lim.max_delta_rot,
+                                                measured)
+        np.testing.assert_array_equal(fused.command_action(action, measured), expected)
+        np.testing.assert_array_equal(fused.target_mat, scaled.target_mat)
+        reference = numpy_scaled.command_within_limits(action[:3] * lim.max_delta_pos,
+                                                       action[3:6] * lim.max_delta_rot, measured)
+        np.testing.assert_array_equal(numpy_fused.command_action(action, measured), reference)
+    env.close()
+
+
+@needs_kernels
+def test_proprio_kernel_equals_the_numpy_layout(monkeypatch):
+    from vtwam_gym import env as env_module
+
+    env = gym.make("VTWAM/InsertTube-v0", camera=False)
+    obs, _ = env.reset(seed=3)
+    expert = vtwam_gym.make_expert(env)
+    for _ in range(20):
+        obs, *_ = env.step(expert(obs))
+        compiled = env.unwrapped.proprio()
+        monkeypatch.setattr(env_module, "KERNELS", None)
+        reference = env.unwrapped.proprio()
+        monkeypatch.setattr(env_module, "KERNELS", numerics.KERNELS)
+        np.testing.assert_array_equal(compiled, reference)
+        np.testing.assert_array_equal(obs["proprio"], compiled)
+    kernel, u = numerics.KERNELS.proprio, env.unwrapped
+    arrays = u.data_arrays
+    with pytest.raises(ValueError, match="tcp_site 999"):
+        kernel(arrays.site_xpos, arrays.site_xmat, arrays.qpos, 999, u._finger_qadr, u._arm_qadr_array,
+               np.empty(17, np.float32))
+    with pytest.raises(ValueError, match="finger_qpos_address"):
+        kernel(arrays.site_xpos, arrays.site_xmat, arrays.qpos, u._tcp, u._finger_qadr + 1000, u._arm_qadr_array,
+               np.empty(17, np.float32))
+    with pytest.raises(ValueError, match="out must hold 17 values"):
+        kernel(arrays.site_xpos, arrays.site_xmat, arrays.qpos, u._tcp, u._finger_qadr, u._arm_qadr_array,
+               np.empty(16, np.float32))
+    env.close()

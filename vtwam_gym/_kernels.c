@@ -676,9 +676,11 @@ static int cholesky_solve(double *a, double *b, int n) {
 /* Move a commanded TCP pose by a delta; see CartesianController.command_within_limits (numpy) for the same step.
  *
  * command_pose(target_pos (3,) in/out, target_mat (3, 3) in/out, delta_pos (3,), delta_rot (3,),
- *              measured_pos (3,), workspace_low (3,), workspace_high (3,), params [max_lead, min_rotation])
+ *              measured_pos (3,), workspace_low (3,), workspace_high (3,),
+ *              params [max_lead, min_rotation, position_scale, rotation_scale])
  *
- * The position moves by delta_pos, is pulled back to within max_lead [m] of measured_pos and clipped to the
+ * The deltas are delta_pos x position_scale [m] and delta_rot x rotation_scale [rad] (an action's entries times
+ * the per-step limits; 1 and 1 for deltas given in units).  The position moves by delta_pos, is pulled back to within max_lead [m] of measured_pos and clipped to the
  * workspace box; the rotation turns by the world-frame axis-angle vector delta_rot [rad] unless its angle is
  * below min_rotation (Rodrigues: R = I + sin(a) K + (1 - cos(a)) K^2, target_mat = R target_mat).
  */
@@ -687,7 +689,7 @@ static PyObject *command_pose(PyObject *self, PyObject *const *args, Py_ssize_t 
     enum { POS, MAT, DPOS, DROT, MEASURED, LOW, HIGH, PARAMS, NBUF };
     static const char *names[NBUF] = {"target_pos", "target_mat", "delta_pos", "delta_rot", "measured_pos",
                                       "workspace_low", "workspace_high", "params"};
-    static const Py_ssize_t sizes[NBUF] = {3, 9, 3, 3, 3, 3, 3, 2};
+    static const Py_ssize_t sizes[NBUF] = {3, 9, 3, 3, 3, 3, 3, 4};
     if (expect_arguments("command_pose", nargs, NBUF)) return NULL;
     Buffer b[NBUF];
     memset(b, 0, sizeof(b));
@@ -696,9 +698,14 @@ static PyObject *command_pose(PyObject *self, PyObject *const *args, Py_ssize_t 
         if (get_buffer(args[i], &b[i], KIND_F64, i <= MAT, sizes[i], names[i])) goto done;
     }
     double *pos = b[POS].view.buf, *mat = b[MAT].view.buf;
-    const double *delta_pos = b[DPOS].view.buf, *delta_rot = b[DROT].view.buf, *measured = b[MEASURED].view.buf;
+    const double *measured = b[MEASURED].view.buf;
     const double *low = b[LOW].view.buf, *high = b[HIGH].view.buf, *params = b[PARAMS].view.buf;
     const double max_lead = params[0], min_rotation = params[1];
+    double delta_pos[3], delta_rot[3];
+    for (int i = 0; i < 3; i++) {
+        delta_pos[i] = ((const double *)b[DPOS].view.buf)[i] * params[2];
+        delta_rot[i] = ((const double *)b[DROT].view.buf)[i] * params[3];
+    }
     double moved[3], lead[3];
     for (int i = 0; i < 3; i++) moved[i] = pos[i] + delta_pos[i], lead[i] = moved[i] - measured[i];
     const double lead_norm = sqrt(lead[0] * lead[0] + lead[1] * lead[1] + lead[2] * lead[2]);
@@ -1015,6 +1022,56 @@ done:
     return result;
 }
 
+/* ----------------------------------------------------------- proprioception */
+
+/* proprio(site_xpos (nsite, 3), site_xmat (nsite, 9), qpos (nq,), tcp_site, finger_qpos_address (2,) int64,
+ *         arm_qpos_address (n,) int64, out (12 + n,) float32) -> None
+ *
+ * out = [TCP position (3), the first two columns of the TCP rotation (6: R00 R10 R20 R01 R11 R21, the
+ * indices vtwam_gym.control.ROTATION_6D_INDEX picks), gripper opening (the two finger joints summed), arm
+ * joints (n)], each rounded to float32: VTWAMEnv.proprio's layout and numbers. */
+static PyObject *proprio(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    enum { XPOS, XMAT, QPOS, FINGERS, ARM, OUT, NBUF };
+    static const char *names[NBUF] = {"site_xpos", "site_xmat", "qpos", "finger_qpos_address",
+                                      "arm_qpos_address", "out"};
+    if (expect_arguments("proprio", nargs, NBUF + 1)) return NULL;
+    const Py_ssize_t tcp = PyLong_AsSsize_t(args[3]);
+    if (tcp == -1 && PyErr_Occurred()) return NULL;
+    PyObject *buffers[NBUF] = {args[0], args[1], args[2], args[4], args[5], args[6]};
+    Buffer b[NBUF];
+    memset(b, 0, sizeof(b));
+    PyObject *result = NULL;
+    if (get_buffer(buffers[XPOS], &b[XPOS], KIND_F64, 0, -1, names[XPOS])
+        || get_buffer(buffers[XMAT], &b[XMAT], KIND_F64, 0, 3 * count_of(&b[XPOS]), names[XMAT])
+        || get_buffer(buffers[QPOS], &b[QPOS], KIND_F64, 0, -1, names[QPOS])
+        || get_buffer(buffers[FINGERS], &b[FINGERS], KIND_I64, 0, 2, names[FINGERS])
+        || get_buffer(buffers[ARM], &b[ARM], KIND_I64, 0, -1, names[ARM])
+        || get_buffer(buffers[OUT], &b[OUT], KIND_F32, 1, 10 + count_of(&b[ARM]), names[OUT]))
+        goto done;
+    if (count_of(&b[XPOS]) % 3 != 0 || tcp < 0 || tcp >= count_of(&b[XPOS]) / 3) {
+        PyErr_Format(PyExc_ValueError, "tcp_site %zd is not a site of site_xpos (nsite, 3)", tcp);
+        goto done;
+    }
+    if (indices_within(&b[FINGERS], count_of(&b[QPOS]), names[FINGERS])
+        || indices_within(&b[ARM], count_of(&b[QPOS]), names[ARM]))
+        goto done;
+    const double *pos = (const double *)b[XPOS].view.buf + 3 * tcp, *mat = (const double *)b[XMAT].view.buf + 9 * tcp;
+    const double *qpos = b[QPOS].view.buf;
+    const long long *fingers = b[FINGERS].view.buf, *arm = b[ARM].view.buf;
+    float *out = b[OUT].view.buf;
+    static const int rotation_6d[6] = {0, 3, 6, 1, 4, 7};
+    for (int i = 0; i < 3; i++) out[i] = (float)pos[i];
+    for (int i = 0; i < 6; i++) out[3 + i] = (float)mat[rotation_6d[i]];
+    out[9] = (float)(qpos[fingers[0]] + qpos[fingers[1]]);
+    for (Py_ssize_t i = 0, n = count_of(&b[ARM]); i < n; i++) out[10 + i] = (float)qpos[arm[i]];
+    result = Py_None;
+    Py_INCREF(result);
+done:
+    release_all(b, NBUF);
+    return result;
+}
+
 /* ------------------------------------------------------------------ module */
 
 static PyMethodDef methods[] = {
@@ -1032,6 +1089,8 @@ static PyMethodDef methods[] = {
      "The active contacts between two geom sets (see vtwam_gym.scene.ContactPair.read)."},
     {"cells_near", (PyCFunction)(void (*)(void))cells_near, METH_FASTCALL,
      "The coverage cells that points newly reach (see vtwam_gym.env.CoverageCells.mark_near)."},
+    {"proprio", (PyCFunction)(void (*)(void))proprio, METH_FASTCALL,
+     "The proprioception vector (see vtwam_gym.env.VTWAMEnv.proprio)."},
     {"ik_step", (PyCFunction)(void (*)(void))ik_step, METH_FASTCALL,
      "One damped-least-squares IK iteration (see vtwam_gym.control.CartesianController.solve_ik)."},
     {NULL, NULL, 0, NULL},

@@ -109,7 +109,10 @@ class CartesianController:
         if self.limits is not self._limits_for:
             self._workspace_low = np.array(self.limits.workspace_low, dtype=float)
             self._workspace_high = np.array(self.limits.workspace_high, dtype=float)
-            self._pose_params = np.array([self.limits.max_lead, _MIN_ROTATION])  # the command_pose kernel's
+            # The command_pose kernel's: deltas in units, or an action's entries to scale by the per-step limits.
+            self._pose_params = np.array([self.limits.max_lead, _MIN_ROTATION, 1.0, 1.0])
+            self._action_pose_params = np.array([self.limits.max_lead, _MIN_ROTATION, self.limits.max_delta_pos,
+                                                 self.limits.max_delta_rot])
             self._limits_for = self.limits
 
     # ------------------------------------------------------------------ state
@@ -167,15 +170,28 @@ class CartesianController:
         self.q_target = self.solve_ik(self.target_pos, self.target_mat, self.q_target)
         return self.q_target
 
-    def _command_native(self, delta_pos: np.ndarray, delta_rot: np.ndarray, measured_pos: np.ndarray) -> np.ndarray:
-        """:meth:`command_within_limits` with the pose update and the IK arithmetic in the compiled kernels."""
+    def command_action(self, action: np.ndarray, measured_pos: np.ndarray) -> np.ndarray:
+        """:meth:`command_within_limits` of an action: ``action[:3]`` × ``max_delta_pos`` and ``action[3:6]`` ×
+        ``max_delta_rot``, entries in [-1, 1] (not checked; the environment validates its actions), as float64.
+        The same joint targets; the compiled path scales inside its kernel."""
+        self._derive_settings()
+        if self.native:
+            return self._command_native(action[:3], action[3:6], measured_pos, self._action_pose_params)
+        lim = self.limits
+        return self.command_within_limits(action[:3] * lim.max_delta_pos, action[3:6] * lim.max_delta_rot,
+                                          measured_pos)
+
+    def _command_native(self, delta_pos: np.ndarray, delta_rot: np.ndarray, measured_pos: np.ndarray,
+                        pose_params: np.ndarray | None = None) -> np.ndarray:
+        """:meth:`command_within_limits` with the pose update and the IK arithmetic in the compiled kernels
+        (``pose_params``: the command_pose kernel's, by default for deltas in units)."""
         # The kernel updates the commanded pose in place: fresh arrays, so a caller's copy of the old pose stays.
         self.target_pos = np.array(self.target_pos, dtype=float)
         self.target_mat = np.array(self.target_mat, dtype=float)
         KERNELS.command_pose(self.target_pos, self.target_mat, np.ascontiguousarray(delta_pos, dtype=float),
                              np.ascontiguousarray(delta_rot, dtype=float),
                              np.ascontiguousarray(measured_pos, dtype=float), self._workspace_low,
-                             self._workspace_high, self._pose_params)
+                             self._workspace_high, self._pose_params if pose_params is None else pose_params)
         # (solve_ik without its checks: the settings are derived and the pose is fresh float arrays)
         self.q_target = self._solve_ik_native(self.target_pos, self.target_mat,
                                               np.ascontiguousarray(self.q_target, dtype=float))

@@ -143,7 +143,8 @@ class VTWAMEnv(gym.Env):
         self.controller = CartesianController(self.model)
         self._arm_qadr = as_basic_index([self.model.joint(n).qposadr[0] for n in JOINT_NAMES])
         self._arm_dofadr = np.array([self.model.joint(n).dofadr[0] for n in JOINT_NAMES])
-        self._finger_qadr = np.array([self.model.joint(n).qposadr[0] for n in FINGER_JOINT_NAMES])
+        self._finger_qadr = np.array([self.model.joint(n).qposadr[0] for n in FINGER_JOINT_NAMES], dtype=np.int64)
+        self._arm_qadr_array = np.array([self.model.joint(n).qposadr[0] for n in JOINT_NAMES], dtype=np.int64)
         self._finger_dofadr = np.array([self.model.joint(n).dofadr[0] for n in FINGER_JOINT_NAMES])
         self._tcp = self.model.site("tcp").id
         self._tool = self.model.body(self.tool_body).id
@@ -329,11 +330,9 @@ class VTWAMEnv(gym.Env):
         raise ValueError(f"action must be finite, got {arr.tolist()}")
 
     def _apply_action(self, action: np.ndarray) -> None:
-        lim = self.controller.limits
         arrays = self.data_arrays
         # |action| ≤ 1 (validated), so the scaled deltas are within the controller's limits exactly.
-        q_target = self.controller.command_within_limits(action[:3] * lim.max_delta_pos,
-                                                         action[3:6] * lim.max_delta_rot, arrays.site_xpos[self._tcp])
+        q_target = self.controller.command_action(action, arrays.site_xpos[self._tcp])
         arrays.ctrl[:7] = q_target
         arrays.ctrl[7:9] = self.gripper_target(action[6])
 
@@ -409,8 +408,12 @@ class VTWAMEnv(gym.Env):
     def proprio(self) -> np.ndarray:
         """Proprioception (17,) float32 in :data:`PROPRIO_LAYOUT` order."""
         arrays = self.data_arrays
-        qpos = arrays.qpos
-        out = np.empty(PROPRIO_DIM, np.float32)  # filled in place: fewer small arrays than a concatenation
+        out = np.empty(PROPRIO_DIM, np.float32)
+        if KERNELS is not None:  # (the same numbers in one call)
+            KERNELS.proprio(arrays.site_xpos, arrays.site_xmat, arrays.qpos, self._tcp, self._finger_qadr,
+                            self._arm_qadr_array, out)
+            return out
+        qpos = arrays.qpos  # filled in place: fewer small arrays than a concatenation
         out[:3] = arrays.site_xpos[self._tcp]
         out[3:9] = arrays.site_xmat[self._tcp][ROTATION_6D_INDEX]
         out[9] = qpos[self._finger_qadr[0]] + qpos[self._finger_qadr[1]]
