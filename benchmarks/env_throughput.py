@@ -10,8 +10,8 @@ and state, in two versions:
   ``vtwam_gym.sensors.indentation`` and the Xense model).
 * ``floor_with_native_sensors``: the same with the model's MuJoCo sensors evaluated once, in the last substep,
   as the environment runs them.  Earlier rounds' target: the model then carried MuJoCo's native tactile
-  sensors (56–165 µs per control step), which this floor counted as the floor's.  Since the indentation is
-  computed without them (the same depths in a fifth to a third of the time), the model's sensors are only the
+  sensors (34–165 µs per control step), which this floor counted as the floor's.  Since the indentation is
+  computed without them (the same depths in a sixth to a third of the time), the model's sensors are only the
   pads' contact sensors and the two floors differ by microseconds; the ratio to this one is kept for comparison.
 
 The ratios are robust to the machine being shared and noisy because both sides are timed in one process,

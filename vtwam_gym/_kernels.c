@@ -395,7 +395,7 @@ done:
  * slip-speed channels: at every taxel (a vertex of the pad's plate mesh) the penetration depth into each geom
  * in contact with the pad's weld body, by that geom's analytic signed distance.  MuJoCo evaluates the relative
  * velocity and three rotated frame vectors at every penetrating taxel for the slip channels, which the Xense
- * model does not use; without them the depth costs a fifth to a third (benchmarks/indentation_cost.py).  The
+ * model does not use; without them the depth costs a sixth to a third (benchmarks/indentation_cost.py).  The
  * arithmetic is MuJoCo's, operation for operation (matrix-vector products summed left to right,
  * mju_min/mju_max/mju_clip comparisons, 1/norm scaling), so the depths are bit for bit the native sensor's:
  * tests/test_indentation.py holds them to it. */

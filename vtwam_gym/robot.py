@@ -100,9 +100,9 @@ class RobotConfig:
     pad_solimp: tuple[float, float, float, float, float] = (0.6, 0.95, 0.001, 0.5, 2.0)
     finger_length: float = 0.045
     timestep: float = 1.0 / 510.0
-    # MuJoCo's native tactile sensor on each plate (left_tactile, right_tactile): 56-140 µs per control step.
-    # The compiled kernel computes the same depths in a fifth to a third of that (vtwam_gym.sensors.indentation),
-    # numpy in 6-8 times it (benchmarks/indentation_cost.py); so None (the default) adds them only where the
+    # MuJoCo's native tactile sensor on each plate (left_tactile, right_tactile): 34-140 µs per control step.
+    # The compiled kernel computes the same depths in a sixth to a third of that (vtwam_gym.sensors.indentation),
+    # numpy in 4-8 times it (benchmarks/indentation_cost.py); so None (the default) adds them only where the
     # compiled kernels are missing, and the
     # numpy path reads its depths from them.  True also serves to compare, or to see MuJoCo's taxel shading.
     native_tactile_sensors: bool | None = None

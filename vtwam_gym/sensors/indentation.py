@@ -2,17 +2,17 @@
 
 MuJoCo's native ``tactile`` sensor reports, at each vertex of a plate mesh, the penetration depth into the geoms
 in contact with the plate's body, and two slip speeds.  Its slip channels cost most of its time: at every
-penetrating taxel it transforms both bodies' velocities and rotates three frame vectors (56–140 µs per control
+penetrating taxel it transforms both bodies' velocities and rotates three frame vectors (34–140 µs per control
 step for the two 35×20 pads).  The Xense model uses only the depth, so :class:`TaxelIndentation` computes that
 channel alone, with MuJoCo's own arithmetic: the same geoms in the same order, the same transforms and the same
 analytic signed distances of the primitives (plane, sphere, capsule, ellipsoid, cylinder, box), operation for
 operation.  The depths are the native sensor's bit for bit (``tests/test_indentation.py`` compares them along
-every task's rollouts), in a fifth to a third of its time (``benchmarks/indentation_cost.py``: 17–31 µs against
-56–140 µs per control step, caches as cold as in a step).
+every task's rollouts), in a sixth to a third of its time (``benchmarks/indentation_cost.py``: 9–31 µs against
+34–140 µs per control step, caches as cold as in a step).
 
 The robot therefore carries no native tactile sensor where the compiled kernels are built;
 ``RobotConfig(native_tactile_sensors=True)`` adds them (to compare, or to see MuJoCo's own taxel shading in its
-viewer).  Without the kernels the numpy implementation would cost 6–8 times the native sensor, so there
+viewer).  Without the kernels the numpy implementation would cost 4–8 times the native sensor, so there
 the robot carries the native sensors by default and :meth:`TaxelIndentation.depths` reads the same depths from
 them.
 
