@@ -3,13 +3,15 @@
 Along each task's expert rollout, on a model that carries the native sensors
 (``RobotConfig(native_tactile_sensors=True)``), every control step times, from the same state:
 
-* ``native_sensor``: ``mj_forward`` with MuJoCo's sensors on minus ``mj_forward`` with them off, from copies of
-  the state the step ended in (the native tactile sensors of both pads; the pads' contact sensors are in it
+* ``native_sensor``: ``mj_forward`` with MuJoCo's sensors on minus ``mj_forward`` with them off, on two copies
+  of the state the step ended in (the native tactile sensors of both pads; the pads' contact sensors are in it
   too, a few microseconds);
 * ``kernel``: :class:`~vtwam_gym.sensors.indentation.TaxelIndentation` with the compiled kernel;
 * ``numpy``: the same in numpy (what a machine without a C compiler would compute without the native sensors).
 
-Each step also checks that the three give the same depths bit for bit (``mismatched_steps``: 0).  Medians in
+The kernel and numpy read the step's own contacts and poses (those of its last substep, where the env's
+sensors ran), and each step checks that they give the native sensors' depths of that substep bit for bit
+(``mismatched_steps``: 0).  Medians in
 microseconds, per task.
 
 Usage::

@@ -54,6 +54,7 @@ def test_the_wrist_renderer_takes_its_context_back_from_another_renderer():
     u = env.unwrapped
     env.reset(seed=0)
     first = u.render_wrist()
+    assert u._renderer._is_current is not None  # (MUJOCO_GL=egl: the check is in use, not make_current always)
     other = mujoco.Renderer(u.model, 64, 64)  # another GL context, with a smaller offscreen buffer
     other.update_scene(u.data)
     other.render()  # (its context is now the current one)

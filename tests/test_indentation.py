@@ -132,7 +132,7 @@ def test_a_pad_pressed_on_a_plane_gives_the_native_depths(native):
 
 
 def test_without_the_kernels_the_robot_carries_native_sensors_and_the_depths_come_from_them(monkeypatch):
-    """numpy would cost about three times MuJoCo's sensor, so a robot built without the kernels carries it."""
+    """numpy would cost 4-8 times MuJoCo's sensor, so a robot built without the kernels carries it."""
     from vtwam_gym import robot
 
     assert RobotConfig(native_tactile_sensors=True).with_native_tactile_sensors

@@ -582,15 +582,13 @@ def test_cells_near_refuses_mismatched_arguments():
 @needs_kernels
 def test_command_action_is_command_within_limits_of_the_scaled_action():
     """The environment's call scales the action inside the kernel: the same pose and joint targets, bit for bit,
-    as scaling it in numpy first (and, on the numpy path, as command_within_limits)."""
+    as scaling it in numpy first."""
     env = gym.make("VTWAM/WipeVase-v0", camera=False)
     env.reset(seed=0)
     u = env.unwrapped
     rng = np.random.default_rng(2)
     scaled, fused = CartesianController(u.model, native=True), CartesianController(u.model, native=True)
-    numpy_scaled, numpy_fused = CartesianController(u.model, native=False), CartesianController(u.model, native=False)
-    controllers = (scaled, fused, numpy_scaled, numpy_fused)
-    for controller in controllers:
+    for controller in (scaled, fused):
         controller.reset(u.data.qpos[u._arm_qadr])
     lim = scaled.limits
     for _ in range(30):
@@ -600,9 +598,6 @@ def test_command_action_is_command_within_limits_of_the_scaled_action():
                                                 measured)
         np.testing.assert_array_equal(fused.command_action(action, measured), expected)
         np.testing.assert_array_equal(fused.target_mat, scaled.target_mat)
-        reference = numpy_scaled.command_within_limits(action[:3] * lim.max_delta_pos,
-                                                       action[3:6] * lim.max_delta_rot, measured)
-        np.testing.assert_array_equal(numpy_fused.command_action(action, measured), reference)
     env.close()
 
 

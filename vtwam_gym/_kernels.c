@@ -396,16 +396,18 @@ done:
  * in contact with the pad's weld body, by that geom's analytic signed distance.  MuJoCo evaluates the relative
  * velocity and three rotated frame vectors at every penetrating taxel for the slip channels, which the Xense
  * model does not use; without them the depth costs a sixth to a third (benchmarks/indentation_cost.py).  The
- * arithmetic is MuJoCo's, operation for operation (matrix-vector products summed left to right,
- * mju_min/mju_max/mju_clip comparisons, 1/norm scaling), so the depths are bit for bit the native sensor's:
- * tests/test_indentation.py holds them to it. */
+ * arithmetic is MuJoCo's, operation for operation (matrix-vector products summed left to right, its min, max
+ * and clip, 1/norm scaling), so the depths are bit for bit the native sensor's where MuJoCo is built without
+ * fused multiply-adds, as its x86-64 wheels are: tests/test_indentation.py holds them to it. */
 
 /* mjtGeom values of the shapes the distance covers; SHAPE_SKIPPED for geoms the native sensor skips too. */
 enum { SHAPE_SKIPPED = -1, SHAPE_PLANE = 0, SHAPE_SPHERE = 2, SHAPE_CAPSULE = 3, SHAPE_ELLIPSOID = 4,
        SHAPE_CYLINDER = 5, SHAPE_BOX = 6 };
 
-static inline double lesser(double a, double b) { return a < b ? a : b; }  /* mju_min */
-static inline double greater(double a, double b) { return a > b ? a : b; }  /* mju_max */
+/* mju_min and mju_max, up to ties (MuJoCo keeps the first on a tie): a tie only decides the sign of a zero, which
+ * the distances below add to a norm or compare with zero, so no depth changes. */
+static inline double lesser(double a, double b) { return a < b ? a : b; }
+static inline double greater(double a, double b) { return a > b ? a : b; }
 
 /* Signed distance [m] of point (x, y, z) (the geom's frame) to a primitive of half-sizes `size`: negative
  * inside.  Outside a box it is the Euclidean distance; inside, MuJoCo's field that turns from radial at the
@@ -542,15 +544,6 @@ static PyObject *taxel_depths(PyObject *self, PyObject *const *args, Py_ssize_t 
         || get_buffer(args[VERTICES], &b[VERTICES], KIND_F32, 0, 3 * plates * taxels, names[VERTICES])
         || indices_within(&b[PLATES], ngeom, names[PLATES]))
         goto done;
-    for (Py_ssize_t k = 0; k < ncon; k++) {
-        int g[2];
-        memcpy(&g[0], item_at(&b[CONTACT], k, 0), sizeof(int));
-        memcpy(&g[1], item_at(&b[CONTACT], k, 1), sizeof(int));
-        if (g[0] < 0 || g[0] >= ngeom || g[1] < 0 || g[1] >= ngeom) {
-            PyErr_Format(PyExc_ValueError, "contact_geom[%zd] = (%d, %d) is outside [0, %zd)", k, g[0], g[1], ngeom);
-            goto done;
-        }
-    }
     touching = PyMem_Malloc(sizeof(int) * (2 * ncon + 1));  /* the touching geoms: at most two per contact */
     if (!touching) {
         PyErr_NoMemory();
@@ -571,6 +564,12 @@ static PyObject *taxel_depths(PyObject *self, PyObject *const *args, Py_ssize_t 
             int g[2];
             memcpy(&g[0], item_at(&b[CONTACT], k, 0), sizeof(int));
             memcpy(&g[1], item_at(&b[CONTACT], k, 1), sizeof(int));
+            /* (checked where read: MuJoCo releases the GIL in mj_step, so the contacts are read once, here) */
+            if (g[0] < 0 || g[0] >= ngeom || g[1] < 0 || g[1] >= ngeom) {
+                PyErr_Format(PyExc_ValueError, "contact_geom[%zd] = (%d, %d) is outside [0, %zd)", k, g[0], g[1],
+                             ngeom);
+                goto done;
+            }
             for (int side = 0; side < 2; side++) {
                 if (weld[g[side]] != plate_weld) continue;
                 const int other = g[1 - side];
@@ -1025,7 +1024,7 @@ done:
 /* ----------------------------------------------------------- proprioception */
 
 /* proprio(site_xpos (nsite, 3), site_xmat (nsite, 9), qpos (nq,), tcp_site, finger_qpos_address (2,) int64,
- *         arm_qpos_address (n,) int64, out (12 + n,) float32) -> None
+ *         arm_qpos_address (n,) int64, out (10 + n,) float32) -> None
  *
  * out = [TCP position (3), the first two columns of the TCP rotation (6: R00 R10 R20 R01 R11 R21, the
  * indices vtwam_gym.control.ROTATION_6D_INDEX picks), gripper opening (the two finger joints summed), arm

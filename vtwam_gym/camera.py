@@ -153,8 +153,9 @@ def drop_stencil(context: mujoco.MjrContext, model: mujoco.MjModel) -> bool:
     depth-only buffer than in the combined format (about 0.05 ms of a 128×128 wrist frame, on every task), and
     the depth values, their precision and every depth test are the same, so the pixels are
     (``tests/test_camera.py`` compares every task's rollouts).  MuJoCo needs the stencil only to draw
-    reflections, so a model with a reflective material keeps it; so does a multisampled buffer, or one whose
-    format is not the one described here (another MuJoCo version): nothing is changed then.
+    reflections, so a model with a reflective material keeps it (checked here, when the renderer is made: give a
+    material reflectance afterwards and make a new renderer); so does a multisampled buffer, or one whose format
+    is not the one described here (another MuJoCo version): nothing is changed then.
     """
     from OpenGL import GL
 

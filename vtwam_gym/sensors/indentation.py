@@ -7,8 +7,10 @@ step for the two 35×20 pads).  The Xense model uses only the depth, so :class:`
 channel alone, with MuJoCo's own arithmetic: the same geoms in the same order, the same transforms and the same
 analytic signed distances of the primitives (plane, sphere, capsule, ellipsoid, cylinder, box), operation for
 operation.  The depths are the native sensor's bit for bit (``tests/test_indentation.py`` compares them along
-every task's rollouts), in a sixth to a third of its time (``benchmarks/indentation_cost.py``: 9–31 µs against
-34–140 µs per control step, caches as cold as in a step).
+every task's rollouts) where MuJoCo is built without fused multiply-adds, as its x86-64 wheels are (the kernel
+is compiled with ``-ffp-contract=off``; a MuJoCo built with contraction would round its own sums differently),
+in a sixth to a third of its time (``benchmarks/indentation_cost.py``: 9–31 µs against 34–140 µs per control
+step, caches as cold as in a step).
 
 The robot therefore carries no native tactile sensor where the compiled kernels are built;
 ``RobotConfig(native_tactile_sensors=True)`` adds them (to compare, or to see MuJoCo's own taxel shading in its
@@ -81,10 +83,11 @@ class TaxelIndentation:
         if out is None:
             out = np.empty(self.shape)
         if not self.native:
+            rows = out.reshape(self.shape)  # (a view: out is C-contiguous, as the kernel requires too)
             if self.native_sensor_index is not None:
-                np.take(data.sensordata, self.native_sensor_index, out=out)
+                np.take(data.sensordata, self.native_sensor_index, out=rows)
             else:
-                out[...] = self.depths_numpy(data)
+                rows[...] = self.depths_numpy(data)
             return out
         arrays = self._arrays
         if arrays is None or arrays.source is not data:
@@ -120,6 +123,8 @@ def touching_geoms(contact_geoms: list[list[int]], geom_weld: np.ndarray, weld: 
     order the contacts first name them (the native sensor's order)."""
     found: list[int] = []
     for first, second in contact_geoms:
+        if first < 0 or second < 0:  # (a flex contact; the kernel refuses it too)
+            raise ValueError(f"contact between geoms ({first}, {second}): taxel depths take geom contacts only")
         for own, other in ((first, second), (second, first)):
             if geom_weld[own] == weld and other not in found:
                 found.append(other)
@@ -206,8 +211,12 @@ def _native_sensor_depth_index(model: mujoco.MjModel, plate_geoms: np.ndarray,
     values, in mesh vertex order), or None unless every plate has one."""
     rows = []
     for p, geom in enumerate(plate_geoms.tolist()):
+        mesh = model.geom_dataid[geom]
+        # (one on this plate's own mesh, reporting its raw values: no cutoff, no noise)
         sensors = [s for s in range(model.nsensor)
-                   if model.sensor_type[s] == mujoco.mjtSensor.mjSENS_TACTILE and model.sensor_refid[s] == geom]
+                   if model.sensor_type[s] == mujoco.mjtSensor.mjSENS_TACTILE and model.sensor_refid[s] == geom
+                   and model.sensor_objid[s] == mesh and model.sensor_dim[s] == 3 * model.mesh_vertnum[mesh]
+                   and model.sensor_cutoff[s] == 0 and model.sensor_noise[s] == 0]
         if not sensors:
             return None
         order = np.arange(model.mesh_vertnum[model.geom_dataid[geom]]) if vertex_order is None else vertex_order[p]
@@ -216,20 +225,21 @@ def _native_sensor_depth_index(model: mujoco.MjModel, plate_geoms: np.ndarray,
 
 
 def _geom_shapes(model: mujoco.MjModel, plate_welds: np.ndarray) -> np.ndarray:
-    """mjtGeom of every geom, SHAPE_SKIPPED for meshes without an octree; ValueError for a geom with no analytic
-    distance that can collide with a plate's weld body."""
+    """mjtGeom of every geom, SHAPE_SKIPPED for meshes without an octree (and for geoms without an analytic
+    distance that touch no plate); ValueError for a geom with no analytic distance that can collide with the weld
+    body of a plate other than its own (a geom on one finger can touch the other finger's pad)."""
     shapes = np.array(model.geom_type, dtype=np.int64)
     geom_weld = model.body_weldid[model.geom_bodyid]
-    on_plate_body = np.isin(geom_weld, plate_welds)
     explicit = {frozenset(p) for p in zip(model.pair_geom1.tolist(), model.pair_geom2.tolist(), strict=True)}
     refused = []
     for geom in range(model.ngeom):
-        if shapes[geom] in _ANALYTIC_SHAPES or on_plate_body[geom]:
+        if shapes[geom] in _ANALYTIC_SHAPES:
             continue
         if shapes[geom] == _G.mjGEOM_MESH and model.mesh_octadr[model.geom_dataid[geom]] == -1:
             shapes[geom] = SHAPE_SKIPPED
             continue
-        if any(_can_collide(model, geom, other, explicit) for other in np.flatnonzero(on_plate_body).tolist()):
+        others = np.flatnonzero(np.isin(geom_weld, [w for w in plate_welds.tolist() if w != geom_weld[geom]]))
+        if any(_can_collide(model, geom, other, explicit) for other in others.tolist()):
             refused.append(f"{model.geom(geom).name or geom} ({mujoco.mjtGeom(shapes[geom]).name})")
         shapes[geom] = SHAPE_SKIPPED
     if refused:
