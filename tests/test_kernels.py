@@ -570,13 +570,13 @@ def test_cells_near_refuses_mismatched_arguments():
     kernel = numerics.KERNELS.cells_near
     centres, points = np.zeros((4, 3)), np.zeros((2, 3))
     done, new = np.zeros(4, bool), np.zeros(4, bool)
-    assert kernel(centres, points, 1e-4, done, new) == 4 and new.all()
+    assert kernel(centres, points, done, new, 1e-4) == 4 and new.all()
     with pytest.raises(ValueError, match="done must hold 4 values"):
-        kernel(centres, points, 1e-4, done[:3].copy(), new)
+        kernel(centres, points, done[:3].copy(), new, 1e-4)
     with pytest.raises(ValueError, match="new_out must have dtype bool"):
-        kernel(centres, points, 1e-4, done, np.zeros(4, np.uint8))
+        kernel(centres, points, done, np.zeros(4, np.uint8), 1e-4)
     with pytest.raises(ValueError, match=r"\(n, 3\)"):
-        kernel(centres.ravel()[:-1].copy(), points, 1e-4, done, new)
+        kernel(centres.ravel()[:-1].copy(), points, done, new, 1e-4)
 
 
 @needs_kernels
@@ -619,12 +619,12 @@ def test_proprio_kernel_equals_the_numpy_layout(monkeypatch):
     kernel, u = numerics.KERNELS.proprio, env.unwrapped
     arrays = u.data_arrays
     with pytest.raises(ValueError, match="tcp_site 999"):
-        kernel(arrays.site_xpos, arrays.site_xmat, arrays.qpos, 999, u._finger_qadr, u._arm_qadr_array,
-               np.empty(17, np.float32))
+        kernel(arrays.site_xpos, arrays.site_xmat, arrays.qpos, u._finger_qadr, u._arm_qadr_array,
+               np.empty(17, np.float32), 999)
     with pytest.raises(ValueError, match="finger_qpos_address"):
-        kernel(arrays.site_xpos, arrays.site_xmat, arrays.qpos, u._tcp, u._finger_qadr + 1000, u._arm_qadr_array,
-               np.empty(17, np.float32))
+        kernel(arrays.site_xpos, arrays.site_xmat, arrays.qpos, u._finger_qadr + 1000, u._arm_qadr_array,
+               np.empty(17, np.float32), u._tcp)
     with pytest.raises(ValueError, match="out must hold 17 values"):
-        kernel(arrays.site_xpos, arrays.site_xmat, arrays.qpos, u._tcp, u._finger_qadr, u._arm_qadr_array,
-               np.empty(16, np.float32))
+        kernel(arrays.site_xpos, arrays.site_xmat, arrays.qpos, u._finger_qadr, u._arm_qadr_array,
+               np.empty(16, np.float32), u._tcp)
     env.close()

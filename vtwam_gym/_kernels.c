@@ -973,7 +973,7 @@ done:
 
 /* ------------------------------------------------------------ coverage cells */
 
-/* cells_near(centres (N, 3), points (k, 3), radius_squared, done (N,) bool, new_out (N,) bool) -> count
+/* cells_near(centres (N, 3), points (k, 3), done (N,) bool, new_out (N,) bool, radius_squared) -> count
  *
  * new_out[n] = the cell is not done and some point lies within the radius of its centre: squared distance
  * (dx*dx + dz*dz) + dy*dy < radius_squared, the order in which numpy's einsum("knd,knd->kn") sums the three
@@ -983,23 +983,22 @@ static PyObject *cells_near(PyObject *self, PyObject *const *args, Py_ssize_t na
     (void)self;
     enum { CENTRES, POINTS, DONE, NEW_OUT, NBUF };
     static const char *names[NBUF] = {"centres", "points", "done", "new_out"};
-    if (expect_arguments("cells_near", nargs, 5)) return NULL;
+    if (expect_arguments("cells_near", nargs, NBUF + 1)) return NULL;
     double radius_squared;
-    if (double_argument(args[2], &radius_squared)) return NULL;
-    PyObject *buffers[NBUF] = {args[0], args[1], args[3], args[4]};
+    if (double_argument(args[NBUF], &radius_squared)) return NULL;
     Buffer b[NBUF];
     memset(b, 0, sizeof(b));
     PyObject *result = NULL;
-    if (get_buffer(buffers[CENTRES], &b[CENTRES], KIND_F64, 0, -1, names[CENTRES])
-        || get_buffer(buffers[POINTS], &b[POINTS], KIND_F64, 0, -1, names[POINTS]))
+    if (get_buffer(args[CENTRES], &b[CENTRES], KIND_F64, 0, -1, names[CENTRES])
+        || get_buffer(args[POINTS], &b[POINTS], KIND_F64, 0, -1, names[POINTS]))
         goto done;
     if (count_of(&b[CENTRES]) % 3 != 0 || count_of(&b[POINTS]) % 3 != 0) {
         PyErr_SetString(PyExc_ValueError, "centres and points must hold (n, 3) values");
         goto done;
     }
     const Py_ssize_t cells = count_of(&b[CENTRES]) / 3, points = count_of(&b[POINTS]) / 3;
-    if (get_buffer(buffers[DONE], &b[DONE], KIND_BOOL, 0, cells, names[DONE])
-        || get_buffer(buffers[NEW_OUT], &b[NEW_OUT], KIND_BOOL, 1, cells, names[NEW_OUT]))
+    if (get_buffer(args[DONE], &b[DONE], KIND_BOOL, 0, cells, names[DONE])
+        || get_buffer(args[NEW_OUT], &b[NEW_OUT], KIND_BOOL, 1, cells, names[NEW_OUT]))
         goto done;
     const double *centre = b[CENTRES].view.buf, *point = b[POINTS].view.buf;
     const unsigned char *is_done = b[DONE].view.buf;
@@ -1023,8 +1022,8 @@ done:
 
 /* ----------------------------------------------------------- proprioception */
 
-/* proprio(site_xpos (nsite, 3), site_xmat (nsite, 9), qpos (nq,), tcp_site, finger_qpos_address (2,) int64,
- *         arm_qpos_address (n,) int64, out (10 + n,) float32) -> None
+/* proprio(site_xpos (nsite, 3), site_xmat (nsite, 9), qpos (nq,), finger_qpos_address (2,) int64,
+ *         arm_qpos_address (n,) int64, out (10 + n,) float32, tcp_site) -> None
  *
  * out = [TCP position (3), the first two columns of the TCP rotation (6: R00 R10 R20 R01 R11 R21, the
  * indices vtwam_gym.control.ROTATION_6D_INDEX picks), gripper opening (the two finger joints summed), arm
@@ -1035,18 +1034,17 @@ static PyObject *proprio(PyObject *self, PyObject *const *args, Py_ssize_t nargs
     static const char *names[NBUF] = {"site_xpos", "site_xmat", "qpos", "finger_qpos_address",
                                       "arm_qpos_address", "out"};
     if (expect_arguments("proprio", nargs, NBUF + 1)) return NULL;
-    const Py_ssize_t tcp = PyLong_AsSsize_t(args[3]);
+    const Py_ssize_t tcp = PyLong_AsSsize_t(args[NBUF]);
     if (tcp == -1 && PyErr_Occurred()) return NULL;
-    PyObject *buffers[NBUF] = {args[0], args[1], args[2], args[4], args[5], args[6]};
     Buffer b[NBUF];
     memset(b, 0, sizeof(b));
     PyObject *result = NULL;
-    if (get_buffer(buffers[XPOS], &b[XPOS], KIND_F64, 0, -1, names[XPOS])
-        || get_buffer(buffers[XMAT], &b[XMAT], KIND_F64, 0, 3 * count_of(&b[XPOS]), names[XMAT])
-        || get_buffer(buffers[QPOS], &b[QPOS], KIND_F64, 0, -1, names[QPOS])
-        || get_buffer(buffers[FINGERS], &b[FINGERS], KIND_I64, 0, 2, names[FINGERS])
-        || get_buffer(buffers[ARM], &b[ARM], KIND_I64, 0, -1, names[ARM])
-        || get_buffer(buffers[OUT], &b[OUT], KIND_F32, 1, 10 + count_of(&b[ARM]), names[OUT]))
+    if (get_buffer(args[XPOS], &b[XPOS], KIND_F64, 0, -1, names[XPOS])
+        || get_buffer(args[XMAT], &b[XMAT], KIND_F64, 0, 3 * count_of(&b[XPOS]), names[XMAT])
+        || get_buffer(args[QPOS], &b[QPOS], KIND_F64, 0, -1, names[QPOS])
+        || get_buffer(args[FINGERS], &b[FINGERS], KIND_I64, 0, 2, names[FINGERS])
+        || get_buffer(args[ARM], &b[ARM], KIND_I64, 0, -1, names[ARM])
+        || get_buffer(args[OUT], &b[OUT], KIND_F32, 1, 10 + count_of(&b[ARM]), names[OUT]))
         goto done;
     if (count_of(&b[XPOS]) % 3 != 0 || tcp < 0 || tcp >= count_of(&b[XPOS]) / 3) {
         PyErr_Format(PyExc_ValueError, "tcp_site %zd is not a site of site_xpos (nsite, 3)", tcp);

@@ -410,8 +410,8 @@ class VTWAMEnv(gym.Env):
         arrays = self.data_arrays
         out = np.empty(PROPRIO_DIM, np.float32)
         if KERNELS is not None:  # (the same numbers in one call)
-            KERNELS.proprio(arrays.site_xpos, arrays.site_xmat, arrays.qpos, self._tcp, self._finger_qadr,
-                            self._arm_qadr_array, out)
+            KERNELS.proprio(arrays.site_xpos, arrays.site_xmat, arrays.qpos, self._finger_qadr,
+                            self._arm_qadr_array, out, self._tcp)
             return out
         qpos = arrays.qpos  # filled in place: fewer small arrays than a concatenation
         out[:3] = arrays.site_xpos[self._tcp]
@@ -563,7 +563,7 @@ class CoverageCells:
         if KERNELS is not None:
             new = np.empty(len(self.done), bool)
             self.newly_done = KERNELS.cells_near(np.ascontiguousarray(centres_world, dtype=float), points,
-                                                 radius * radius, self.done, new)
+                                                 self.done, new, radius * radius)
         else:
             offsets = centres_world[None, :, :] - points[:, None, :]  # (k, N, 3)
             dx, dy, dz = offsets[..., 0], offsets[..., 1], offsets[..., 2]

@@ -189,14 +189,19 @@ def _greater(a, b):
     return np.where(a > b, a, b)
 
 
+def plate_mesh(model: mujoco.MjModel, geom: int) -> int:
+    """The mesh id of taxel plate geom ``geom``; ValueError unless it is a mesh geom (its vertices are the taxels)."""
+    if model.geom_type[geom] != _G.mjGEOM_MESH:
+        raise ValueError(f"taxel plate geom {model.geom(geom).name!r} must be a mesh geom (its vertices are the "
+                         f"taxels), got type {mujoco.mjtGeom(model.geom_type[geom]).name}")
+    return int(model.geom_dataid[geom])
+
+
 def _plate_vertices(model: mujoco.MjModel, plate_geoms: np.ndarray, vertex_order: np.ndarray | None) -> np.ndarray:
     """(P, N, 3) float64 vertices of each plate's mesh in its geom's frame (float32 as MuJoCo stores them)."""
     plates = []
     for p, geom in enumerate(plate_geoms.tolist()):
-        if model.geom_type[geom] != _G.mjGEOM_MESH:
-            raise ValueError(f"taxel plate geom {model.geom(geom).name!r} must be a mesh geom (its vertices are the "
-                             f"taxels), got type {mujoco.mjtGeom(model.geom_type[geom]).name}")
-        mesh = model.geom_dataid[geom]
+        mesh = plate_mesh(model, geom)
         start, count = model.mesh_vertadr[mesh], model.mesh_vertnum[mesh]
         verts = model.mesh_vert[start : start + count].astype(np.float64)
         plates.append(verts if vertex_order is None else verts[np.asarray(vertex_order[p])])

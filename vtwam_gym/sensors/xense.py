@@ -44,7 +44,7 @@ import mujoco
 import numpy as np
 
 from vtwam_gym.numerics import KERNELS, ArrayViews, clip
-from vtwam_gym.sensors.indentation import TaxelIndentation
+from vtwam_gym.sensors.indentation import TaxelIndentation, plate_mesh
 
 
 @dataclass(frozen=True)
@@ -485,9 +485,7 @@ def _taxel_plate(model: mujoco.MjModel, side: str, n_taxel: int, cfg: XenseConfi
         geom = model.geom(name).id
     except KeyError as err:
         raise ValueError(f"the model has no taxel plate geom {name!r}") from err
-    if model.geom_type[geom] != mujoco.mjtGeom.mjGEOM_MESH:
-        raise ValueError(f"taxel plate {name!r} must be a mesh geom")
-    count = int(model.mesh_vertnum[model.geom_dataid[geom]])
+    count = int(model.mesh_vertnum[plate_mesh(model, geom)])
     if count != n_taxel:
         raise ValueError(f"taxel plate {name!r} has {count} vertices, config expects {cfg.rows}×{cfg.cols}")
     return geom
