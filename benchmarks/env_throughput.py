@@ -147,14 +147,15 @@ def measure_task(env_id: str, steps: int) -> dict:
 
 
 # The parts of VTWAMEnv.step that --breakdown times, in the order step() runs them.
-STEP_PARTS = ("_validate_action", "_apply_action", "_simulate", "_read_tactile", "update_progress", "_info",
-              "reward", "render_wrist")
+STEP_PARTS = ("_command", "_simulate", "_read_tactile", "update_progress", "_info", "reward", "render_wrist")
 
 
 def breakdown_task(env_id: str, steps: int) -> dict:
     """Median milliseconds of each part of a camera ``env.step`` (timers around the methods in STEP_PARTS,
     in the same interleaved loop as the main measurement; the timers add a little to each part, so this runs
-    as a separate pass and its total is reported next to the untimed step)."""
+    as a separate pass and its total is reported next to the untimed step).  ``_command`` is the action's
+    validation, the controller's pose update and IK and the actuator targets (one compiled call where
+    ``mujoco_calls_from_c``)."""
     env = gym.make(env_id, camera=True)
     u = env.unwrapped
     parts: dict[str, list[float]] = {name: [] for name in STEP_PARTS}
@@ -172,31 +173,7 @@ def breakdown_task(env_id: str, steps: int) -> dict:
 
     for name in STEP_PARTS:
         setattr(u, name, timed(name))
-    # The IK alone, inside _apply_action (not the 200-iteration solves of a reset), to compare with the same
-    # call back to back below.
-    # (the compiled path's command calls the kernel's IK loop directly, the numpy path solve_ik)
-    ik_method = "_solve_ik_native" if u.controller.native else "solve_ik"
-    solve_ik, apply_action, ik_in_step = getattr(u.controller, ik_method), u._apply_action, []
-    inside_step = [False]
-
-    def timed_ik(*args):
-        start = time.perf_counter()
-        out = solve_ik(*args)
-        if inside_step[0]:
-            ik_in_step.append(time.perf_counter() - start)
-        return out
-
-    def flagged_apply_action(*args):
-        inside_step[0] = True
-        try:
-            return apply_action(*args)
-        finally:
-            inside_step[0] = False
-
-    u._apply_action = flagged_apply_action
-    setattr(u.controller, ik_method, timed_ik)
     timed_steps = _interleaved(env, _random_actions(env, steps))
-    delattr(u.controller, ik_method)
     medians = {name: 1e3 * float(np.median(values[-steps:])) for name, values in parts.items()}
     # The sensor model and the IK back to back on the last state, caches warm: what they cost outside the step.
     for name in STEP_PARTS:
@@ -213,8 +190,8 @@ def breakdown_task(env_id: str, steps: int) -> dict:
         "step_ms_median": step_ms,
         "rest_ms": step_ms - sum(medians.values()),
         "read_tactile_warm_ms_median": warm_tactile,
-        "solve_ik_in_step_ms_median": 1e3 * float(np.median(ik_in_step[-steps:])),
         "solve_ik_warm_ms_median": warm_ik,
+        "mujoco_calls_from_c": u.mujoco_calls_from_c,
         "floor_ms_median": 1e3 * float(np.median(timed_steps["floor"])),
         "floor_with_native_sensors_ms_median": 1e3 * float(np.median(timed_steps["floor_native_sensors"])),
     }

@@ -39,7 +39,7 @@ def test_env_throughput_breakdown_times_every_part_of_a_step():
     assert all(ms > 0 for ms in result["part_ms_median"].values())
     assert result["step_ms_median"] > max(result["part_ms_median"].values())
     assert result["read_tactile_warm_ms_median"] > 0
-    assert result["solve_ik_warm_ms_median"] > 0 and result["solve_ik_in_step_ms_median"] > 0
+    assert result["solve_ik_warm_ms_median"] > 0
 
 
 def test_cold_numpy_calls_reports_every_call_under_every_condition():

@@ -628,3 +628,139 @@ def test_proprio_kernel_equals_the_numpy_layout(monkeypatch):
         kernel(arrays.site_xpos, arrays.site_xmat, arrays.qpos, u._finger_qadr, u._arm_qadr_array,
                np.empty(16, np.float32), u._tcp)
     env.close()
+
+
+# ------------------------------------------------------------ MuJoCo calls from C
+
+needs_mujoco_calls = pytest.mark.skipif(numerics.mujoco_calls() is None,
+                                        reason="kernels not compiled with MuJoCo's headers, or another MuJoCo")
+
+
+def _stepped_pair(task: str, seed: int):
+    """Two copies of one env at the same state: the first steps with MuJoCo's calls from C, the second from
+    Python."""
+    from_c = gym.make(task, camera=False).unwrapped
+    from_c.reset(seed=seed)
+    from_python = gym.make(task, camera=False).unwrapped
+    from_python.reset(seed=seed)
+    assert from_c.mujoco_calls_from_c
+    from_python.mujoco_calls_from_c = False
+    return from_c, from_python
+
+
+@needs_mujoco_calls
+@pytest.mark.parametrize("task", ["VTWAM/WipeVase-v0", "VTWAM/SwipeCard-v0"])
+def test_steps_with_mujoco_calls_from_c_equal_those_from_python(task):
+    """The compiled action → ctrl and physics substeps give the Python path's numbers bit for bit: state,
+    controller, observation and reward, over actions beyond [-1, 1], in float32 and float64, and the expert's."""
+    from_c, from_python = _stepped_pair(task, seed=4)
+    expert = vtwam_gym.make_expert(from_c)
+    rng = np.random.default_rng(0)
+    obs = from_c._last_obs
+    for step in range(60):
+        if step % 3 == 0:
+            action = np.asarray(expert(obs), dtype=np.float32)
+        else:
+            action = rng.uniform(-1.6, 1.6, 7).astype(np.float32 if step % 2 else np.float64)
+        obs, reward, *_ = from_c.step(action)
+        obs_py, reward_py, *_ = from_python.step(action)
+        assert reward == reward_py
+        for key in obs:
+            np.testing.assert_array_equal(obs[key], obs_py[key])
+        for name in ("qpos", "qvel", "ctrl", "act"):
+            np.testing.assert_array_equal(getattr(from_c.data, name), getattr(from_python.data, name))
+        for name in ("target_pos", "target_mat", "q_target"):
+            np.testing.assert_array_equal(getattr(from_c.controller, name), getattr(from_python.controller, name))
+        np.testing.assert_array_equal(from_c.controller._kin.qpos, from_python.controller._kin.qpos)
+        assert not from_c.model.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_SENSOR  # the flag is restored
+
+
+@needs_mujoco_calls
+def test_a_bad_action_changes_nothing_on_the_compiled_path(wipe_vase):
+    u = wipe_vase.unwrapped
+    assert u.mujoco_calls_from_c
+    ctrl, target = u.data.ctrl.copy(), u.controller.target_pos.copy()
+    for bad in (np.array([0, 0, np.nan, 0, 0, 0, 1], np.float32), np.array([0, np.inf, 0, 0, 0, 0, 1.0])):
+        with pytest.raises(ValueError, match="finite"):
+            u.step(bad)
+        np.testing.assert_array_equal(u.data.ctrl, ctrl)
+        np.testing.assert_array_equal(u.controller.target_pos, target)
+    with pytest.raises(ValueError, match="shape"):
+        u.step(np.zeros(6, np.float32))
+    u.step(np.zeros(7, np.int64))  # (another dtype takes the Python path: the same numbers)
+
+
+@needs_mujoco_calls
+def test_instability_is_detected_alike_from_c_and_from_python():
+    for from_c_path in (True, False):
+        env = gym.make("VTWAM/WipeVase-v0", camera=False).unwrapped
+        env.reset(seed=0)
+        env.mujoco_calls_from_c = from_c_path
+        env.data.qvel[:] = 1e12  # diverges within the step
+        _, _, _, truncated, info = env.step(np.zeros(7, np.float32))
+        assert truncated and info["physics_unstable"], from_c_path
+
+
+@needs_mujoco_calls
+def test_a_mujoco_error_in_the_compiled_step_raises_fatal_error_and_leaves_mujoco_usable():
+    """An out-of-memory error inside MuJoCo (a scene whose arena is far too small for its contacts) is
+    raised as mujoco.FatalError, as the bindings raise it, and the sensor flag is restored."""
+    boxes = "".join(f'<body pos="0 0 {0.05 + 0.1 * i}"><freejoint/><geom type="box" size=".05 .05 .05"/></body>'
+                    for i in range(20))
+    model = mujoco.MjModel.from_xml_string(
+        f'<mujoco><size memory="16K"/><worldbody><geom type="plane" size="1 1 .1"/>{boxes}</worldbody></mujoco>')
+    data = mujoco.MjData(model)
+    with pytest.raises(mujoco.FatalError) as from_python:
+        for _ in range(200):
+            mujoco.mj_step(model, data)
+    data = mujoco.MjData(model)
+    with pytest.raises(mujoco.FatalError) as from_c:
+        for _ in range(200):
+            numerics.KERNELS.simulate(model, data, 2)
+    assert str(from_c.value) == str(from_python.value)
+    assert not model.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_SENSOR
+    ball = mujoco.MjModel.from_xml_string('<mujoco><worldbody><body><freejoint/><geom size=".1"/></body></worldbody>'
+                                          '</mujoco>')
+    ball_data = mujoco.MjData(ball)
+    assert numerics.KERNELS.simulate(ball, ball_data, 3) and ball_data.time > 0  # both work on afterwards
+    mujoco.mj_step(ball, ball_data)
+
+
+@needs_mujoco_calls
+def test_mujoco_calling_kernels_refuse_bad_arguments(wipe_vase):
+    u = wipe_vase.unwrapped
+    kernels, c = numerics.KERNELS, u.controller
+    with pytest.raises(TypeError, match="MjModel"):
+        kernels.simulate(u.data, u.data, 17)
+    with pytest.raises(TypeError, match="MjData"):
+        kernels.simulate(u.model, u.model, 17)
+    with pytest.raises(ValueError, match="at least 1"):
+        kernels.simulate(u.model, u.data, 0)
+
+    def command(**changes):
+        args = dict(action=np.zeros(7, np.float32), measured=u.data.site_xpos[u._tcp], qadr=c._qadr_array,
+                    dof=c._dofadr, pos=c.target_pos, mat=c.target_mat, q=c.q_target, rest=c.rest_qpos,
+                    low=c._qlow, high=c._qhigh, wlow=c._workspace_low, whigh=c._workspace_high,
+                    pose=c._action_pose_params, ik=c._ik_params, jac=c._jac, pos_out=np.empty(3),
+                    mat_out=np.empty((3, 3)), q_out=np.empty(7), ctrl=u.data.ctrl, site=c._site_id,
+                    iterations=1, stroke=u._gripper_stroke)
+        args.update(changes)
+        return kernels.arm_command(u.model, c._kin, *args.values())
+
+    assert command() is True
+    with pytest.raises(ValueError, match="7 float32 or float64"):
+        command(action=np.zeros(6))
+    with pytest.raises(ValueError, match="jacobian must hold"):
+        command(jac=np.zeros((6, 3)))
+    with pytest.raises(ValueError, match="dof_index"):
+        command(dof=c._dofadr + u.model.nv)
+    with pytest.raises(ValueError, match="qpos_address"):
+        command(qadr=c._qadr_array + u.model.nq)
+    with pytest.raises(ValueError, match="ctrl must hold"):
+        command(ctrl=np.zeros(8))
+    with pytest.raises(ValueError, match="site"):
+        command(site=u.model.nsite)
+    with pytest.raises(ValueError, match="q_out must be a C-contiguous writable"):
+        command(q_out=np.empty(14)[::2])
+    with pytest.raises(TypeError, match="MjData"):
+        kernels.arm_command(u.model, u.model, *([None] * 22))

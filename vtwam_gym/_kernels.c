@@ -683,27 +683,15 @@ static int cholesky_solve(double *a, double *b, int n) {
  * workspace box; the rotation turns by the world-frame axis-angle vector delta_rot [rad] unless its angle is
  * below min_rotation (Rodrigues: R = I + sin(a) K + (1 - cos(a)) K^2, target_mat = R target_mat).
  */
-static PyObject *command_pose(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
-    (void)self;
-    enum { POS, MAT, DPOS, DROT, MEASURED, LOW, HIGH, PARAMS, NBUF };
-    static const char *names[NBUF] = {"target_pos", "target_mat", "delta_pos", "delta_rot", "measured_pos",
-                                      "workspace_low", "workspace_high", "params"};
-    static const Py_ssize_t sizes[NBUF] = {3, 9, 3, 3, 3, 3, 3, 4};
-    if (expect_arguments("command_pose", nargs, NBUF)) return NULL;
-    Buffer b[NBUF];
-    memset(b, 0, sizeof(b));
-    PyObject *result = NULL;
-    for (int i = 0; i < NBUF; i++) {
-        if (get_buffer(args[i], &b[i], KIND_F64, i <= MAT, sizes[i], names[i])) goto done;
-    }
-    double *pos = b[POS].view.buf, *mat = b[MAT].view.buf;
-    const double *measured = b[MEASURED].view.buf;
-    const double *low = b[LOW].view.buf, *high = b[HIGH].view.buf, *params = b[PARAMS].view.buf;
+/* The pose update of command_pose (see there): pos (3,) and mat (3x3) in place; delta_pos and delta_rot are
+ * multiplied by params[2] and params[3] first. */
+static void move_pose(double *pos, double *mat, const double *delta_pos_in, const double *delta_rot_in,
+                      const double *measured, const double *low, const double *high, const double *params) {
     const double max_lead = params[0], min_rotation = params[1];
     double delta_pos[3], delta_rot[3];
     for (int i = 0; i < 3; i++) {
-        delta_pos[i] = ((const double *)b[DPOS].view.buf)[i] * params[2];
-        delta_rot[i] = ((const double *)b[DROT].view.buf)[i] * params[3];
+        delta_pos[i] = delta_pos_in[i] * params[2];
+        delta_rot[i] = delta_rot_in[i] * params[3];
     }
     double moved[3], lead[3];
     for (int i = 0; i < 3; i++) moved[i] = pos[i] + delta_pos[i], lead[i] = moved[i] - measured[i];
@@ -729,6 +717,23 @@ static PyObject *command_pose(PyObject *self, PyObject *const *args, Py_ssize_t 
         }
         memcpy(mat, turned, sizeof(turned));
     }
+}
+
+static PyObject *command_pose(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    enum { POS, MAT, DPOS, DROT, MEASURED, LOW, HIGH, PARAMS, NBUF };
+    static const char *names[NBUF] = {"target_pos", "target_mat", "delta_pos", "delta_rot", "measured_pos",
+                                      "workspace_low", "workspace_high", "params"};
+    static const Py_ssize_t sizes[NBUF] = {3, 9, 3, 3, 3, 3, 3, 4};
+    if (expect_arguments("command_pose", nargs, NBUF)) return NULL;
+    Buffer b[NBUF];
+    memset(b, 0, sizeof(b));
+    PyObject *result = NULL;
+    for (int i = 0; i < NBUF; i++) {
+        if (get_buffer(args[i], &b[i], KIND_F64, i <= MAT, sizes[i], names[i])) goto done;
+    }
+    move_pose(b[POS].view.buf, b[MAT].view.buf, b[DPOS].view.buf, b[DROT].view.buf, b[MEASURED].view.buf,
+              b[LOW].view.buf, b[HIGH].view.buf, b[PARAMS].view.buf);
     result = Py_None;
     Py_INCREF(result);
 done:
@@ -738,6 +743,47 @@ done:
 
 #define IK_TASK 6
 #define IK_MAX_JOINTS 16
+
+/* One IK iteration of ik_step (see there) into q_out; 0, or -1 with a ValueError set if the damped normal
+ * matrix is not positive definite.  A NaN pose or joint vector gives NaN targets (as the numpy solve). */
+static int ik_iteration(const double *jacobian, Py_ssize_t nv, const long long *dof, int joints,
+                        const double *target_pos, const double *current_pos, const double *target_mat,
+                        const double *current_mat, const double *q, const double *rest, const double *low,
+                        const double *high, const double *params, double *q_out) {
+    const double damping_squared = params[0], gain = params[1];
+    double jac[IK_TASK][IK_MAX_JOINTS], normal[IK_TASK * IK_TASK], rhs[IK_TASK], posture[IK_MAX_JOINTS];
+    for (int r = 0; r < IK_TASK; r++) {
+        for (int c = 0; c < joints; c++) jac[r][c] = jacobian[r * nv + dof[c]];
+    }
+    for (int i = 0; i < 3; i++) rhs[i] = target_pos[i] - current_pos[i];
+    rotation_error(target_mat, current_mat, rhs + 3);
+    for (int c = 0; c < joints; c++) posture[c] = gain * (rest[c] - q[c]);
+    for (int r = 0; r < IK_TASK; r++) {
+        double projected = 0.0;
+        for (int c = 0; c < joints; c++) projected += jac[r][c] * posture[c];
+        rhs[r] -= projected;
+        for (int s = 0; s <= r; s++) {
+            double dot = 0.0;
+            for (int c = 0; c < joints; c++) dot += jac[r][c] * jac[s][c];
+            normal[r * IK_TASK + s] = normal[s * IK_TASK + r] = dot + (r == s ? damping_squared : 0.0);
+        }
+    }
+    const int solved = cholesky_solve(normal, rhs, IK_TASK);
+    if (solved == -2) {
+        for (int c = 0; c < joints; c++) q_out[c] = NAN;
+        return 0;
+    }
+    if (solved != 0) {
+        PyErr_SetString(PyExc_ValueError, "J J^T + damping^2 I is not positive definite (damping must be > 0)");
+        return -1;
+    }
+    for (int c = 0; c < joints; c++) {
+        double step = posture[c];
+        for (int r = 0; r < IK_TASK; r++) step += jac[r][c] * rhs[r];
+        q_out[c] = min_nan(max_nan(q[c] + step, low[c]), high[c]);
+    }
+    return 0;
+}
 
 /* One damped-least-squares IK iteration; see CartesianController.solve_ik (numpy) for the same step.
  *
@@ -783,45 +829,11 @@ static PyObject *ik_step(PyObject *self, PyObject *const *args, Py_ssize_t nargs
         || indices_within(&b[DOF], nv, names[DOF]))
         goto done;
 
-    const double *jacobian = b[JAC].view.buf, *q = b[Q].view.buf, *rest = b[REST].view.buf;
-    const double *low = b[LOW].view.buf, *high = b[HIGH].view.buf, *params = b[PARAMS].view.buf;
-    const double *target_pos = b[TPOS].view.buf, *current_pos = b[CPOS].view.buf;
-    const long long *dof = b[DOF].view.buf;
-    double *q_out = b[QOUT].view.buf;
-    const double damping_squared = params[0], gain = params[1];
-    double jac[IK_TASK][IK_MAX_JOINTS], normal[IK_TASK * IK_TASK], rhs[IK_TASK], posture[IK_MAX_JOINTS];
-    for (int r = 0; r < IK_TASK; r++) {
-        for (Py_ssize_t c = 0; c < joints; c++) jac[r][c] = jacobian[r * nv + dof[c]];
-    }
-    for (int i = 0; i < 3; i++) rhs[i] = target_pos[i] - current_pos[i];
-    rotation_error(b[TMAT].view.buf, b[CMAT].view.buf, rhs + 3);
-    for (Py_ssize_t c = 0; c < joints; c++) posture[c] = gain * (rest[c] - q[c]);
-    for (int r = 0; r < IK_TASK; r++) {
-        double projected = 0.0;
-        for (Py_ssize_t c = 0; c < joints; c++) projected += jac[r][c] * posture[c];
-        rhs[r] -= projected;
-        for (int s = 0; s <= r; s++) {
-            double dot = 0.0;
-            for (Py_ssize_t c = 0; c < joints; c++) dot += jac[r][c] * jac[s][c];
-            normal[r * IK_TASK + s] = normal[s * IK_TASK + r] = dot + (r == s ? damping_squared : 0.0);
-        }
-    }
-    const int solved = cholesky_solve(normal, rhs, IK_TASK);
-    if (solved == -2) {  /* a NaN pose or joint vector: NaN targets, as the numpy solve gives */
-        for (Py_ssize_t c = 0; c < joints; c++) q_out[c] = NAN;
-        result = Py_None;
-        Py_INCREF(result);
-        goto done;
-    }
-    if (solved != 0) {
-        PyErr_SetString(PyExc_ValueError, "J J^T + damping^2 I is not positive definite (damping must be > 0)");
-        goto done;
-    }
-    for (Py_ssize_t c = 0; c < joints; c++) {
-        double step = posture[c];
-        for (int r = 0; r < IK_TASK; r++) step += jac[r][c] * rhs[r];
-        q_out[c] = min_nan(max_nan(q[c] + step, low[c]), high[c]);
-    }
+    const int solved = ik_iteration(b[JAC].view.buf, nv, b[DOF].view.buf, (int)joints, b[TPOS].view.buf,
+                                    b[CPOS].view.buf, b[TMAT].view.buf, b[CMAT].view.buf, b[Q].view.buf,
+                                    b[REST].view.buf, b[LOW].view.buf, b[HIGH].view.buf, b[PARAMS].view.buf,
+                                    b[QOUT].view.buf);
+    if (solved != 0) goto done;
     result = Py_None;
     Py_INCREF(result);
 done:
@@ -1069,6 +1081,284 @@ done:
     return result;
 }
 
+/* ------------------------------------------------- MuJoCo calls from C */
+
+#ifdef VTWAM_MUJOCO_HEADERS
+/* The control step's MuJoCo calls (the IK's kinematics, the physics substeps) made from C, without a Python call
+ * and its argument conversion for each.  Compiled where MuJoCo's headers were found at build time (setup.py);
+ * the functions are those of the libmujoco that the mujoco package loaded, bound at run time (bind_mujoco, from
+ * vtwam_gym.numerics), and used only where that library is the version of the headers, so the struct layouts
+ * agree.  MuJoCo's errors are caught as its Python bindings catch them: a thread-local log handler jumps back
+ * out of MuJoCo on an error, which is raised as mujoco.FatalError; warnings go on to the global handler. */
+#include <mujoco/mujoco.h>
+#include <setjmp.h>
+
+typedef void (*mj_model_data_fn)(const mjModel *, mjData *);
+typedef void (*mj_jac_site_fn)(const mjModel *, const mjData *, mjtNum *, mjtNum *, int);
+typedef mjfLogHandler (*mj_set_handler_fn)(mjfLogHandler);
+typedef mjfLogHandler (*mj_get_handler_fn)(void);
+
+static struct {
+    mj_model_data_fn step, kinematics, com_pos;
+    mj_jac_site_fn jac_site;
+    mj_set_handler_fn set_thread_handler;
+    mj_get_handler_fn global_handler;
+    PyObject *model_type, *data_type, *fatal_error;  /* mujoco.MjModel, mujoco.MjData, mujoco.FatalError */
+} mujoco_api;
+
+static _Thread_local jmp_buf mujoco_error_jump;
+static _Thread_local char mujoco_error_message[1024];
+
+static void on_mujoco_log(const mjLogMessage *message) {
+    if (message->level >= mjLOG_ERROR) {
+        snprintf(mujoco_error_message, sizeof(mujoco_error_message), "%s", message->subject);
+        longjmp(mujoco_error_jump, 1);
+    }
+    const mjfLogHandler global = mujoco_api.global_handler();
+    if (global) global(message);
+}
+
+/* bind_mujoco(mj_step, mj_kinematics, mj_comPos, mj_jacSite, set_thread_log_handler, global_log_handler,
+ *             mj_version (addresses), MjModel, MjData, FatalError) -> bool: whether the library is the
+ * headers' version (else nothing is bound and the MuJoCo-calling kernels refuse to run). */
+static PyObject *bind_mujoco(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (expect_arguments("bind_mujoco", nargs, 10)) return NULL;
+    void *address[7];
+    for (int i = 0; i < 7; i++) {
+        address[i] = PyLong_AsVoidPtr(args[i]);
+        if (!address[i]) {
+            if (!PyErr_Occurred()) PyErr_Format(PyExc_ValueError, "bind_mujoco: function address %d is null", i);
+            return NULL;
+        }
+    }
+    for (int i = 7; i < 10; i++) {
+        if (!PyType_Check(args[i])) {
+            PyErr_Format(PyExc_TypeError, "bind_mujoco: argument %d must be a type", i);
+            return NULL;
+        }
+    }
+    int (*version)(void) = (int (*)(void))address[6];
+    if (version() != mjVERSION_HEADER) Py_RETURN_FALSE;
+    mujoco_api.step = (mj_model_data_fn)address[0];
+    mujoco_api.kinematics = (mj_model_data_fn)address[1];
+    mujoco_api.com_pos = (mj_model_data_fn)address[2];
+    mujoco_api.jac_site = (mj_jac_site_fn)address[3];
+    mujoco_api.set_thread_handler = (mj_set_handler_fn)address[4];
+    mujoco_api.global_handler = (mj_get_handler_fn)address[5];
+    PyObject *types[3] = {args[7], args[8], args[9]};
+    PyObject **slots[3] = {&mujoco_api.model_type, &mujoco_api.data_type, &mujoco_api.fatal_error};
+    for (int i = 0; i < 3; i++) {
+        Py_INCREF(types[i]);
+        Py_XSETREF(*slots[i], types[i]);
+    }
+    Py_RETURN_TRUE;
+}
+
+/* The mjModel or mjData behind a mujoco.MjModel or mujoco.MjData (its `_address`), or NULL with an error set. */
+static void *mujoco_struct(PyObject *obj, PyObject *type, const char *name) {
+    if (!mujoco_api.step) {
+        PyErr_SetString(PyExc_RuntimeError, "the MuJoCo-calling kernels are not bound (vtwam_gym.numerics)");
+        return NULL;
+    }
+    const int is_instance = PyObject_IsInstance(obj, type);
+    if (is_instance <= 0) {
+        if (is_instance == 0) PyErr_Format(PyExc_TypeError, "%s must be a %s", name, ((PyTypeObject *)type)->tp_name);
+        return NULL;
+    }
+    PyObject *address = PyObject_GetAttrString(obj, "_address");
+    if (!address) return NULL;
+    void *pointer = PyLong_AsVoidPtr(address);
+    Py_DECREF(address);
+    if (!pointer && !PyErr_Occurred()) PyErr_Format(PyExc_ValueError, "%s has a null address", name);
+    return pointer;
+}
+
+/* Raise MuJoCo's error, caught by on_mujoco_log, as mujoco.FatalError. */
+static void raise_mujoco_error(void) {
+    PyErr_SetString(mujoco_api.fatal_error, mujoco_error_message);
+}
+
+/* Whether every value is finite (none NaN or infinite). */
+static int finite_values(const mjtNum *values, int n) {
+    int finite = 1;
+    for (int i = 0; i < n; i++) finite &= isfinite(values[i]) != 0;
+    return finite;
+}
+
+static int divergence_warnings(const mjData *d) {
+    return d->warning[mjWARN_BADQPOS].number + d->warning[mjWARN_BADQVEL].number
+           + d->warning[mjWARN_BADQACC].number;
+}
+
+/* simulate(model, data, substeps) -> bool stable
+ *
+ * One control step's physics, as VTWAMEnv._simulate: substeps - 1 calls of mj_step with MuJoCo's sensors off
+ * (mjDSBL_SENSOR set), then one with them on (the flag cleared); stable is False if MuJoCo's divergence warnings
+ * (bad qpos, qvel or qacc) grew or qpos or qvel holds a NaN or infinity afterwards.  The GIL is released while
+ * MuJoCo steps, as the bindings' mj_step releases it. */
+static PyObject *simulate(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (expect_arguments("simulate", nargs, 3)) return NULL;
+    const mjModel *m = mujoco_struct(args[0], mujoco_api.model_type, "model");
+    if (!m) return NULL;
+    mjData *d = mujoco_struct(args[1], mujoco_api.data_type, "data");
+    if (!d) return NULL;
+    const long substeps = PyLong_AsLong(args[2]);
+    if (substeps == -1 && PyErr_Occurred()) return NULL;
+    if (substeps < 1) {
+        PyErr_Format(PyExc_ValueError, "substeps must be at least 1, got %ld", substeps);
+        return NULL;
+    }
+    mjModel *model = (mjModel *)m;  /* (the option flags are the model's, as the Python path sets them) */
+    const int warnings_before = divergence_warnings(d);
+    volatile int failed = 0;
+    Py_BEGIN_ALLOW_THREADS
+    const mjfLogHandler previous = mujoco_api.set_thread_handler(on_mujoco_log);
+    if (setjmp(mujoco_error_jump) == 0) {
+        model->opt.disableflags |= mjDSBL_SENSOR;
+        for (long i = 0; i < substeps - 1; i++) mujoco_api.step(m, d);
+        model->opt.disableflags &= ~mjDSBL_SENSOR;
+        mujoco_api.step(m, d);
+    } else {
+        model->opt.disableflags &= ~mjDSBL_SENSOR;
+        failed = 1;
+    }
+    mujoco_api.set_thread_handler(previous);
+    Py_END_ALLOW_THREADS
+    if (failed) {
+        raise_mujoco_error();
+        return NULL;
+    }
+    const int stable = divergence_warnings(d) <= warnings_before && finite_values(d->qpos, m->nq)
+                       && finite_values(d->qvel, m->nv);
+    return PyBool_FromLong(stable);
+}
+
+/* arm_command(model, kin_data, action (7,) float32|float64, measured_pos (3,), qpos_address (n,), dof_index (n,),
+ *             target_pos (3,), target_mat (3, 3), q (n,), rest_q (n,), q_low (n,), q_high (n,),
+ *             workspace_low (3,), workspace_high (3,), pose_params (4,), ik_params (2,), jacobian (6, nv),
+ *             target_pos_out (3,), target_mat_out (3, 3), q_out (n,), ctrl (>= n + 2,),
+ *             site, iterations, gripper_stroke) -> bool
+ *
+ * A whole action of the environment in one call, the same numbers as VTWAMEnv._validate_action and
+ * _apply_action: False (nothing written) if an entry of the action is NaN or infinite; else the action clipped
+ * to [-1, 1] moves the commanded TCP pose (command_pose, with pose_params scaling it by the per-step limits)
+ * into target_pos_out and target_mat_out, `iterations` IK iterations from q (each: the arm's joints into
+ * kin_data's qpos, mj_kinematics, mj_comPos and mj_jacSite on kin_data, then ik_step) give q_out, and ctrl
+ * receives q_out followed by the two fingers' target (1 - g) / 2 x gripper_stroke / 2 [m] (g: the clipped
+ * action's last entry).  kin_data is the controller's private MjData; ctrl is the simulation's. */
+static PyObject *arm_command(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    enum { ACTION, MEASURED, QADR, DOF, TPOS, TMAT, Q, REST, QLOW, QHIGH, WLOW, WHIGH, POSE_PARAMS, IK_PARAMS,
+           JAC, TPOS_OUT, TMAT_OUT, Q_OUT, CTRL, NBUF };
+    static const char *names[NBUF] = {"action", "measured_pos", "qpos_address", "dof_index", "target_pos",
+                                      "target_mat", "q", "rest_q", "q_low", "q_high", "workspace_low",
+                                      "workspace_high", "pose_params", "ik_params", "jacobian", "target_pos_out",
+                                      "target_mat_out", "q_out", "ctrl"};
+    if (expect_arguments("arm_command", nargs, NBUF + 5)) return NULL;
+    const mjModel *m = mujoco_struct(args[0], mujoco_api.model_type, "model");
+    if (!m) return NULL;
+    mjData *kin = mujoco_struct(args[1], mujoco_api.data_type, "kin_data");
+    if (!kin) return NULL;
+    PyObject *const *arrays = args + 2;
+    const long site = PyLong_AsLong(arrays[NBUF]), iterations = PyLong_AsLong(arrays[NBUF + 1]);
+    double gripper_stroke;
+    if ((site == -1 || iterations == -1) && PyErr_Occurred()) return NULL;
+    if (double_argument(arrays[NBUF + 2], &gripper_stroke)) return NULL;
+    if (site < 0 || site >= m->nsite || iterations < 1) {
+        PyErr_Format(PyExc_ValueError, "site %ld must be a site of the model and iterations (%ld) at least 1", site,
+                     iterations);
+        return NULL;
+    }
+    Buffer b[NBUF];
+    memset(b, 0, sizeof(b));
+    PyObject *result = NULL;
+    volatile int failed = 0;
+    if (PyObject_GetBuffer(arrays[ACTION], &b[ACTION].view, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) != 0) {
+        PyErr_SetString(PyExc_ValueError, "action must be a C-contiguous float32 or float64 array");
+        goto done;
+    }
+    b[ACTION].held = 1;
+    const int single = format_is(&b[ACTION].view, KIND_F32);
+    if ((!single && !format_is(&b[ACTION].view, KIND_F64)) || count_of(&b[ACTION]) != 7) {
+        PyErr_SetString(PyExc_ValueError, "action must hold 7 float32 or float64 values");
+        goto done;
+    }
+    if (get_buffer(arrays[QADR], &b[QADR], KIND_I64, 0, -1, names[QADR])) goto done;
+    const Py_ssize_t joints = count_of(&b[QADR]);
+    if (joints < 1 || joints > IK_MAX_JOINTS) {
+        PyErr_Format(PyExc_ValueError, "qpos_address must hold 1 to %d joints, got %zd", IK_MAX_JOINTS, joints);
+        goto done;
+    }
+    /* sizes: 0 for one value per joint, -2 for the Jacobian's 6 x nv, -1 for any */
+    static const Py_ssize_t sizes[NBUF] = {7, 3, -1, 0, 3, 9, 0, 0, 0, 0, 3, 3, 4, 2, -2, 3, 9, 0, -1};
+    for (int i = MEASURED; i < NBUF; i++) {
+        if (i == QADR) continue;
+        const Py_ssize_t size = sizes[i] == 0 ? joints : sizes[i] == -2 ? 6 * (Py_ssize_t)m->nv : sizes[i];
+        if (get_buffer(arrays[i], &b[i], i == DOF ? KIND_I64 : KIND_F64, i >= JAC, size, names[i])) goto done;
+    }
+    if (count_of(&b[CTRL]) < joints + 2) {
+        PyErr_Format(PyExc_ValueError, "ctrl must hold at least %zd values", joints + 2);
+        goto done;
+    }
+    if (indices_within(&b[QADR], m->nq, names[QADR]) || indices_within(&b[DOF], m->nv, names[DOF])) goto done;
+
+    double action[7];
+    int finite = 1;
+    for (int i = 0; i < 7; i++) {
+        const double value = single ? (double)((const float *)b[ACTION].view.buf)[i]
+                                    : ((const double *)b[ACTION].view.buf)[i];
+        finite &= isfinite(value) != 0;
+        const double raised = value < -1.0 ? -1.0 : value;  /* as finite_clipped */
+        action[i] = raised > 1.0 ? 1.0 : raised;
+    }
+    if (!finite) {
+        result = Py_False;
+        Py_INCREF(result);
+        goto done;
+    }
+    double *pos = b[TPOS_OUT].view.buf, *mat = b[TMAT_OUT].view.buf, *q_out = b[Q_OUT].view.buf;
+    memcpy(pos, b[TPOS].view.buf, 3 * sizeof(double));
+    memcpy(mat, b[TMAT].view.buf, 9 * sizeof(double));
+    move_pose(pos, mat, action, action + 3, b[MEASURED].view.buf, b[WLOW].view.buf, b[WHIGH].view.buf,
+              b[POSE_PARAMS].view.buf);
+    const long long *qadr = b[QADR].view.buf, *dof = b[DOF].view.buf;
+    double *jacobian = b[JAC].view.buf, q[IK_MAX_JOINTS];
+    memcpy(q, b[Q].view.buf, joints * sizeof(double));
+    const mjfLogHandler previous = mujoco_api.set_thread_handler(on_mujoco_log);
+    if (setjmp(mujoco_error_jump) == 0) {
+        for (long it = 0; it < iterations && !failed; it++) {
+            for (Py_ssize_t j = 0; j < joints; j++) kin->qpos[qadr[j]] = q[j];
+            mujoco_api.kinematics(m, kin);
+            mujoco_api.com_pos(m, kin);  /* the Jacobian needs cdof */
+            mujoco_api.jac_site(m, kin, jacobian, jacobian + 3 * m->nv, (int)site);
+            if (ik_iteration(jacobian, m->nv, dof, (int)joints, pos, kin->site_xpos + 3 * site, mat,
+                             kin->site_xmat + 9 * site, q, b[REST].view.buf, b[QLOW].view.buf, b[QHIGH].view.buf,
+                             b[IK_PARAMS].view.buf, q_out))
+                failed = 1;
+            memcpy(q, q_out, joints * sizeof(double));
+        }
+    } else {
+        failed = 2;
+    }
+    mujoco_api.set_thread_handler(previous);
+    if (failed) {
+        if (failed == 2) raise_mujoco_error();
+        goto done;
+    }
+    double *ctrl = b[CTRL].view.buf;
+    memcpy(ctrl, q_out, joints * sizeof(double));
+    const double finger = (1.0 - action[6]) / 2.0 * gripper_stroke / 2.0;
+    ctrl[joints] = ctrl[joints + 1] = finger;
+    result = Py_True;
+    Py_INCREF(result);
+done:
+    release_all(b, NBUF);
+    return result;
+}
+#endif  /* VTWAM_MUJOCO_HEADERS */
+
 /* ------------------------------------------------------------------ module */
 
 static PyMethodDef methods[] = {
@@ -1090,6 +1380,14 @@ static PyMethodDef methods[] = {
      "The proprioception vector (see vtwam_gym.env.VTWAMEnv.proprio)."},
     {"ik_step", (PyCFunction)(void (*)(void))ik_step, METH_FASTCALL,
      "One damped-least-squares IK iteration (see vtwam_gym.control.CartesianController.solve_ik)."},
+#ifdef VTWAM_MUJOCO_HEADERS
+    {"bind_mujoco", (PyCFunction)(void (*)(void))bind_mujoco, METH_FASTCALL,
+     "Bind the MuJoCo functions the MuJoCo-calling kernels use (see vtwam_gym.numerics.mujoco_calls)."},
+    {"simulate", (PyCFunction)(void (*)(void))simulate, METH_FASTCALL,
+     "One control step's physics substeps (see vtwam_gym.env.VTWAMEnv._simulate)."},
+    {"arm_command", (PyCFunction)(void (*)(void))arm_command, METH_FASTCALL,
+     "An action into the actuators' targets (see vtwam_gym.control.CartesianController.command_action_native)."},
+#endif
     {NULL, NULL, 0, NULL},
 };
 

@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 
-from vtwam_gym.numerics import KERNELS, ArrayViews, as_basic_index, clip
+from vtwam_gym.numerics import KERNELS, ArrayViews, as_basic_index, clip, mujoco_calls
 from vtwam_gym.robot import JOINT_NAMES
 
 try:
@@ -36,6 +36,11 @@ try:
         return _umath_linalg.inv(matrix, signature="d->d")
 except ImportError:  # a numpy without the private module: the public function computes the same
     _inverse = np.linalg.inv
+
+
+# Bound when this module is imported (after mujoco), so that a controller unpickled in another process finds the
+# kernels bound there too.
+_MUJOCO_CALLS = mujoco_calls()
 
 
 @dataclass(frozen=True)
@@ -87,6 +92,10 @@ class CartesianController:
         self._kin_arrays = ArrayViews(self._kin, ("qpos", "site_xpos", "site_xmat"))
         self._site_id = self.model.site(self.site).id
         self._qadr = as_basic_index([self.model.joint(n).qposadr[0] for n in JOINT_NAMES])
+        self._qadr_array = np.array([self.model.joint(n).qposadr[0] for n in JOINT_NAMES], dtype=np.int64)
+        # Whether a whole action runs in one compiled call, MuJoCo's kinematics included (else the calls are made
+        # from Python, the same numbers).
+        self.mujoco_calls_from_c = self.native and _MUJOCO_CALLS is not None
         self._dofadr = np.array([self.model.joint(n).dofadr[0] for n in JOINT_NAMES], dtype=np.int64)
         self._qlow = np.array([self.model.joint(n).range[0] for n in JOINT_NAMES])
         self._qhigh = np.array([self.model.joint(n).range[1] for n in JOINT_NAMES])
@@ -180,6 +189,28 @@ class CartesianController:
         lim = self.limits
         return self.command_within_limits(action[:3] * lim.max_delta_pos, action[3:6] * lim.max_delta_rot,
                                           measured_pos)
+
+    def command_action_native(self, action: np.ndarray, measured_pos: np.ndarray, ctrl: np.ndarray,
+                              gripper_stroke: float) -> bool:
+        """:meth:`command_action` of a raw action and the environment's gripper target, in one compiled call
+        (``arm_command`` in ``vtwam_gym/_kernels.c``; needs :attr:`mujoco_calls_from_c`).
+
+        ``action`` (7,) float32 or float64, C-contiguous, is clipped to [-1, 1]; its first six entries command the
+        arm, and ``ctrl`` (the simulation's, (nu,)) receives the joint targets (7,) [rad] and then both fingers'
+        target ``(1 − g) / 2 × gripper_stroke / 2`` [m] (``g``: the last entry; VTWAMEnv.gripper_target).  The
+        same numbers as the environment's validation, :meth:`command_action` and its ctrl writes.  Returns False,
+        with nothing changed, if an entry is NaN or infinite."""
+        self._derive_settings()
+        target_pos, target_mat, q_target = np.empty(3), np.empty((3, 3)), np.empty(len(self._qlow))
+        if not KERNELS.arm_command(
+                self.model, self._kin, action, measured_pos, self._qadr_array, self._dofadr, self.target_pos,
+                self.target_mat, self.q_target, self.rest_qpos, self._qlow, self._qhigh, self._workspace_low,
+                self._workspace_high, self._action_pose_params, self._ik_params, self._jac, target_pos,
+                target_mat, q_target, ctrl, self._site_id, self.iterations, gripper_stroke):
+            return False
+        # New arrays each step, as the Python path makes: a caller's copy of the old pose stays as it was.
+        self.target_pos, self.target_mat, self.q_target = target_pos, target_mat, q_target
+        return True
 
     def _command_native(self, delta_pos: np.ndarray, delta_rot: np.ndarray, measured_pos: np.ndarray,
                         pose_params: np.ndarray | None = None) -> np.ndarray:

@@ -152,6 +152,13 @@ class VTWAMEnv(gym.Env):
         self._tool_dofadr = self.model.jnt_dofadr[self.model.body_jntadr[self._tool]]
         self.controller.rest_qpos = _NOMINAL_ARM_GUESS.copy()
         self._home_q = home_joint_positions(self.controller, self.home_tcp_pos, DOWN, _NOMINAL_ARM_GUESS)
+        self._gripper_stroke = float(self._model_arrays.actuator_ctrlrange[7, 1]) * 2  # [m], both fingers
+        # Whether the step's MuJoCo calls are made from C (action → ctrl with the IK's kinematics, and the physics
+        # substeps): where the compiled kernels are bound to MuJoCo and the task keeps the base class's action
+        # mapping.  Else the same calls are made from Python, with the same numbers.
+        base_mapping = type(self).gripper_target is VTWAMEnv.gripper_target and (
+            type(self)._apply_action is VTWAMEnv._apply_action)
+        self.mujoco_calls_from_c = self.controller.mujoco_calls_from_c and base_mapping
         self.xense = XensePads(self.model, ("left", "right"), self.sensor_config)
         self.tactile_reading = XenseReading.zeros(self.sensor_config.rows, self.sensor_config.cols, pads=2)
         self._renderer: FixedCameraRenderer | None = None  # the wrist camera, created at the first frame
@@ -273,10 +280,7 @@ class VTWAMEnv(gym.Env):
         return obs, self._info()
 
     def step(self, action):
-        action = self._validate_action(action)
-        if self._unstable:
-            raise RuntimeError("step() called after the episode ended with physics_unstable; call reset()")
-        self._apply_action(action)
+        self._command(action)
         self._apply_step_disturbances()
         self._simulate()
         self.step_count += 1
@@ -314,6 +318,19 @@ class VTWAMEnv(gym.Env):
                 setattr(self, name, None)
 
     # --------------------------------------------------------------- helpers
+    def _command(self, action) -> None:
+        """Validate ``action`` and set the actuators' targets from it (ValueError for a wrong shape or a NaN/inf
+        entry; RuntimeError after an unstable episode's end)."""
+        if self._unstable:
+            self._validate_action(action)  # (a bad action is reported first, as ever)
+            raise RuntimeError("step() called after the episode ended with physics_unstable; call reset()")
+        if (self.mujoco_calls_from_c and type(action) is np.ndarray and action.shape == (ACTION_DIM,)
+                and action.dtype in _KERNEL_ACTION_DTYPES and action.flags.c_contiguous):
+            if self.controller.command_action_native(action, self.data_arrays.site_xpos[self._tcp],
+                                                     self.data_arrays.ctrl, self._gripper_stroke):
+                return
+        self._apply_action(self._validate_action(action))  # (raises for a NaN or infinite entry)
+
     def _validate_action(self, action) -> np.ndarray:
         """The action as float64 (7,), clipped to [-1, 1]; ValueError for a wrong shape or a NaN/inf entry."""
         arr = np.asarray(action)
@@ -338,11 +355,14 @@ class VTWAMEnv(gym.Env):
 
     def gripper_target(self, command: float) -> float:
         """Per-finger joint target [m] of gripper command ``command`` ∈ [-1, 1] (+1 closed)."""
-        stroke = float(self._model_arrays.actuator_ctrlrange[7, 1]) * 2  # (Python floats: the same numbers)
-        return (1.0 - float(command)) / 2.0 * stroke / 2.0
+        return (1.0 - float(command)) / 2.0 * self._gripper_stroke / 2.0  # (Python floats: the same numbers)
 
     def _simulate(self) -> None:
         model, data, option = self.model, self.data, self._model_arrays.opt
+        if self.mujoco_calls_from_c:  # (the same calls from C: kernel simulate)
+            self._unstable = not KERNELS.simulate(model, data, self.n_substeps)
+            self._contacts_now.clear()
+            return
         bad_before = self._instability_warnings()
         option.disableflags |= _SENSORS_OFF
         mujoco.mj_step(model, data, self.n_substeps - 1)

@@ -27,6 +27,49 @@ def _load_kernels() -> ModuleType | None:
 KERNELS: ModuleType | None = _load_kernels()
 
 
+_MUJOCO_FUNCTIONS = ("mj_step", "mj_kinematics", "mj_comPos", "mj_jacSite", "_mjPRIVATE_setTlsLogHandler",
+                     "_mjPRIVATE_getGlobalLogHandler", "mj_version")
+_mujoco_calls: ModuleType | None | bool = False  # False: not tried yet
+
+
+def mujoco_calls() -> ModuleType | None:
+    """The compiled kernels that call MuJoCo from C (``simulate``, ``arm_command``), bound to the functions of
+    the libmujoco that the mujoco package loaded; None where they cannot be used, and the environment then makes
+    the same calls from Python with the same numbers.
+
+    They are used where the kernels were compiled with MuJoCo's headers (setup.py), the loaded library exports
+    the functions (including the thread-local log handler MuJoCo's own bindings catch errors with) and is the
+    headers' version, so that the struct layouts agree.  Bound once, at the first call (after ``mujoco`` is
+    imported: the environment imports it first, with ``MUJOCO_GL`` set).
+    """
+    global _mujoco_calls
+    if _mujoco_calls is False:
+        _mujoco_calls = _bind_mujoco(KERNELS)
+    return _mujoco_calls
+
+
+def _bind_mujoco(kernels: ModuleType | None) -> ModuleType | None:
+    if kernels is None or not hasattr(kernels, "bind_mujoco"):
+        return None
+    import ctypes
+    import glob
+
+    import mujoco
+
+    package = os.path.dirname(mujoco.__file__)
+    libraries = sorted(glob.glob(os.path.join(package, "libmujoco.so*")))
+    if not libraries or not hasattr(os, "RTLD_NOLOAD"):
+        return None
+    try:  # RTLD_NOLOAD: the library the mujoco package already loaded, never a second copy
+        library = ctypes.CDLL(libraries[0], mode=os.RTLD_NOLOAD | os.RTLD_LAZY)
+        addresses = [ctypes.cast(getattr(library, name), ctypes.c_void_p).value for name in _MUJOCO_FUNCTIONS]
+    except (OSError, AttributeError):
+        return None
+    if not kernels.bind_mujoco(*addresses, mujoco.MjModel, mujoco.MjData, mujoco.FatalError):
+        return None  # another MuJoCo version than the headers the kernels were compiled with
+    return kernels
+
+
 def native_kernels() -> bool:
     """Whether the compiled kernels are in use (else numpy computes the same models, a few times slower)."""
     return KERNELS is not None
