@@ -764,3 +764,40 @@ def test_mujoco_calling_kernels_refuse_bad_arguments(wipe_vase):
         command(q_out=np.empty(14)[::2])
     with pytest.raises(TypeError, match="MjData"):
         kernels.arm_command(u.model, u.model, *([None] * 22))
+
+
+@needs_mujoco_calls
+def test_contact_kernels_read_an_mjdata_in_place_as_its_strided_views():
+    """pair_contacts and taxel_depths given the MjData read its contact structs in place: the same numbers as
+    given data.contact's strided views, and outputs too short for its contacts are refused."""
+    kernels = numerics.KERNELS
+    env = gym.make("VTWAM/SwipeCard-v0", camera=False)
+    u = env.unwrapped
+    obs, _ = env.reset(seed=2)
+    expert = u.make_expert()
+    ind = u.xense.indentation
+    pad = u.model.geom("left_pad").id
+    side = np.zeros(u.model.ngeom, np.int64)
+    side[pad] = 1
+    side[[g for g in range(u.model.ngeom) if u.model.geom_bodyid[g] == u._tool]] = 2
+    geometry = (ind.geom_weld, ind.geom_shape, u.model.geom_size, u.data.geom_xpos, u.data.geom_xmat,
+                ind.plate_geoms, ind._reach, ind._vertex_rows)
+    found = 0
+    for _ in range(60):
+        obs, *_ = env.step(expert(obs))
+        data, contact, n = u.data, u.data.contact, u.data.ncon
+        in_place, viewed = [(np.empty((n, 3)), np.empty(n), np.empty(n)) for _ in range(2)]
+        count = kernels.pair_contacts(data, side, *in_place)
+        assert count == kernels.pair_contacts(contact.geom, contact.efc_address, contact.pos, contact.dist,
+                                              data.efc_force, side, *viewed)
+        for a, b in zip(in_place, viewed, strict=True):
+            assert a[:count].tobytes() == b[:count].tobytes()
+        found += count
+        depth_in_place, depth_viewed = np.empty(ind.shape), np.empty(ind.shape)
+        kernels.taxel_depths(data, *geometry, depth_in_place)
+        kernels.taxel_depths(contact.geom, *geometry, depth_viewed)
+        assert depth_in_place.tobytes() == depth_viewed.tobytes()
+    assert found > 60 and np.count_nonzero(depth_in_place) > 0
+    with pytest.raises(ValueError, match="positions_out must hold"):
+        kernels.pair_contacts(u.data, side, np.empty((n - 1, 3)), np.empty(n - 1), np.empty(n - 1))
+    env.close()

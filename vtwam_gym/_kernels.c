@@ -23,6 +23,7 @@ enum { KIND_F64, KIND_I64, KIND_F32, KIND_I32, KIND_BOOL };
 typedef struct {
     Py_buffer view;
     int held;
+    Py_ssize_t shape[2], strides[2];  /* a view made here (struct_field) points its shape and strides at these */
 } Buffer;
 
 static int format_is(const Py_buffer *view, int kind) {
@@ -127,6 +128,131 @@ static int indices_within(const Buffer *buf, Py_ssize_t limit, const char *name)
 }
 
 /* numpy's minimum/maximum: a NaN operand propagates (a C comparison alone would drop it). */
+#ifdef VTWAM_MUJOCO_HEADERS
+/* The control step's MuJoCo calls (the IK's kinematics, the physics substeps) made from C, without a Python call
+ * and its argument conversion for each.  Compiled where MuJoCo's headers were found at build time (setup.py);
+ * the functions are those of the libmujoco that the mujoco package loaded, bound at run time (bind_mujoco, from
+ * vtwam_gym.numerics), and used only where that library is the version of the headers, so the struct layouts
+ * agree.  MuJoCo's errors are caught as its Python bindings catch them: a thread-local log handler jumps back
+ * out of MuJoCo on an error, which is raised as mujoco.FatalError; warnings go on to the global handler. */
+#include <mujoco/mujoco.h>
+#include <setjmp.h>
+
+typedef void (*mj_model_data_fn)(const mjModel *, mjData *);
+typedef void (*mj_jac_site_fn)(const mjModel *, const mjData *, mjtNum *, mjtNum *, int);
+typedef mjfLogHandler (*mj_set_handler_fn)(mjfLogHandler);
+typedef mjfLogHandler (*mj_get_handler_fn)(void);
+
+static struct {
+    mj_model_data_fn step, kinematics, com_pos;
+    mj_jac_site_fn jac_site;
+    mj_set_handler_fn set_thread_handler;
+    mj_get_handler_fn global_handler;
+    PyObject *model_type, *data_type, *fatal_error;  /* mujoco.MjModel, mujoco.MjData, mujoco.FatalError */
+} mujoco_api;
+
+static _Thread_local jmp_buf mujoco_error_jump;
+static _Thread_local char mujoco_error_message[1024];
+
+static void on_mujoco_log(const mjLogMessage *message) {
+    if (message->level >= mjLOG_ERROR) {
+        snprintf(mujoco_error_message, sizeof(mujoco_error_message), "%s", message->subject);
+        longjmp(mujoco_error_jump, 1);
+    }
+    const mjfLogHandler global = mujoco_api.global_handler();
+    if (global) global(message);
+}
+
+/* bind_mujoco(mj_step, mj_kinematics, mj_comPos, mj_jacSite, set_thread_log_handler, global_log_handler,
+ *             mj_version (addresses), MjModel, MjData, FatalError) -> bool: whether the library is the
+ * headers' version (else nothing is bound and the MuJoCo-calling kernels refuse to run). */
+static PyObject *bind_mujoco(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (expect_arguments("bind_mujoco", nargs, 10)) return NULL;
+    void *address[7];
+    for (int i = 0; i < 7; i++) {
+        address[i] = PyLong_AsVoidPtr(args[i]);
+        if (!address[i]) {
+            if (!PyErr_Occurred()) PyErr_Format(PyExc_ValueError, "bind_mujoco: function address %d is null", i);
+            return NULL;
+        }
+    }
+    for (int i = 7; i < 10; i++) {
+        if (!PyType_Check(args[i])) {
+            PyErr_Format(PyExc_TypeError, "bind_mujoco: argument %d must be a type", i);
+            return NULL;
+        }
+    }
+    int (*version)(void) = (int (*)(void))address[6];
+    if (version() != mjVERSION_HEADER) Py_RETURN_FALSE;
+    mujoco_api.step = (mj_model_data_fn)address[0];
+    mujoco_api.kinematics = (mj_model_data_fn)address[1];
+    mujoco_api.com_pos = (mj_model_data_fn)address[2];
+    mujoco_api.jac_site = (mj_jac_site_fn)address[3];
+    mujoco_api.set_thread_handler = (mj_set_handler_fn)address[4];
+    mujoco_api.global_handler = (mj_get_handler_fn)address[5];
+    PyObject *types[3] = {args[7], args[8], args[9]};
+    PyObject **slots[3] = {&mujoco_api.model_type, &mujoco_api.data_type, &mujoco_api.fatal_error};
+    for (int i = 0; i < 3; i++) {
+        Py_INCREF(types[i]);
+        Py_XSETREF(*slots[i], types[i]);
+    }
+    Py_RETURN_TRUE;
+}
+
+/* The mjModel or mjData behind a mujoco.MjModel or mujoco.MjData (its `_address`), or NULL with an error set. */
+static void *mujoco_struct(PyObject *obj, PyObject *type, const char *name) {
+    if (!mujoco_api.step) {
+        PyErr_SetString(PyExc_RuntimeError, "the MuJoCo-calling kernels are not bound (vtwam_gym.numerics)");
+        return NULL;
+    }
+    const int is_instance = PyObject_IsInstance(obj, type);
+    if (is_instance <= 0) {
+        if (is_instance == 0) PyErr_Format(PyExc_TypeError, "%s must be a %s", name, ((PyTypeObject *)type)->tp_name);
+        return NULL;
+    }
+    PyObject *address = PyObject_GetAttrString(obj, "_address");
+    if (!address) return NULL;
+    void *pointer = PyLong_AsVoidPtr(address);
+    Py_DECREF(address);
+    if (!pointer && !PyErr_Occurred()) PyErr_Format(PyExc_ValueError, "%s has a null address", name);
+    return pointer;
+}
+
+/* The fields of data's contact structs as strided views, where a kernel takes an MjData instead of them
+ * (held = 0: nothing to release): geom (ncon, 2) int32, efc_address (ncon,) int32, pos (ncon, 3) and dist
+ * (ncon,) float64, and efc_force (nefc,) float64. */
+static void struct_field(Buffer *buf, const void *first, Py_ssize_t rows, Py_ssize_t row_stride, Py_ssize_t width,
+                         int kind) {
+    memset(buf, 0, sizeof(*buf));
+    Py_buffer *v = &buf->view;
+    v->buf = (void *)first;
+    v->itemsize = kind == KIND_I32 ? 4 : 8;
+    v->format = kind == KIND_I32 ? "i" : "d";
+    v->readonly = 1;
+    v->ndim = width > 0 ? 2 : 1;
+    buf->shape[0] = rows, buf->shape[1] = width;
+    buf->strides[0] = row_stride, buf->strides[1] = v->itemsize;
+    v->shape = buf->shape;
+    v->strides = buf->strides;
+    v->len = rows * (width > 0 ? width : 1) * v->itemsize;
+}
+
+static void contact_views(const mjData *d, Buffer *geom, Buffer *efc_address, Buffer *pos, Buffer *dist) {
+    const mjContact *c = d->contact;
+    const Py_ssize_t n = d->ncon, stride = sizeof(mjContact);
+    if (geom) struct_field(geom, c->geom, n, stride, 2, KIND_I32);
+    if (efc_address) struct_field(efc_address, &c->efc_address, n, stride, 0, KIND_I32);
+    if (pos) struct_field(pos, c->pos, n, stride, 3, KIND_F64);
+    if (dist) struct_field(dist, &c->dist, n, stride, 0, KIND_F64);
+}
+
+/* Whether obj is a mujoco.MjData (once the MuJoCo calls are bound). */
+static int is_mjdata(PyObject *obj) {
+    return mujoco_api.data_type && PyObject_TypeCheck(obj, (PyTypeObject *)mujoco_api.data_type);
+}
+#endif  /* VTWAM_MUJOCO_HEADERS */
+
 static inline double min_nan(double a, double b) { return (a < b || isnan(a)) ? a : b; }
 static inline double max_nan(double a, double b) { return (a > b || isnan(a)) ? a : b; }
 
@@ -511,7 +637,8 @@ static void penetrate(int shape, const double *restrict size, const double *rest
  * body_weldid of each geom's body), in the order the contacts first name them; where several penetrate, the
  * last one's depth (as the native sensor writes them).  geom_shape: mjtGeom of each geom, or -1 to skip it.
  * plate_reach: at least the largest |vertex| of each plate [m] (to skip geoms out of reach).  contact_geom is
- * mjData.contact.geom as it is (a strided view of the contact structs). */
+ * mjData.contact.geom as it is (a strided view of the contact structs), or, where the MuJoCo calls are bound,
+ * the MjData itself (its contacts read in place). */
 static PyObject *taxel_depths(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
     (void)self;
     enum { CONTACT, WELD, SHAPE, SIZE, XPOS, XMAT, PLATES, REACH, VERTICES, DEPTH, NBUF };
@@ -522,9 +649,15 @@ static PyObject *taxel_depths(PyObject *self, PyObject *const *args, Py_ssize_t 
     memset(b, 0, sizeof(b));
     int *touching = NULL;
     PyObject *result = NULL;
-    if (get_strided(args[CONTACT], &b[CONTACT], KIND_I32, 2, -1, 2, names[CONTACT])
-        || get_buffer(args[WELD], &b[WELD], KIND_I64, 0, -1, names[WELD]))
-        goto done;
+#ifdef VTWAM_MUJOCO_HEADERS
+    if (is_mjdata(args[CONTACT])) {  /* the MjData itself: its contacts' geoms read in place */
+        const mjData *d = mujoco_struct(args[CONTACT], mujoco_api.data_type, "data");
+        if (!d) goto done;
+        contact_views(d, &b[CONTACT], NULL, NULL, NULL);
+    } else
+#endif
+    if (get_strided(args[CONTACT], &b[CONTACT], KIND_I32, 2, -1, 2, names[CONTACT])) goto done;
+    if (get_buffer(args[WELD], &b[WELD], KIND_I64, 0, -1, names[WELD])) goto done;
     const Py_ssize_t ncon = b[CONTACT].view.shape[0], ngeom = count_of(&b[WELD]);
     if (get_buffer(args[SHAPE], &b[SHAPE], KIND_I64, 0, ngeom, names[SHAPE])
         || get_buffer(args[SIZE], &b[SIZE], KIND_F64, 0, 3 * ngeom, names[SIZE])
@@ -928,26 +1061,42 @@ done:
  * The contacts between two geom sets (side[g]: bit 1 set a, bit 2 set b) that are active (efc_address >= 0),
  * in contact order, into the first `count` rows of the outputs: position [m], normal force efc_force[adr]
  * (the first row of an elliptic-cone contact) [N], penetration -dist [m].  The inputs are mjData's contact
- * fields as they are (strided views of the contact structs). */
+ * fields as they are (strided views of the contact structs), or, where the MuJoCo calls are bound, the
+ * MjData itself in their place: pair_contacts(data, side, positions_out, normal_out, penetration_out) reads
+ * them in place. */
 static PyObject *pair_contacts(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
     (void)self;
     enum { GEOM, ADDRESS, POS, DIST, FORCE, SIDE, POS_OUT, NORMAL_OUT, PEN_OUT, NBUF };
     static const char *names[NBUF] = {"geom", "efc_address", "pos", "dist", "efc_force", "side",
                                       "positions_out", "normal_out", "penetration_out"};
-    if (expect_arguments("pair_contacts", nargs, NBUF)) return NULL;
     Buffer b[NBUF];
     memset(b, 0, sizeof(b));
     PyObject *result = NULL;
-    if (get_strided(args[GEOM], &b[GEOM], KIND_I32, 2, -1, 2, names[GEOM])) goto done;
+    PyObject *const *outputs = args + SIDE;  /* side and the three outputs */
+#ifdef VTWAM_MUJOCO_HEADERS
+    if (nargs == NBUF - SIDE + 1 && is_mjdata(args[0])) {  /* (data, side, outputs): its contacts read in place */
+        const mjData *d = mujoco_struct(args[0], mujoco_api.data_type, "data");
+        if (!d) return NULL;
+        contact_views(d, &b[GEOM], &b[ADDRESS], &b[POS], &b[DIST]);
+        struct_field(&b[FORCE], d->efc_force, d->nefc, sizeof(mjtNum), 0, KIND_F64);
+        outputs = args + 1;
+    } else
+#endif
+    {
+        if (expect_arguments("pair_contacts", nargs, NBUF)) return NULL;
+        if (get_strided(args[GEOM], &b[GEOM], KIND_I32, 2, -1, 2, names[GEOM])) goto done;
+        const Py_ssize_t rows = b[GEOM].view.shape[0];
+        if (get_strided(args[ADDRESS], &b[ADDRESS], KIND_I32, 1, rows, 0, names[ADDRESS])
+            || get_strided(args[POS], &b[POS], KIND_F64, 2, rows, 3, names[POS])
+            || get_strided(args[DIST], &b[DIST], KIND_F64, 1, rows, 0, names[DIST])
+            || get_buffer(args[FORCE], &b[FORCE], KIND_F64, 0, -1, names[FORCE]))
+            goto done;
+    }
     const Py_ssize_t n = b[GEOM].view.shape[0];
-    if (get_strided(args[ADDRESS], &b[ADDRESS], KIND_I32, 1, n, 0, names[ADDRESS])
-        || get_strided(args[POS], &b[POS], KIND_F64, 2, n, 3, names[POS])
-        || get_strided(args[DIST], &b[DIST], KIND_F64, 1, n, 0, names[DIST])
-        || get_buffer(args[FORCE], &b[FORCE], KIND_F64, 0, -1, names[FORCE])
-        || get_buffer(args[SIDE], &b[SIDE], KIND_I64, 0, -1, names[SIDE])
-        || get_buffer(args[POS_OUT], &b[POS_OUT], KIND_F64, 1, 3 * n, names[POS_OUT])
-        || get_buffer(args[NORMAL_OUT], &b[NORMAL_OUT], KIND_F64, 1, n, names[NORMAL_OUT])
-        || get_buffer(args[PEN_OUT], &b[PEN_OUT], KIND_F64, 1, n, names[PEN_OUT]))
+    if (get_buffer(outputs[0], &b[SIDE], KIND_I64, 0, -1, names[SIDE])
+        || get_buffer(outputs[1], &b[POS_OUT], KIND_F64, 1, 3 * n, names[POS_OUT])
+        || get_buffer(outputs[2], &b[NORMAL_OUT], KIND_F64, 1, n, names[NORMAL_OUT])
+        || get_buffer(outputs[3], &b[PEN_OUT], KIND_F64, 1, n, names[PEN_OUT]))
         goto done;
     const Py_ssize_t ngeom = count_of(&b[SIDE]), nefc = count_of(&b[FORCE]);
     const long long *side = b[SIDE].view.buf;
@@ -1084,96 +1233,6 @@ done:
 /* ------------------------------------------------- MuJoCo calls from C */
 
 #ifdef VTWAM_MUJOCO_HEADERS
-/* The control step's MuJoCo calls (the IK's kinematics, the physics substeps) made from C, without a Python call
- * and its argument conversion for each.  Compiled where MuJoCo's headers were found at build time (setup.py);
- * the functions are those of the libmujoco that the mujoco package loaded, bound at run time (bind_mujoco, from
- * vtwam_gym.numerics), and used only where that library is the version of the headers, so the struct layouts
- * agree.  MuJoCo's errors are caught as its Python bindings catch them: a thread-local log handler jumps back
- * out of MuJoCo on an error, which is raised as mujoco.FatalError; warnings go on to the global handler. */
-#include <mujoco/mujoco.h>
-#include <setjmp.h>
-
-typedef void (*mj_model_data_fn)(const mjModel *, mjData *);
-typedef void (*mj_jac_site_fn)(const mjModel *, const mjData *, mjtNum *, mjtNum *, int);
-typedef mjfLogHandler (*mj_set_handler_fn)(mjfLogHandler);
-typedef mjfLogHandler (*mj_get_handler_fn)(void);
-
-static struct {
-    mj_model_data_fn step, kinematics, com_pos;
-    mj_jac_site_fn jac_site;
-    mj_set_handler_fn set_thread_handler;
-    mj_get_handler_fn global_handler;
-    PyObject *model_type, *data_type, *fatal_error;  /* mujoco.MjModel, mujoco.MjData, mujoco.FatalError */
-} mujoco_api;
-
-static _Thread_local jmp_buf mujoco_error_jump;
-static _Thread_local char mujoco_error_message[1024];
-
-static void on_mujoco_log(const mjLogMessage *message) {
-    if (message->level >= mjLOG_ERROR) {
-        snprintf(mujoco_error_message, sizeof(mujoco_error_message), "%s", message->subject);
-        longjmp(mujoco_error_jump, 1);
-    }
-    const mjfLogHandler global = mujoco_api.global_handler();
-    if (global) global(message);
-}
-
-/* bind_mujoco(mj_step, mj_kinematics, mj_comPos, mj_jacSite, set_thread_log_handler, global_log_handler,
- *             mj_version (addresses), MjModel, MjData, FatalError) -> bool: whether the library is the
- * headers' version (else nothing is bound and the MuJoCo-calling kernels refuse to run). */
-static PyObject *bind_mujoco(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
-    (void)self;
-    if (expect_arguments("bind_mujoco", nargs, 10)) return NULL;
-    void *address[7];
-    for (int i = 0; i < 7; i++) {
-        address[i] = PyLong_AsVoidPtr(args[i]);
-        if (!address[i]) {
-            if (!PyErr_Occurred()) PyErr_Format(PyExc_ValueError, "bind_mujoco: function address %d is null", i);
-            return NULL;
-        }
-    }
-    for (int i = 7; i < 10; i++) {
-        if (!PyType_Check(args[i])) {
-            PyErr_Format(PyExc_TypeError, "bind_mujoco: argument %d must be a type", i);
-            return NULL;
-        }
-    }
-    int (*version)(void) = (int (*)(void))address[6];
-    if (version() != mjVERSION_HEADER) Py_RETURN_FALSE;
-    mujoco_api.step = (mj_model_data_fn)address[0];
-    mujoco_api.kinematics = (mj_model_data_fn)address[1];
-    mujoco_api.com_pos = (mj_model_data_fn)address[2];
-    mujoco_api.jac_site = (mj_jac_site_fn)address[3];
-    mujoco_api.set_thread_handler = (mj_set_handler_fn)address[4];
-    mujoco_api.global_handler = (mj_get_handler_fn)address[5];
-    PyObject *types[3] = {args[7], args[8], args[9]};
-    PyObject **slots[3] = {&mujoco_api.model_type, &mujoco_api.data_type, &mujoco_api.fatal_error};
-    for (int i = 0; i < 3; i++) {
-        Py_INCREF(types[i]);
-        Py_XSETREF(*slots[i], types[i]);
-    }
-    Py_RETURN_TRUE;
-}
-
-/* The mjModel or mjData behind a mujoco.MjModel or mujoco.MjData (its `_address`), or NULL with an error set. */
-static void *mujoco_struct(PyObject *obj, PyObject *type, const char *name) {
-    if (!mujoco_api.step) {
-        PyErr_SetString(PyExc_RuntimeError, "the MuJoCo-calling kernels are not bound (vtwam_gym.numerics)");
-        return NULL;
-    }
-    const int is_instance = PyObject_IsInstance(obj, type);
-    if (is_instance <= 0) {
-        if (is_instance == 0) PyErr_Format(PyExc_TypeError, "%s must be a %s", name, ((PyTypeObject *)type)->tp_name);
-        return NULL;
-    }
-    PyObject *address = PyObject_GetAttrString(obj, "_address");
-    if (!address) return NULL;
-    void *pointer = PyLong_AsVoidPtr(address);
-    Py_DECREF(address);
-    if (!pointer && !PyErr_Occurred()) PyErr_Format(PyExc_ValueError, "%s has a null address", name);
-    return pointer;
-}
-
 /* Raise MuJoCo's error, caught by on_mujoco_log, as mujoco.FatalError. */
 static void raise_mujoco_error(void) {
     PyErr_SetString(mujoco_api.fatal_error, mujoco_error_message);

@@ -8,7 +8,11 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from vtwam_gym.numerics import KERNELS
+from vtwam_gym.numerics import KERNELS, mujoco_calls
+
+# Whether the contact kernel reads an MjData's contacts in place (where the MuJoCo calls are bound) rather than
+# through the strided views that data.contact makes at each access.
+_CONTACTS_IN_PLACE = mujoco_calls() is not None
 
 
 def look_at_quat(pos, target, up=(0.0, 0.0, 1.0)) -> list[float]:
@@ -164,14 +168,18 @@ class ContactPair:
         ncon = data.ncon
         if ncon == 0:
             return _NO_CONTACTS
-        contacts = data.contact
         if self.native:
             positions, normal, penetration = np.empty((ncon, 3)), np.empty(ncon), np.empty(ncon)
-            count = KERNELS.pair_contacts(contacts.geom, contacts.efc_address, contacts.pos, contacts.dist,
-                                          data.efc_force, self._side, positions, normal, penetration)
+            if _CONTACTS_IN_PLACE:
+                count = KERNELS.pair_contacts(data, self._side, positions, normal, penetration)
+            else:
+                contacts = data.contact
+                count = KERNELS.pair_contacts(contacts.geom, contacts.efc_address, contacts.pos, contacts.dist,
+                                              data.efc_force, self._side, positions, normal, penetration)
             if count == 0:
                 return _NO_CONTACTS
             return PairContacts(positions[:count], normal[:count], penetration[:count])
+        contacts = data.contact
         side = self._side[contacts.geom]
         hits = np.flatnonzero((side[:, 0] | side[:, 1]) == 3)
         if hits.size == 0:

@@ -29,7 +29,11 @@ from collections.abc import Sequence
 import mujoco
 import numpy as np
 
-from vtwam_gym.numerics import KERNELS, ArrayViews
+from vtwam_gym.numerics import KERNELS, ArrayViews, mujoco_calls
+
+# Whether the kernel reads an MjData's contacts in place (where the MuJoCo calls are bound) rather than through
+# the strided view data.contact.geom makes at each access.
+_CONTACTS_IN_PLACE = mujoco_calls() is not None
 
 _G = mujoco.mjtGeom
 SHAPE_SKIPPED = -1  # a geom whose depth is not evaluated (a mesh without an SDF octree, as MuJoCo skips it)
@@ -92,7 +96,8 @@ class TaxelIndentation:
         arrays = self._arrays
         if arrays is None or arrays.source is not data:
             arrays = self._arrays = ArrayViews(data, ("geom_xpos", "geom_xmat"))
-        KERNELS.taxel_depths(data.contact.geom, self.geom_weld, self.geom_shape, self._model_arrays.geom_size,
+        contacts = data if _CONTACTS_IN_PLACE else data.contact.geom
+        KERNELS.taxel_depths(contacts, self.geom_weld, self.geom_shape, self._model_arrays.geom_size,
                              arrays.geom_xpos, arrays.geom_xmat, self.plate_geoms, self._reach, self._vertex_rows,
                              out)
         return out
