@@ -556,7 +556,7 @@ def test_coverage_cells_are_marked_alike_by_the_kernel_and_numpy(monkeypatch):
         for kernels in (numerics.KERNELS, None):
             monkeypatch.setattr(env_module, "KERNELS", kernels)
             cells = CoverageCells(model, np.arange(len(centres)))
-            cells.done[:] = done
+            cells.mark_done(done)
             cells.mark_near(lambda c=centres: c, pressed, radius)
             results.append((cells.done.copy(), cells.newly_done))
         np.testing.assert_array_equal(results[0][0], results[1][0])
@@ -801,3 +801,61 @@ def test_contact_kernels_read_an_mjdata_in_place_as_its_strided_views():
     with pytest.raises(ValueError, match="positions_out must hold"):
         kernels.pair_contacts(u.data, side, np.empty((n - 1, 3)), np.empty(n - 1), np.empty(n - 1))
     env.close()
+
+
+@needs_mujoco_calls
+def test_xense_read_in_place_equals_the_two_kernels_on_views():
+    """The one-call sensor (depths and model on the MjData in place) gives the bits of taxel_depths then
+    xense_measure on the data's views, and refuses geometry that is not the model's."""
+    kernels = numerics.KERNELS
+    env = gym.make("VTWAM/PeelCucumber-v0", camera=False)
+    u = env.unwrapped
+    obs, _ = env.reset(seed=5)
+    expert = u.make_expert()
+    pads = u.xense
+    ind = pads.indentation
+    shape = pads._field_shape
+    for _ in range(40):
+        obs, *_ = env.step(expert(obs))
+        one = [np.empty(shape), np.empty(shape), np.empty((2, 6)), np.empty((6, 35, 20), np.float32)]
+        two = [np.empty(shape), np.empty(shape), np.empty((2, 6)), np.empty((6, 35, 20), np.float32)]
+        depth_one, depth_two = np.empty(ind.shape), np.empty(ind.shape)
+        kernels.xense_read(u.model, u.data, *ind.kernel_geometry, depth_one, *pads._kernel_constants,
+                           pads._kernel_params, *one)
+        weld, shapes, plates, reach, rows = ind.kernel_geometry
+        kernels.taxel_depths(u.data.contact.geom, weld, shapes, u.model.geom_size, u.data.geom_xpos,
+                             u.data.geom_xmat, plates, reach, rows, depth_two)
+        kernels.xense_measure(u.data.sensordata, depth_two, u.data.site_xpos, u.data.site_xmat,
+                              *pads._kernel_constants, pads._kernel_params, *two)
+        assert depth_one.tobytes() == depth_two.tobytes()
+        for a, b in zip(one, two, strict=True):
+            assert a.tobytes() == b.tobytes()
+    assert np.count_nonzero(depth_one) > 0
+    with pytest.raises(ValueError, match="geom_weld must hold the model's"):
+        kernels.xense_read(u.model, u.data, weld[:-1].copy(), shapes[:-1].copy(), plates, reach, rows, depth_one,
+                           *pads._kernel_constants, pads._kernel_params, *one)
+    with pytest.raises(ValueError, match="observation_out must have dtype float32"):
+        kernels.xense_read(u.model, u.data, *ind.kernel_geometry, depth_one, *pads._kernel_constants,
+                           pads._kernel_params, *one[:3], np.empty((6, 35, 20)))
+    env.close()
+
+
+def test_coverage_fraction_is_the_done_count_and_the_mask_is_read_only():
+    """The coverage comes from a count kept as cells get done (no pass over the mask each step): it stays the
+    mask's own count through mark_near and mark_done, and the mask refuses writes that would bypass it."""
+    from vtwam_gym.env import CoverageCells
+
+    model = mujoco.MjModel.from_xml_string("<mujoco><worldbody>" + "".join(
+        f'<geom name="m{i}" type="sphere" size="0.001"/>' for i in range(40)) + "</worldbody></mujoco>")
+    rng = np.random.default_rng(3)
+    centres = rng.uniform(-0.05, 0.05, (40, 3))
+    cells = CoverageCells(model, np.arange(40))
+    for step in range(30):
+        if step % 3 == 0:
+            cells.mark_done(rng.random(40) < 0.05)
+        else:
+            cells.mark_near(centres, rng.uniform(-0.05, 0.05, (2, 3)), 0.01)
+        assert cells.fraction == np.count_nonzero(cells.done) / 40
+    assert 0 < cells.fraction < 1
+    with pytest.raises(ValueError, match="read-only"):
+        cells.done[0] = True

@@ -56,11 +56,11 @@ def test_too_deep_jams_and_backing_off_releases(env, monkeypatch):
 
 def test_score_by_peeled_fraction(env):
     env.reset(seed=0)
-    env.cells.done[: N_CELLS // 2] = True  # exactly half: not "more than half"
+    env.cells.mark_done(np.arange(N_CELLS) < N_CELLS // 2)  # exactly half: not "more than half"
     assert env.coverage == 0.5 and env.score() == 0.0
-    env.cells.done[N_CELLS // 2] = True
+    env.cells.mark_done(np.arange(N_CELLS) == N_CELLS // 2)
     assert env.score() == 0.5
-    env.cells.done[:] = True
+    env.cells.mark_done(np.ones(N_CELLS, bool))
     assert env.score() == 1.0
     env.reset(seed=0)
     assert env.score() == 0.0

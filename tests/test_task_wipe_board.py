@@ -57,11 +57,11 @@ def test_wipe_radius_is_a_distance_on_the_board(env, monkeypatch):
 def test_score_by_coverage(env):
     env.reset(seed=0)
     n = N_U * N_V
-    env.cells.done[: n // 2] = True  # exactly half: not "more than half"
+    env.cells.mark_done(np.arange(n) < n // 2)  # exactly half: not "more than half"
     assert env.coverage == 0.5 and env.score() == 0.0
-    env.cells.done[n // 2] = True
+    env.cells.mark_done(np.arange(n) == n // 2)
     assert env.score() == 0.5
-    env.cells.done[:] = True
+    env.cells.mark_done(np.ones(n, bool))
     assert env.coverage == 1.0 and env.score() == 1.0
     env.reset(seed=0)
     assert env.coverage == 0.0 and env.score() == 0.0  # progress resets

@@ -374,77 +374,88 @@ static void to_float32(const double *restrict values, float *restrict out, Py_ss
 #define XENSE_MAX_SIDE 1024
 #define XENSE_MAX_PADS 64
 
-static PyObject *xense_measure(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
-    (void)self;
-    enum { SENSORDATA, RAW_DEPTH, XPOS, XMAT, CONTACT, SITES, BASIS_R, BASIS_C, FILTER, PARAMS,
-           DEFORMATION, FORCE, WRENCH, NBUF };
-    static const char *names[NBUF] = {"sensordata", "raw_depth", "site_xpos", "site_xmat", "contact_address",
-                                      "frame_sites", "basis_r", "basis_c", "spectral_filter", "params",
-                                      "deformation_out", "force_out", "wrench_out"};
-    if (nargs != NBUF + 1 && expect_arguments("xense_measure", nargs, NBUF)) return NULL;
-    Buffer b[NBUF], observation;
-    memset(b, 0, sizeof(b));
-    memset(&observation, 0, sizeof(observation));
-    const int with_observation = nargs == NBUF + 1 && args[NBUF] != Py_None;
-    double *scratch = NULL;
-    PyObject *result = NULL;
-    if (get_buffer(args[SITES], &b[SITES], KIND_I64, 0, -1, names[SITES])) goto done;
-    const Py_ssize_t pads = count_of(&b[SITES]);
-    if (get_buffer(args[BASIS_R], &b[BASIS_R], KIND_F64, 0, -1, names[BASIS_R])
-        || get_buffer(args[BASIS_C], &b[BASIS_C], KIND_F64, 0, -1, names[BASIS_C]))
-        goto done;
+enum { XM_SENSORDATA, XM_RAW_DEPTH, XM_XPOS, XM_XMAT, XM_CONTACT, XM_SITES, XM_BASIS_R, XM_BASIS_C, XM_FILTER,
+       XM_PARAMS, XM_DEFORMATION, XM_FORCE, XM_WRENCH, XM_OBSERVATION, XM_NBUF };
+static const char *xense_names[XM_NBUF] = {"sensordata", "raw_depth", "site_xpos", "site_xmat", "contact_address",
+                                           "frame_sites", "basis_r", "basis_c", "spectral_filter", "params",
+                                           "deformation_out", "force_out", "wrench_out", "observation_out"};
+
+/* Acquire and check xense_measure's buffers: b[i] from objs[i], except where objs[i] is NULL (b[i] already a
+ * view made here) or, for the optional observation, None.  0, or -1 with an error set. */
+static int xense_buffers(PyObject *const *objs, Buffer *b) {
+    const char *const *names = xense_names;
+    if (get_buffer(objs[XM_SITES], &b[XM_SITES], KIND_I64, 0, -1, names[XM_SITES])) return -1;
+    const Py_ssize_t pads = count_of(&b[XM_SITES]);
+    if (get_buffer(objs[XM_BASIS_R], &b[XM_BASIS_R], KIND_F64, 0, -1, names[XM_BASIS_R])
+        || get_buffer(objs[XM_BASIS_C], &b[XM_BASIS_C], KIND_F64, 0, -1, names[XM_BASIS_C]))
+        return -1;
     /* (the limits keep every size product below 2^40: no overflow in the counts that follow) */
-    if (count_of(&b[BASIS_R]) > XENSE_MAX_SIDE * XENSE_MAX_SIDE || count_of(&b[BASIS_C]) > XENSE_MAX_SIDE * XENSE_MAX_SIDE
-        || pads < 1 || pads > XENSE_MAX_PADS) {
+    if (count_of(&b[XM_BASIS_R]) > XENSE_MAX_SIDE * XENSE_MAX_SIDE
+        || count_of(&b[XM_BASIS_C]) > XENSE_MAX_SIDE * XENSE_MAX_SIDE || pads < 1 || pads > XENSE_MAX_PADS) {
         PyErr_Format(PyExc_ValueError, "the taxel grid may be at most %d x %d and the pads 1 to %d",
                      XENSE_MAX_SIDE, XENSE_MAX_SIDE, XENSE_MAX_PADS);
-        goto done;
+        return -1;
     }
-    const int rows = (int)lround(sqrt((double)count_of(&b[BASIS_R])));
-    const int cols = (int)lround(sqrt((double)count_of(&b[BASIS_C])));
-    if ((Py_ssize_t)rows * rows != count_of(&b[BASIS_R]) || (Py_ssize_t)cols * cols != count_of(&b[BASIS_C])
+    const int rows = (int)lround(sqrt((double)count_of(&b[XM_BASIS_R])));
+    const int cols = (int)lround(sqrt((double)count_of(&b[XM_BASIS_C])));
+    if ((Py_ssize_t)rows * rows != count_of(&b[XM_BASIS_R]) || (Py_ssize_t)cols * cols != count_of(&b[XM_BASIS_C])
         || rows < 1 || cols < 1) {
         PyErr_SetString(PyExc_ValueError, "basis_r and basis_c must be square and non-empty");
-        goto done;
+        return -1;
     }
     const Py_ssize_t taxels = (Py_ssize_t)rows * cols;
-    if (get_buffer(args[SENSORDATA], &b[SENSORDATA], KIND_F64, 0, -1, names[SENSORDATA])
-        || get_buffer(args[XPOS], &b[XPOS], KIND_F64, 0, -1, names[XPOS])
-        || get_buffer(args[XMAT], &b[XMAT], KIND_F64, 0, 3 * count_of(&b[XPOS]), names[XMAT])
-        || get_buffer(args[RAW_DEPTH], &b[RAW_DEPTH], KIND_F64, 0, pads * taxels, names[RAW_DEPTH])
-        || get_buffer(args[CONTACT], &b[CONTACT], KIND_I64, 0, pads, names[CONTACT])
-        || get_buffer(args[FILTER], &b[FILTER], KIND_F64, 0, taxels, names[FILTER])
-        || get_buffer(args[PARAMS], &b[PARAMS], KIND_F64, 0, 4, names[PARAMS])
-        || get_buffer(args[DEFORMATION], &b[DEFORMATION], KIND_F64, 1, pads * 3 * taxels, names[DEFORMATION])
-        || get_buffer(args[FORCE], &b[FORCE], KIND_F64, 1, pads * 3 * taxels, names[FORCE])
-        || get_buffer(args[WRENCH], &b[WRENCH], KIND_F64, 1, pads * 6, names[WRENCH])
-        || (with_observation
-            && get_buffer(args[NBUF], &observation, KIND_F32, 1, pads * 3 * taxels, "observation_out")))
-        goto done;
-    const Py_ssize_t n_sensordata = count_of(&b[SENSORDATA]);
-    if (count_of(&b[XPOS]) % 3 != 0) {
+    if ((objs[XM_SENSORDATA] && get_buffer(objs[XM_SENSORDATA], &b[XM_SENSORDATA], KIND_F64, 0, -1,
+                                           names[XM_SENSORDATA]))
+        || (objs[XM_XPOS] && get_buffer(objs[XM_XPOS], &b[XM_XPOS], KIND_F64, 0, -1, names[XM_XPOS]))
+        || (objs[XM_XMAT]
+            && get_buffer(objs[XM_XMAT], &b[XM_XMAT], KIND_F64, 0, 3 * count_of(&b[XM_XPOS]), names[XM_XMAT]))
+        || get_buffer(objs[XM_RAW_DEPTH], &b[XM_RAW_DEPTH], KIND_F64, 0, pads * taxels, names[XM_RAW_DEPTH])
+        || get_buffer(objs[XM_CONTACT], &b[XM_CONTACT], KIND_I64, 0, pads, names[XM_CONTACT])
+        || get_buffer(objs[XM_FILTER], &b[XM_FILTER], KIND_F64, 0, taxels, names[XM_FILTER])
+        || get_buffer(objs[XM_PARAMS], &b[XM_PARAMS], KIND_F64, 0, 4, names[XM_PARAMS])
+        || get_buffer(objs[XM_DEFORMATION], &b[XM_DEFORMATION], KIND_F64, 1, pads * 3 * taxels,
+                      names[XM_DEFORMATION])
+        || get_buffer(objs[XM_FORCE], &b[XM_FORCE], KIND_F64, 1, pads * 3 * taxels, names[XM_FORCE])
+        || get_buffer(objs[XM_WRENCH], &b[XM_WRENCH], KIND_F64, 1, pads * 6, names[XM_WRENCH])
+        || (objs[XM_OBSERVATION] && objs[XM_OBSERVATION] != Py_None
+            && get_buffer(objs[XM_OBSERVATION], &b[XM_OBSERVATION], KIND_F32, 1, pads * 3 * taxels,
+                          names[XM_OBSERVATION])))
+        return -1;
+    if (count_of(&b[XM_XPOS]) % 3 != 0) {
         PyErr_SetString(PyExc_ValueError, "site_xpos must hold (nsite, 3) values");
-        goto done;
+        return -1;
     }
-    if (indices_within(&b[CONTACT], n_sensordata - 9, names[CONTACT])  /* 10 values from each address */
-        || indices_within(&b[SITES], count_of(&b[XPOS]) / 3, names[SITES]))
-        goto done;
+    /* 10 values from each contact address */
+    if (indices_within(&b[XM_CONTACT], count_of(&b[XM_SENSORDATA]) - 9, names[XM_CONTACT])
+        || indices_within(&b[XM_SITES], count_of(&b[XM_XPOS]) / 3, names[XM_SITES]))
+        return -1;
+    return 0;
+}
 
-    const double *sensordata = b[SENSORDATA].view.buf, *site_xpos = b[XPOS].view.buf;
-    const double *site_xmat = b[XMAT].view.buf, *basis_r = b[BASIS_R].view.buf, *basis_c = b[BASIS_C].view.buf;
-    const double *spectral_filter = b[FILTER].view.buf, *params = b[PARAMS].view.buf;
-    const double *raw_depth = b[RAW_DEPTH].view.buf;
-    const long long *contact = b[CONTACT].view.buf;
-    const long long *sites = b[SITES].view.buf;
-    double *deformation = b[DEFORMATION].view.buf, *force = b[FORCE].view.buf, *wrench = b[WRENCH].view.buf;
+/* The model on the buffers xense_buffers checked; 0, or -1 with MemoryError set. */
+static int xense_compute(const Buffer *b) {
+    const Py_ssize_t pads = count_of(&b[XM_SITES]);
+    const int rows = (int)lround(sqrt((double)count_of(&b[XM_BASIS_R])));
+    const int cols = (int)lround(sqrt((double)count_of(&b[XM_BASIS_C])));
+    const Py_ssize_t taxels = (Py_ssize_t)rows * cols;
+    const int with_observation = b[XM_OBSERVATION].view.buf != NULL;
+    const double *sensordata = b[XM_SENSORDATA].view.buf, *site_xpos = b[XM_XPOS].view.buf;
+    const double *site_xmat = b[XM_XMAT].view.buf, *basis_r = b[XM_BASIS_R].view.buf;
+    const double *basis_c = b[XM_BASIS_C].view.buf;
+    const double *spectral_filter = b[XM_FILTER].view.buf, *params = b[XM_PARAMS].view.buf;
+    const double *raw_depth = b[XM_RAW_DEPTH].view.buf;
+    const long long *contact = b[XM_CONTACT].view.buf;
+    const long long *sites = b[XM_SITES].view.buf;
+    double *deformation = b[XM_DEFORMATION].view.buf, *force = b[XM_FORCE].view.buf;
+    double *wrench = b[XM_WRENCH].view.buf;
     const double depth_scale = params[0], thickness = params[1], compliance = params[2], bulge_gain = params[3];
 
     /* depth, spectrum, filtered spectrum's half product, smoothed field: (R, C) each; a zero row and a padded
      * row (C + 2 each); a flag per row */
-    scratch = PyMem_Malloc(sizeof(double) * (4 * taxels + 2 * (cols + 2)) + rows);
+    double *scratch = PyMem_Malloc(sizeof(double) * (4 * taxels + 2 * (cols + 2)) + rows);
     if (!scratch) {
         PyErr_NoMemory();
-        goto done;
+        return -1;
     }
     double *depth = scratch, *spectrum = scratch + taxels, *half = scratch + 2 * taxels;
     double *smooth = scratch + 3 * taxels;
@@ -504,14 +515,25 @@ static PyObject *xense_measure(PyObject *self, PyObject *const *args, Py_ssize_t
         double *fx = force + p * 3 * taxels, *fy = fx + taxels, *fz = fy + taxels;
         traction_and_shear(smooth, dz, per_dz, compliance, thickness, bulge_gain, rows, cols, zeros, padded, fx, fy,
                            fz, dx, dy);
-        if (with_observation) to_float32(dx, (float *)observation.view.buf + p * 3 * taxels, 3 * taxels);
+        if (with_observation) to_float32(dx, (float *)b[XM_OBSERVATION].view.buf + p * 3 * taxels, 3 * taxels);
     }
-    result = Py_None;
-    Py_INCREF(result);
-done:
     PyMem_Free(scratch);
-    release_all(b, NBUF);
-    release_all(&observation, 1);
+    return 0;
+}
+
+static PyObject *xense_measure(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (nargs != XM_NBUF && expect_arguments("xense_measure", nargs, XM_NBUF - 1)) return NULL;
+    Buffer b[XM_NBUF];
+    memset(b, 0, sizeof(b));
+    PyObject *objs[XM_NBUF];
+    for (int i = 0; i < XM_NBUF; i++) objs[i] = i < nargs ? args[i] : NULL;
+    PyObject *result = NULL;
+    if (!xense_buffers(objs, b) && !xense_compute(b)) {
+        result = Py_None;
+        Py_INCREF(result);
+    }
+    release_all(b, XM_NBUF);
     return result;
 }
 
@@ -639,54 +661,66 @@ static void penetrate(int shape, const double *restrict size, const double *rest
  * plate_reach: at least the largest |vertex| of each plate [m] (to skip geoms out of reach).  contact_geom is
  * mjData.contact.geom as it is (a strided view of the contact structs), or, where the MuJoCo calls are bound,
  * the MjData itself (its contacts read in place). */
-static PyObject *taxel_depths(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
-    (void)self;
-    enum { CONTACT, WELD, SHAPE, SIZE, XPOS, XMAT, PLATES, REACH, VERTICES, DEPTH, NBUF };
-    static const char *names[NBUF] = {"contact_geom", "geom_weld", "geom_shape", "geom_size", "geom_xpos",
-                                      "geom_xmat", "plate_geoms", "plate_reach", "vertices", "depth_out"};
-    if (expect_arguments("taxel_depths", nargs, NBUF)) return NULL;
-    Buffer b[NBUF];
-    memset(b, 0, sizeof(b));
-    int *touching = NULL;
-    PyObject *result = NULL;
+enum { TD_CONTACT, TD_WELD, TD_SHAPE, TD_SIZE, TD_XPOS, TD_XMAT, TD_PLATES, TD_REACH, TD_VERTICES, TD_DEPTH,
+       TD_NBUF };
+static const char *taxel_names[TD_NBUF] = {"contact_geom", "geom_weld", "geom_shape", "geom_size", "geom_xpos",
+                                           "geom_xmat", "plate_geoms", "plate_reach", "vertices", "depth_out"};
+
+/* Acquire and check taxel_depths' buffers: b[i] from objs[i], except where objs[i] is NULL (b[i] already a view
+ * made here); contact_geom may also be the MjData itself.  0, or -1 with an error set. */
+static int taxel_buffers(PyObject *const *objs, Buffer *b) {
+    const char *const *names = taxel_names;
 #ifdef VTWAM_MUJOCO_HEADERS
-    if (is_mjdata(args[CONTACT])) {  /* the MjData itself: its contacts' geoms read in place */
-        const mjData *d = mujoco_struct(args[CONTACT], mujoco_api.data_type, "data");
-        if (!d) goto done;
-        contact_views(d, &b[CONTACT], NULL, NULL, NULL);
+    if (objs[TD_CONTACT] && is_mjdata(objs[TD_CONTACT])) {  /* the MjData itself: its contacts read in place */
+        const mjData *d = mujoco_struct(objs[TD_CONTACT], mujoco_api.data_type, "data");
+        if (!d) return -1;
+        contact_views(d, &b[TD_CONTACT], NULL, NULL, NULL);
     } else
 #endif
-    if (get_strided(args[CONTACT], &b[CONTACT], KIND_I32, 2, -1, 2, names[CONTACT])) goto done;
-    if (get_buffer(args[WELD], &b[WELD], KIND_I64, 0, -1, names[WELD])) goto done;
-    const Py_ssize_t ncon = b[CONTACT].view.shape[0], ngeom = count_of(&b[WELD]);
-    if (get_buffer(args[SHAPE], &b[SHAPE], KIND_I64, 0, ngeom, names[SHAPE])
-        || get_buffer(args[SIZE], &b[SIZE], KIND_F64, 0, 3 * ngeom, names[SIZE])
-        || get_buffer(args[XPOS], &b[XPOS], KIND_F64, 0, 3 * ngeom, names[XPOS])
-        || get_buffer(args[XMAT], &b[XMAT], KIND_F64, 0, 9 * ngeom, names[XMAT])
-        || get_buffer(args[PLATES], &b[PLATES], KIND_I64, 0, -1, names[PLATES])
-        || get_buffer(args[DEPTH], &b[DEPTH], KIND_F64, 1, -1, names[DEPTH]))
-        goto done;
-    const Py_ssize_t plates = count_of(&b[PLATES]);
-    if (plates < 1 || count_of(&b[DEPTH]) % plates != 0) {
+    if (objs[TD_CONTACT] && get_strided(objs[TD_CONTACT], &b[TD_CONTACT], KIND_I32, 2, -1, 2, names[TD_CONTACT]))
+        return -1;
+    if (get_buffer(objs[TD_WELD], &b[TD_WELD], KIND_I64, 0, -1, names[TD_WELD])) return -1;
+    const Py_ssize_t ngeom = count_of(&b[TD_WELD]);
+    for (int i = TD_SIZE; i <= TD_XMAT; i++) {  /* the model's and data's geom fields: (ngeom, 3 or 9) */
+        const Py_ssize_t expected = (i == TD_XMAT ? 9 : 3) * ngeom;
+        if (objs[i] ? get_buffer(objs[i], &b[i], KIND_F64, 0, expected, names[i]) : count_of(&b[i]) != expected) {
+            if (!objs[i]) PyErr_Format(PyExc_ValueError, "geom_weld must hold the model's %zd geoms",
+                                       count_of(&b[i]) / (i == TD_XMAT ? 9 : 3));
+            return -1;
+        }
+    }
+    if (get_buffer(objs[TD_SHAPE], &b[TD_SHAPE], KIND_I64, 0, ngeom, names[TD_SHAPE])
+        || get_buffer(objs[TD_PLATES], &b[TD_PLATES], KIND_I64, 0, -1, names[TD_PLATES])
+        || get_buffer(objs[TD_DEPTH], &b[TD_DEPTH], KIND_F64, 1, -1, names[TD_DEPTH]))
+        return -1;
+    const Py_ssize_t plates = count_of(&b[TD_PLATES]);
+    if (plates < 1 || count_of(&b[TD_DEPTH]) % plates != 0) {
         PyErr_Format(PyExc_ValueError, "depth_out must hold the same number of taxels for each of the %zd plates",
                      plates);
-        goto done;
+        return -1;
     }
-    const Py_ssize_t taxels = count_of(&b[DEPTH]) / plates;
-    if (get_buffer(args[REACH], &b[REACH], KIND_F64, 0, plates, names[REACH])
-        || get_buffer(args[VERTICES], &b[VERTICES], KIND_F32, 0, 3 * plates * taxels, names[VERTICES])
-        || indices_within(&b[PLATES], ngeom, names[PLATES]))
-        goto done;
-    touching = PyMem_Malloc(sizeof(int) * (2 * ncon + 1));  /* the touching geoms: at most two per contact */
+    const Py_ssize_t taxels = count_of(&b[TD_DEPTH]) / plates;
+    if (get_buffer(objs[TD_REACH], &b[TD_REACH], KIND_F64, 0, plates, names[TD_REACH])
+        || get_buffer(objs[TD_VERTICES], &b[TD_VERTICES], KIND_F32, 0, 3 * plates * taxels, names[TD_VERTICES])
+        || indices_within(&b[TD_PLATES], ngeom, names[TD_PLATES]))
+        return -1;
+    return 0;
+}
+
+/* The depths on the buffers taxel_buffers checked; 0, or -1 with an error set. */
+static int taxel_compute(const Buffer *b) {
+    const Py_ssize_t ncon = b[TD_CONTACT].view.shape[0], ngeom = count_of(&b[TD_WELD]);
+    const Py_ssize_t plates = count_of(&b[TD_PLATES]), taxels = count_of(&b[TD_DEPTH]) / plates;
+    int *touching = PyMem_Malloc(sizeof(int) * (2 * ncon + 1));  /* the touching geoms: at most two per contact */
     if (!touching) {
         PyErr_NoMemory();
-        goto done;
+        return -1;
     }
-    const long long *weld = b[WELD].view.buf, *shape = b[SHAPE].view.buf, *plate_geoms = b[PLATES].view.buf;
-    const double *size = b[SIZE].view.buf, *geom_xpos = b[XPOS].view.buf, *geom_xmat = b[XMAT].view.buf;
-    const double *reach = b[REACH].view.buf;
-    const float *vertices = b[VERTICES].view.buf;
-    double *depth = b[DEPTH].view.buf;
+    const long long *weld = b[TD_WELD].view.buf, *shape = b[TD_SHAPE].view.buf, *plate_geoms = b[TD_PLATES].view.buf;
+    const double *size = b[TD_SIZE].view.buf, *geom_xpos = b[TD_XPOS].view.buf, *geom_xmat = b[TD_XMAT].view.buf;
+    const double *reach = b[TD_REACH].view.buf;
+    const float *vertices = b[TD_VERTICES].view.buf;
+    double *depth = b[TD_DEPTH].view.buf;
     for (Py_ssize_t p = 0; p < plates; p++) {
         const long long plate = plate_geoms[p], plate_weld = weld[plate];
         double *out = depth + p * taxels;
@@ -695,13 +729,14 @@ static PyObject *taxel_depths(PyObject *self, PyObject *const *args, Py_ssize_t 
         int n_touching = 0;
         for (Py_ssize_t k = 0; k < ncon; k++) {
             int g[2];
-            memcpy(&g[0], item_at(&b[CONTACT], k, 0), sizeof(int));
-            memcpy(&g[1], item_at(&b[CONTACT], k, 1), sizeof(int));
+            memcpy(&g[0], item_at(&b[TD_CONTACT], k, 0), sizeof(int));
+            memcpy(&g[1], item_at(&b[TD_CONTACT], k, 1), sizeof(int));
             /* (checked where read: MuJoCo releases the GIL in mj_step, so the contacts are read once, here) */
             if (g[0] < 0 || g[0] >= ngeom || g[1] < 0 || g[1] >= ngeom) {
                 PyErr_Format(PyExc_ValueError, "contact_geom[%zd] = (%d, %d) is outside [0, %zd)", k, g[0], g[1],
                              ngeom);
-                goto done;
+                PyMem_Free(touching);
+                return -1;
             }
             for (int side = 0; side < 2; side++) {
                 if (weld[g[side]] != plate_weld) continue;
@@ -727,11 +762,21 @@ static PyObject *taxel_depths(PyObject *self, PyObject *const *args, Py_ssize_t 
             penetrate(kind, half, pos, mat, plate_pos, plate_mat, vx, vy, vz, taxels, out);
         }
     }
-    result = Py_None;
-    Py_INCREF(result);
-done:
     PyMem_Free(touching);
-    release_all(b, NBUF);
+    return 0;
+}
+
+static PyObject *taxel_depths(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (expect_arguments("taxel_depths", nargs, TD_NBUF)) return NULL;
+    Buffer b[TD_NBUF];
+    memset(b, 0, sizeof(b));
+    PyObject *result = NULL;
+    if (!taxel_buffers(args, b) && !taxel_compute(b)) {
+        result = Py_None;
+        Py_INCREF(result);
+    }
+    release_all(b, TD_NBUF);
     return result;
 }
 
@@ -1416,6 +1461,46 @@ done:
     release_all(b, NBUF);
     return result;
 }
+/* xense_read(model, data, geom_weld, geom_shape, plate_geoms, plate_reach, vertices, raw_depth_out,
+ *            contact_address, frame_sites, basis_r, basis_c, spectral_filter, params,
+ *            deformation_out, force_out, wrench_out [, observation_out]) -> None
+ *
+ * taxel_depths into raw_depth_out, then xense_measure from it, in one call on the model's and data's own
+ * fields (the contacts, geom_size, geom_xpos and geom_xmat, sensordata, site_xpos and site_xmat read in place):
+ * the same numbers as the two kernels on their views (see XensePads.measure). */
+static PyObject *xense_read(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    enum { MODEL, DATA, WELD, SHAPE, PLATES, REACH, VERTICES, RAW_DEPTH, CONTACT, SITES, BASIS_R, BASIS_C, FILTER,
+           PARAMS, DEFORMATION, FORCE, WRENCH, OBSERVATION, NARGS };
+    if (nargs != NARGS && expect_arguments("xense_read", nargs, NARGS - 1)) return NULL;
+    const mjModel *m = mujoco_struct(args[MODEL], mujoco_api.model_type, "model");
+    if (!m) return NULL;
+    const mjData *d = mujoco_struct(args[DATA], mujoco_api.data_type, "data");
+    if (!d) return NULL;
+    Buffer taxel[TD_NBUF], xense[XM_NBUF];
+    memset(taxel, 0, sizeof(taxel));
+    memset(xense, 0, sizeof(xense));
+    PyObject *const taxel_objs[TD_NBUF] = {args[DATA], args[WELD], args[SHAPE], NULL, NULL, NULL, args[PLATES],
+                                           args[REACH], args[VERTICES], args[RAW_DEPTH]};
+    PyObject *const xense_objs[XM_NBUF] = {
+        NULL, args[RAW_DEPTH], NULL, NULL, args[CONTACT], args[SITES], args[BASIS_R], args[BASIS_C], args[FILTER],
+        args[PARAMS], args[DEFORMATION], args[FORCE], args[WRENCH], nargs == NARGS ? args[OBSERVATION] : NULL};
+    struct_field(&taxel[TD_SIZE], m->geom_size, m->ngeom, 3 * sizeof(mjtNum), 3, KIND_F64);
+    struct_field(&taxel[TD_XPOS], d->geom_xpos, m->ngeom, 3 * sizeof(mjtNum), 3, KIND_F64);
+    struct_field(&taxel[TD_XMAT], d->geom_xmat, m->ngeom, 9 * sizeof(mjtNum), 9, KIND_F64);
+    struct_field(&xense[XM_SENSORDATA], d->sensordata, m->nsensordata, sizeof(mjtNum), 0, KIND_F64);
+    struct_field(&xense[XM_XPOS], d->site_xpos, m->nsite, 3 * sizeof(mjtNum), 3, KIND_F64);
+    struct_field(&xense[XM_XMAT], d->site_xmat, m->nsite, 9 * sizeof(mjtNum), 9, KIND_F64);
+    PyObject *result = NULL;
+    if (!taxel_buffers(taxel_objs, taxel) && !xense_buffers(xense_objs, xense) && !taxel_compute(taxel)
+        && !xense_compute(xense)) {
+        result = Py_None;
+        Py_INCREF(result);
+    }
+    release_all(taxel, TD_NBUF);
+    release_all(xense, XM_NBUF);
+    return result;
+}
 #endif  /* VTWAM_MUJOCO_HEADERS */
 
 /* ------------------------------------------------------------------ module */
@@ -1444,6 +1529,8 @@ static PyMethodDef methods[] = {
      "Bind the MuJoCo functions the MuJoCo-calling kernels use (see vtwam_gym.numerics.mujoco_calls)."},
     {"simulate", (PyCFunction)(void (*)(void))simulate, METH_FASTCALL,
      "One control step's physics substeps (see vtwam_gym.env.VTWAMEnv._simulate)."},
+    {"xense_read", (PyCFunction)(void (*)(void))xense_read, METH_FASTCALL,
+     "The taxel depths and the sim Xense model on an MjData in one call (see vtwam_gym.sensors.xense.XensePads)."},
     {"arm_command", (PyCFunction)(void (*)(void))arm_command, METH_FASTCALL,
      "An action into the actuators' targets (see vtwam_gym.control.CartesianController.command_action_native)."},
 #endif

@@ -563,7 +563,11 @@ class CoverageCells:
     def __init__(self, model: mujoco.MjModel, marker_geoms, done_rgba=None) -> None:
         self.model = model
         self.markers = np.asarray(marker_geoms, dtype=int)
+        # Which cells are done: read-only outside this class (mark_near and mark_done change it), so the count
+        # of done cells kept beside it stays true and the coverage needs no pass over the array.
         self.done = np.zeros(len(self.markers), bool)
+        self.done.flags.writeable = False
+        self._done_count = 0
         self.done_rgba = done_rgba
         self.newly_done = 0
 
@@ -591,15 +595,31 @@ class CoverageCells:
             new = near & ~self.done
             self.newly_done = int(np.count_nonzero(new))
         if self.newly_done:
-            self.done |= new
-            if self.done_rgba is None:
-                self.model.geom_rgba[self.markers[new], 3] = 0.0
-            else:
-                self.model.geom_rgba[self.markers[new]] = self.done_rgba
+            self._add_done(new, self.newly_done)
+
+    def mark_done(self, cells) -> int:
+        """Mark the cells of a boolean mask (N,) done (scripted probes and tests); returns how many are new.
+        Unlike :meth:`mark_near` it leaves :attr:`newly_done` (the last update's reward) as it is."""
+        new = np.asarray(cells, dtype=bool).reshape(len(self.done)) & ~self.done
+        count = int(np.count_nonzero(new))
+        if count:
+            self._add_done(new, count)
+        return count
+
+    def _add_done(self, new: np.ndarray, count: int) -> None:
+        """Mark ``count`` new cells (mask ``new``, none of them done yet) done, their markers too."""
+        self.done.flags.writeable = True
+        self.done |= new
+        self.done.flags.writeable = False
+        self._done_count += count
+        if self.done_rgba is None:
+            self.model.geom_rgba[self.markers[new], 3] = 0.0
+        else:
+            self.model.geom_rgba[self.markers[new]] = self.done_rgba
 
     @property
     def fraction(self) -> float:
-        return np.count_nonzero(self.done) / len(self.done)  # (ndarray.mean costs 30 times more)
+        return self._done_count / len(self.done)  # (the count kept as cells get done: no pass over the array)
 
     @property
     def progress_reward(self) -> float:

@@ -77,6 +77,12 @@ class TaxelIndentation:
         self.native_sensor_index = _native_sensor_depth_index(model, self.plate_geoms, vertex_order)  # or None
 
     @property
+    def kernel_geometry(self) -> tuple[np.ndarray, ...]:
+        """The compiled kernel's fixed arguments: ``geom_weld``, ``geom_shape``, ``plate_geoms``, each plate's
+        reach [m] and the vertex rows (P, 3, N) float32 (``xense_read`` in ``vtwam_gym/_kernels.c``)."""
+        return self.geom_weld, self.geom_shape, self.plate_geoms, self._reach, self._vertex_rows
+
+    @property
     def shape(self) -> tuple[int, int]:
         """(plates, taxels per plate)."""
         return self.vertices.shape[:2]

@@ -43,8 +43,11 @@ from dataclasses import dataclass, replace
 import mujoco
 import numpy as np
 
-from vtwam_gym.numerics import KERNELS, ArrayViews, clip
+from vtwam_gym.numerics import KERNELS, ArrayViews, clip, mujoco_calls
 from vtwam_gym.sensors.indentation import TaxelIndentation, plate_mesh
+
+# Whether the compiled path reads the MjData in place in one call (xense_read; where the MuJoCo calls are bound).
+_READ_IN_PLACE = mujoco_calls() is not None
 
 
 @dataclass(frozen=True)
@@ -331,24 +334,34 @@ class XensePads:
             if observation_out is not None:
                 deformation_observation(reading, out=observation_out)
             return reading
-        cfg = self.config
+        cfg = self._config
+        if self._kernel_constants is None or cfg is not self._kernel_params_config:
+            self._prepare_kernels(cfg)  # (the config is frozen: its parameters change with it)
+        deformation, force = np.empty(self._field_shape), np.empty(self._field_shape)
+        wrench = np.empty(self._wrench_shape)
+        if self.indentation.native and _READ_IN_PLACE:  # the depths and the model in one call on data in place
+            KERNELS.xense_read(self.model, data, *self._read_arguments, deformation, force, wrench, observation_out)
+        else:
+            arrays = self._arrays
+            if arrays is None or arrays.source is not data:  # (views of the MjData's arrays, made once per MjData)
+                arrays = self._arrays = ArrayViews(data, ("sensordata", "site_xpos", "site_xmat"))
+            self.indentation.depths(data, self._raw_depth)
+            KERNELS.xense_measure(arrays.sensordata, self._raw_depth, arrays.site_xpos, arrays.site_xmat,
+                                  *self._kernel_constants, self._kernel_params, deformation, force, wrench,
+                                  observation_out)
+        return XenseReading(deformation.transpose(0, 2, 3, 1), force.transpose(0, 2, 3, 1), wrench)
+
+    def _prepare_kernels(self, cfg: XenseConfig) -> None:
+        """The compiled kernels' fixed arguments for config ``cfg``."""
         if self._kernel_constants is None:
             self._kernel_constants = self._native_constants()
-        if cfg is not self._kernel_params_config:  # (the config is frozen: its parameters change with it)
-            self._kernel_params = np.array([1e3, cfg.gel_thickness_mm, 1.0 / cfg.taxel_shear_stiffness,
-                                            -cfg.poisson_ratio * cfg.gel_thickness_mm / (2.0 * cfg.pitch_mm)])
-            self._kernel_params_config = cfg
-            self._field_shape = (self.n_pads, 3, cfg.rows, cfg.cols)
-        arrays = self._arrays
-        if arrays is None or arrays.source is not data:  # (views of the MjData's arrays, made once per MjData)
-            arrays = self._arrays = ArrayViews(data, ("sensordata", "site_xpos", "site_xmat"))
-        deformation, force = np.empty(self._field_shape), np.empty(self._field_shape)
-        wrench = np.empty((self._field_shape[0], 6))
-        self.indentation.depths(data, self._raw_depth)
-        KERNELS.xense_measure(arrays.sensordata, self._raw_depth, arrays.site_xpos, arrays.site_xmat,
-                              *self._kernel_constants,
-                              self._kernel_params, deformation, force, wrench, observation_out)
-        return XenseReading(deformation.transpose(0, 2, 3, 1), force.transpose(0, 2, 3, 1), wrench)
+        self._kernel_params = np.array([1e3, cfg.gel_thickness_mm, 1.0 / cfg.taxel_shear_stiffness,
+                                        -cfg.poisson_ratio * cfg.gel_thickness_mm / (2.0 * cfg.pitch_mm)])
+        self._kernel_params_config = cfg
+        self._field_shape = (self.n_pads, 3, cfg.rows, cfg.cols)
+        self._wrench_shape = (self.n_pads, 6)
+        ind = self.indentation  # xense_read's: the indentation's geometry, then xense_measure's own
+        self._read_arguments = (*ind.kernel_geometry, self._raw_depth, *self._kernel_constants, self._kernel_params)
 
     def measure_numpy(self, data: mujoco.MjData) -> XenseReading:
         """:meth:`measure` in numpy: the sensor model step by step (the reference the compiled kernel is
