@@ -743,7 +743,7 @@ def test_mujoco_calling_kernels_refuse_bad_arguments(wipe_vase):
                     low=c._qlow, high=c._qhigh, wlow=c._workspace_low, whigh=c._workspace_high,
                     pose=c._action_pose_params, ik=c._ik_params, jac=c._jac, pos_out=np.empty(3),
                     mat_out=np.empty((3, 3)), q_out=np.empty(7), ctrl=u.data.ctrl, site=c._site_id,
-                    iterations=1, stroke=u._gripper_stroke)
+                    iterations=1, gripper=7)
         args.update(changes)
         return kernels.arm_command(u.model, c._kin, *args.values())
 
@@ -859,3 +859,98 @@ def test_coverage_fraction_is_the_done_count_and_the_mask_is_read_only():
     assert 0 < cells.fraction < 1
     with pytest.raises(ValueError, match="read-only"):
         cells.done[0] = True
+
+
+@needs_kernels
+def test_kernels_compiled_with_mujoco_headers_bind_to_the_installed_mujoco():
+    """A build that found MuJoCo's headers must bind (the same MuJoCo pinned at build and run time): else every
+    test of the MuJoCo-calling kernels would skip unnoticed."""
+    if not hasattr(numerics.KERNELS, "bind_mujoco"):
+        pytest.skip("kernels compiled without MuJoCo's headers")
+    assert numerics.mujoco_calls() is numerics.KERNELS
+    env = gym.make("VTWAM/WipeVase-v0", camera=False)
+    assert env.unwrapped.mujoco_calls_from_c and env.unwrapped.controller.mujoco_calls_from_c
+    env.close()
+
+
+@needs_mujoco_calls
+def test_several_ik_iterations_and_state_the_kernel_does_not_take_match_the_python_path():
+    from_c, from_python = _stepped_pair("VTWAM/InsertTube-v0", seed=1)
+    rng = np.random.default_rng(1)
+    for step in range(12):
+        for env in (from_c, from_python):
+            env.controller.iterations = 3 if step < 8 else 0  # (0: the kernel refuses, the Python path holds q)
+            if step == 4:  # a pose the kernel does not take as it is: the Python path converts it
+                env.controller.target_pos = env.controller.target_pos.tolist()
+        action = rng.uniform(-1, 1, 7).astype(np.float32)
+        for env in (from_c, from_python):
+            env.step(action)
+        np.testing.assert_array_equal(from_c.data.qpos, from_python.data.qpos)
+        np.testing.assert_array_equal(from_c.controller.q_target, from_python.controller.q_target)
+
+
+@needs_mujoco_calls
+def test_simulate_of_one_substep_is_one_mj_step_with_sensors():
+    env = gym.make("VTWAM/SwipeCard-v0", camera=False).unwrapped
+    env.reset(seed=0)
+    copy = mujoco.MjData(env.model)
+    mujoco.mj_copyData(copy, env.model, env.data)
+    assert numerics.KERNELS.simulate(env.model, env.data, 1)
+    mujoco.mj_step(env.model, copy)
+    np.testing.assert_array_equal(env.data.qpos, copy.qpos)
+    np.testing.assert_array_equal(env.data.sensordata, copy.sensordata)
+
+
+@needs_mujoco_calls
+def test_a_python_callback_exception_inside_the_compiled_step_is_raised_as_itself():
+    """A raising MuJoCo callback stops the compiled substeps with its own exception, as mujoco.mj_step raises it;
+    a kernel called from inside another's MuJoCo call leaves the outer one's error handling intact."""
+    env = gym.make("VTWAM/WipeVase-v0", camera=False).unwrapped
+    env.reset(seed=0)
+    ball = mujoco.MjModel.from_xml_string('<mujoco><worldbody><body><freejoint/><geom size=".1"/></body></worldbody>'
+                                          '</mujoco>')
+    ball_data = mujoco.MjData(ball)
+
+    def nested_then_raise(model, data):
+        if model is not ball:
+            numerics.KERNELS.simulate(ball, ball_data, 2)  # a whole guarded call inside the outer mj_step
+            raise ZeroDivisionError("from the callback")
+
+    try:
+        mujoco.set_mjcb_control(nested_then_raise)
+        with pytest.raises(ZeroDivisionError, match="from the callback"):
+            numerics.KERNELS.simulate(env.model, env.data, 3)
+        with pytest.raises(ZeroDivisionError, match="from the callback"):
+            mujoco.mj_step(env.model, env.data)
+    finally:
+        mujoco.set_mjcb_control(None)
+    assert ball_data.time > 0 and numerics.KERNELS.simulate(env.model, env.data, 2)
+
+
+@needs_mujoco_calls
+def test_mujoco_calling_kernels_refuse_data_of_another_model(wipe_vase):
+    u = wipe_vase.unwrapped
+    other = mujoco.MjData(mujoco.MjModel.from_xml_string("<mujoco><worldbody><body><freejoint/><geom size='.1'/>"
+                                                          "</body></worldbody></mujoco>"))
+    with pytest.raises(ValueError, match="data was made for a model of other sizes"):
+        numerics.KERNELS.simulate(u.model, other, 17)
+    twin = __import__("copy").deepcopy(u.data)  # (a deep copy of an MjData copies its model: same sizes, taken)
+    assert numerics.KERNELS.simulate(u.model, twin, 2)
+
+
+@needs_mujoco_calls
+def test_an_env_pickled_on_the_compiled_path_steps_where_the_kernels_are_off(tmp_path):
+    import pickle
+
+    env = gym.make("VTWAM/WipeVase-v0", camera=False).unwrapped
+    env.reset(seed=0)
+    path = tmp_path / "env.pkl"
+    path.write_bytes(pickle.dumps(env))
+    # A process whose kernels are not bound to MuJoCo (as with kernels built without its headers, or another
+    # MuJoCo version): the unpickled env makes the MuJoCo calls from Python.
+    code = ("import pickle, sys, numpy as np; from vtwam_gym import numerics; numerics._mujoco_calls = None; "
+            "env = pickle.loads(open(sys.argv[1], 'rb').read()); obs, *_ = env.step(np.zeros(7, np.float32)); "
+            "print(env.mujoco_calls_from_c, env.controller.mujoco_calls_from_c, obs['proprio'].tobytes().hex())")
+    out = subprocess.run([sys.executable, "-c", code, str(path)], capture_output=True, text=True, check=True)
+    expected, *_ = env.step(np.zeros(7, np.float32))
+    assert out.stdout.split() == ["False", "False", expected["proprio"].tobytes().hex()]

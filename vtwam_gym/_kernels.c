@@ -127,7 +127,6 @@ static int indices_within(const Buffer *buf, Py_ssize_t limit, const char *name)
     return 0;
 }
 
-/* numpy's minimum/maximum: a NaN operand propagates (a C comparison alone would drop it). */
 #ifdef VTWAM_MUJOCO_HEADERS
 /* The control step's MuJoCo calls (the IK's kinematics, the physics substeps) made from C, without a Python call
  * and its argument conversion for each.  Compiled where MuJoCo's headers were found at build time (setup.py);
@@ -151,17 +150,34 @@ static struct {
     PyObject *model_type, *data_type, *fatal_error;  /* mujoco.MjModel, mujoco.MjData, mujoco.FatalError */
 } mujoco_api;
 
-static _Thread_local jmp_buf mujoco_error_jump;
+/* The jump buffer of the innermost guarded MuJoCo call on this thread (each call keeps its own on its stack and
+ * restores the outer one: a kernel may run inside another's MuJoCo call, from a Python callback). */
+static _Thread_local jmp_buf *mujoco_error_jump;
 static _Thread_local char mujoco_error_message[1024];
 
 static void on_mujoco_log(const mjLogMessage *message) {
-    if (message->level >= mjLOG_ERROR) {
+    if (message->level >= mjLOG_ERROR && mujoco_error_jump) {
         snprintf(mujoco_error_message, sizeof(mujoco_error_message), "%s", message->subject);
-        longjmp(mujoco_error_jump, 1);
+        longjmp(*mujoco_error_jump, 1);
     }
     const mjfLogHandler global = mujoco_api.global_handler();
     if (global) global(message);
 }
+
+/* A guarded region: GUARD_BEGIN(name) ... GUARD_FAILED(name) ... GUARD_END(name).  The code after GUARD_BEGIN
+ * runs with MuJoCo's errors caught; after GUARD_FAILED, the code that runs when one was (the message in
+ * mujoco_error_message); GUARD_END restores the outer handler and jump buffer on either path. */
+#define GUARD_BEGIN(name)                                                                  \
+    jmp_buf name##_jump;                                                                   \
+    jmp_buf *const name##_outer = mujoco_error_jump;                                       \
+    const mjfLogHandler name##_previous = mujoco_api.set_thread_handler(on_mujoco_log);    \
+    mujoco_error_jump = &name##_jump;                                                      \
+    if (setjmp(name##_jump) == 0) {
+#define GUARD_FAILED(name) } else {
+#define GUARD_END(name)                                                                    \
+    }                                                                                      \
+    mujoco_error_jump = name##_outer;                                                      \
+    mujoco_api.set_thread_handler(name##_previous);
 
 /* bind_mujoco(mj_step, mj_kinematics, mj_comPos, mj_jacSite, set_thread_log_handler, global_log_handler,
  *             mj_version (addresses), MjModel, MjData, FatalError) -> bool: whether the library is the
@@ -253,6 +269,7 @@ static int is_mjdata(PyObject *obj) {
 }
 #endif  /* VTWAM_MUJOCO_HEADERS */
 
+/* numpy's minimum/maximum: a NaN operand propagates (a C comparison alone would drop it). */
 static inline double min_nan(double a, double b) { return (a < b || isnan(a)) ? a : b; }
 static inline double max_nan(double a, double b) { return (a > b || isnan(a)) ? a : b; }
 
@@ -1117,7 +1134,7 @@ static PyObject *pair_contacts(PyObject *self, PyObject *const *args, Py_ssize_t
     Buffer b[NBUF];
     memset(b, 0, sizeof(b));
     PyObject *result = NULL;
-    PyObject *const *outputs = args + SIDE;  /* side and the three outputs */
+    PyObject *const *outputs;  /* side and the three outputs */
 #ifdef VTWAM_MUJOCO_HEADERS
     if (nargs == NBUF - SIDE + 1 && is_mjdata(args[0])) {  /* (data, side, outputs): its contacts read in place */
         const mjData *d = mujoco_struct(args[0], mujoco_api.data_type, "data");
@@ -1129,6 +1146,7 @@ static PyObject *pair_contacts(PyObject *self, PyObject *const *args, Py_ssize_t
 #endif
     {
         if (expect_arguments("pair_contacts", nargs, NBUF)) return NULL;
+        outputs = args + SIDE;
         if (get_strided(args[GEOM], &b[GEOM], KIND_I32, 2, -1, 2, names[GEOM])) goto done;
         const Py_ssize_t rows = b[GEOM].view.shape[0];
         if (get_strided(args[ADDRESS], &b[ADDRESS], KIND_I32, 1, rows, 0, names[ADDRESS])
@@ -1278,9 +1296,39 @@ done:
 /* ------------------------------------------------- MuJoCo calls from C */
 
 #ifdef VTWAM_MUJOCO_HEADERS
-/* Raise MuJoCo's error, caught by on_mujoco_log, as mujoco.FatalError. */
+/* Raise MuJoCo's error, caught by on_mujoco_log, as mujoco.FatalError; or, where a Python callback's exception
+ * made MuJoCo stop (the bindings' callbacks set it, then call mju_error), leave that exception, as the bindings
+ * do. */
 static void raise_mujoco_error(void) {
-    PyErr_SetString(mujoco_api.fatal_error, mujoco_error_message);
+    if (!PyErr_Occurred()) PyErr_SetString(mujoco_api.fatal_error, mujoco_error_message);
+}
+
+/* The mjModel behind `model` and the mjData behind `data`, which must be made for that model or one of the same
+ * sizes (MjData.model; a deep copy of an MjData copies its model too); 0, or -1 with an error set. */
+static int model_and_data(PyObject *model, PyObject *data, const char *data_name, const mjModel **m, mjData **d) {
+    static PyObject *model_attribute = NULL;
+    *m = mujoco_struct(model, mujoco_api.model_type, "model");
+    if (!*m) return -1;
+    *d = mujoco_struct(data, mujoco_api.data_type, data_name);
+    if (!*d) return -1;
+    if (!model_attribute && !(model_attribute = PyUnicode_InternFromString("model"))) return -1;
+    PyObject *own = PyObject_GetAttr(data, model_attribute);
+    if (!own) return -1;
+    int same = own == model;
+    if (!same) {  /* another wrapper of the same mjModel, or a model of the same sizes (all before its options) */
+        const mjModel *own_model = mujoco_struct(own, mujoco_api.model_type, "data.model");
+        same = own_model && (own_model == *m || memcmp(own_model, *m, offsetof(mjModel, opt)) == 0);
+        if (!own_model) {
+            Py_DECREF(own);
+            return -1;
+        }
+    }
+    Py_DECREF(own);
+    if (!same) {
+        PyErr_Format(PyExc_ValueError, "%s was made for a model of other sizes than the one given", data_name);
+        return -1;
+    }
+    return 0;
 }
 
 /* Whether every value is finite (none NaN or infinite). */
@@ -1304,10 +1352,9 @@ static int divergence_warnings(const mjData *d) {
 static PyObject *simulate(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
     (void)self;
     if (expect_arguments("simulate", nargs, 3)) return NULL;
-    const mjModel *m = mujoco_struct(args[0], mujoco_api.model_type, "model");
-    if (!m) return NULL;
-    mjData *d = mujoco_struct(args[1], mujoco_api.data_type, "data");
-    if (!d) return NULL;
+    const mjModel *m;
+    mjData *d;
+    if (model_and_data(args[0], args[1], "data", &m, &d)) return NULL;
     const long substeps = PyLong_AsLong(args[2]);
     if (substeps == -1 && PyErr_Occurred()) return NULL;
     if (substeps < 1) {
@@ -1318,17 +1365,15 @@ static PyObject *simulate(PyObject *self, PyObject *const *args, Py_ssize_t narg
     const int warnings_before = divergence_warnings(d);
     volatile int failed = 0;
     Py_BEGIN_ALLOW_THREADS
-    const mjfLogHandler previous = mujoco_api.set_thread_handler(on_mujoco_log);
-    if (setjmp(mujoco_error_jump) == 0) {
+    GUARD_BEGIN(physics)
         model->opt.disableflags |= mjDSBL_SENSOR;
         for (long i = 0; i < substeps - 1; i++) mujoco_api.step(m, d);
         model->opt.disableflags &= ~mjDSBL_SENSOR;
         mujoco_api.step(m, d);
-    } else {
+    GUARD_FAILED(physics)
         model->opt.disableflags &= ~mjDSBL_SENSOR;
         failed = 1;
-    }
-    mujoco_api.set_thread_handler(previous);
+    GUARD_END(physics)
     Py_END_ALLOW_THREADS
     if (failed) {
         raise_mujoco_error();
@@ -1343,15 +1388,16 @@ static PyObject *simulate(PyObject *self, PyObject *const *args, Py_ssize_t narg
  *             target_pos (3,), target_mat (3, 3), q (n,), rest_q (n,), q_low (n,), q_high (n,),
  *             workspace_low (3,), workspace_high (3,), pose_params (4,), ik_params (2,), jacobian (6, nv),
  *             target_pos_out (3,), target_mat_out (3, 3), q_out (n,), ctrl (>= n + 2,),
- *             site, iterations, gripper_stroke) -> bool
+ *             site, iterations, gripper_actuator) -> bool
  *
  * A whole action of the environment in one call, the same numbers as VTWAMEnv._validate_action and
  * _apply_action: False (nothing written) if an entry of the action is NaN or infinite; else the action clipped
  * to [-1, 1] moves the commanded TCP pose (command_pose, with pose_params scaling it by the per-step limits)
  * into target_pos_out and target_mat_out, `iterations` IK iterations from q (each: the arm's joints into
  * kin_data's qpos, mj_kinematics, mj_comPos and mj_jacSite on kin_data, then ik_step) give q_out, and ctrl
- * receives q_out followed by the two fingers' target (1 - g) / 2 x gripper_stroke / 2 [m] (g: the clipped
- * action's last entry).  kin_data is the controller's private MjData; ctrl is the simulation's. */
+ * receives q_out followed by the two fingers' target (1 - g) / 2 x stroke / 2 [m] (g: the clipped action's last
+ * entry, stroke twice the upper control limit of actuator gripper_actuator).  kin_data is the controller's
+ * private MjData (made for `model`); ctrl is the simulation's. */
 static PyObject *arm_command(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
     (void)self;
     enum { ACTION, MEASURED, QADR, DOF, TPOS, TMAT, Q, REST, QLOW, QHIGH, WLOW, WHIGH, POSE_PARAMS, IK_PARAMS,
@@ -1361,20 +1407,20 @@ static PyObject *arm_command(PyObject *self, PyObject *const *args, Py_ssize_t n
                                       "workspace_high", "pose_params", "ik_params", "jacobian", "target_pos_out",
                                       "target_mat_out", "q_out", "ctrl"};
     if (expect_arguments("arm_command", nargs, NBUF + 5)) return NULL;
-    const mjModel *m = mujoco_struct(args[0], mujoco_api.model_type, "model");
-    if (!m) return NULL;
-    mjData *kin = mujoco_struct(args[1], mujoco_api.data_type, "kin_data");
-    if (!kin) return NULL;
+    const mjModel *m;
+    mjData *kin;
+    if (model_and_data(args[0], args[1], "kin_data", &m, &kin)) return NULL;
     PyObject *const *arrays = args + 2;
     const long site = PyLong_AsLong(arrays[NBUF]), iterations = PyLong_AsLong(arrays[NBUF + 1]);
-    double gripper_stroke;
-    if ((site == -1 || iterations == -1) && PyErr_Occurred()) return NULL;
-    if (double_argument(arrays[NBUF + 2], &gripper_stroke)) return NULL;
-    if (site < 0 || site >= m->nsite || iterations < 1) {
-        PyErr_Format(PyExc_ValueError, "site %ld must be a site of the model and iterations (%ld) at least 1", site,
-                     iterations);
+    const long gripper = PyLong_AsLong(arrays[NBUF + 2]);
+    if ((site == -1 || iterations == -1 || gripper == -1) && PyErr_Occurred()) return NULL;
+    if (site < 0 || site >= m->nsite || iterations < 1 || gripper < 0 || gripper >= m->nu) {
+        PyErr_Format(PyExc_ValueError, "site %ld and gripper_actuator %ld must be the model's and iterations (%ld) at "
+                     "least 1", site, gripper, iterations);
         return NULL;
     }
+    /* the fingers' joint range: the stroke of both, as VTWAMEnv.gripper_target reads it at every step */
+    const double gripper_stroke = m->actuator_ctrlrange[2 * gripper + 1] * 2;
     Buffer b[NBUF];
     memset(b, 0, sizeof(b));
     PyObject *result = NULL;
@@ -1423,15 +1469,14 @@ static PyObject *arm_command(PyObject *self, PyObject *const *args, Py_ssize_t n
         goto done;
     }
     double *pos = b[TPOS_OUT].view.buf, *mat = b[TMAT_OUT].view.buf, *q_out = b[Q_OUT].view.buf;
-    memcpy(pos, b[TPOS].view.buf, 3 * sizeof(double));
-    memcpy(mat, b[TMAT].view.buf, 9 * sizeof(double));
+    memmove(pos, b[TPOS].view.buf, 3 * sizeof(double));  /* (an output may be its input) */
+    memmove(mat, b[TMAT].view.buf, 9 * sizeof(double));
     move_pose(pos, mat, action, action + 3, b[MEASURED].view.buf, b[WLOW].view.buf, b[WHIGH].view.buf,
               b[POSE_PARAMS].view.buf);
     const long long *qadr = b[QADR].view.buf, *dof = b[DOF].view.buf;
     double *jacobian = b[JAC].view.buf, q[IK_MAX_JOINTS];
     memcpy(q, b[Q].view.buf, joints * sizeof(double));
-    const mjfLogHandler previous = mujoco_api.set_thread_handler(on_mujoco_log);
-    if (setjmp(mujoco_error_jump) == 0) {
+    GUARD_BEGIN(kinematics)
         for (long it = 0; it < iterations && !failed; it++) {
             for (Py_ssize_t j = 0; j < joints; j++) kin->qpos[qadr[j]] = q[j];
             mujoco_api.kinematics(m, kin);
@@ -1443,10 +1488,9 @@ static PyObject *arm_command(PyObject *self, PyObject *const *args, Py_ssize_t n
                 failed = 1;
             memcpy(q, q_out, joints * sizeof(double));
         }
-    } else {
+    GUARD_FAILED(kinematics)
         failed = 2;
-    }
-    mujoco_api.set_thread_handler(previous);
+    GUARD_END(kinematics)
     if (failed) {
         if (failed == 2) raise_mujoco_error();
         goto done;
@@ -1472,11 +1516,13 @@ static PyObject *xense_read(PyObject *self, PyObject *const *args, Py_ssize_t na
     (void)self;
     enum { MODEL, DATA, WELD, SHAPE, PLATES, REACH, VERTICES, RAW_DEPTH, CONTACT, SITES, BASIS_R, BASIS_C, FILTER,
            PARAMS, DEFORMATION, FORCE, WRENCH, OBSERVATION, NARGS };
-    if (nargs != NARGS && expect_arguments("xense_read", nargs, NARGS - 1)) return NULL;
-    const mjModel *m = mujoco_struct(args[MODEL], mujoco_api.model_type, "model");
-    if (!m) return NULL;
-    const mjData *d = mujoco_struct(args[DATA], mujoco_api.data_type, "data");
-    if (!d) return NULL;
+    if (nargs != NARGS && nargs != NARGS - 1) {
+        PyErr_Format(PyExc_TypeError, "xense_read takes %d or %d arguments, got %zd", NARGS - 1, NARGS, nargs);
+        return NULL;
+    }
+    const mjModel *m;
+    mjData *d;
+    if (model_and_data(args[MODEL], args[DATA], "data", &m, &d)) return NULL;
     Buffer taxel[TD_NBUF], xense[XM_NBUF];
     memset(taxel, 0, sizeof(taxel));
     memset(xense, 0, sizeof(xense));

@@ -191,26 +191,37 @@ class CartesianController:
                                           measured_pos)
 
     def command_action_native(self, action: np.ndarray, measured_pos: np.ndarray, ctrl: np.ndarray,
-                              gripper_stroke: float) -> bool:
+                              gripper_actuator: int) -> bool | None:
         """:meth:`command_action` of a raw action and the environment's gripper target, in one compiled call
         (``arm_command`` in ``vtwam_gym/_kernels.c``; needs :attr:`mujoco_calls_from_c`).
 
         ``action`` (7,) float32 or float64, C-contiguous, is clipped to [-1, 1]; its first six entries command the
         arm, and ``ctrl`` (the simulation's, (nu,)) receives the joint targets (7,) [rad] and then both fingers'
-        target ``(1 − g) / 2 × gripper_stroke / 2`` [m] (``g``: the last entry; VTWAMEnv.gripper_target).  The
-        same numbers as the environment's validation, :meth:`command_action` and its ctrl writes.  Returns False,
-        with nothing changed, if an entry is NaN or infinite."""
+        target ``(1 − g) / 2 × stroke / 2`` [m] (``g``: the last entry; ``stroke``: twice the upper control limit
+        of actuator ``gripper_actuator``, as VTWAMEnv.gripper_target).  The same numbers as the environment's
+        validation, :meth:`command_action` and its ctrl writes.  Returns False, with nothing changed, if an entry
+        is NaN or infinite; None, with nothing changed, where the kernel does not take the controller's state as
+        it is (a pose set to a list or float32, ``iterations`` set below 1): the Python path then converts it or
+        raises."""
         self._derive_settings()
         target_pos, target_mat, q_target = np.empty(3), np.empty((3, 3)), np.empty(len(self._qlow))
-        if not KERNELS.arm_command(
+        try:
+            done = KERNELS.arm_command(
                 self.model, self._kin, action, measured_pos, self._qadr_array, self._dofadr, self.target_pos,
                 self.target_mat, self.q_target, self.rest_qpos, self._qlow, self._qhigh, self._workspace_low,
                 self._workspace_high, self._action_pose_params, self._ik_params, self._jac, target_pos,
-                target_mat, q_target, ctrl, self._site_id, self.iterations, gripper_stroke):
-            return False
-        # New arrays each step, as the Python path makes: a caller's copy of the old pose stays as it was.
-        self.target_pos, self.target_mat, self.q_target = target_pos, target_mat, q_target
-        return True
+                target_mat, q_target, ctrl, self._site_id, self.iterations, gripper_actuator)
+        except (ValueError, TypeError):  # (refused before anything was written)
+            return None
+        if done:  # New arrays each step, as the Python path makes: a caller's copy of the old pose stays.
+            self.target_pos, self.target_mat, self.q_target = target_pos, target_mat, q_target
+        return done
+
+    def __setstate__(self, state: dict) -> None:
+        # A controller unpickled where the MuJoCo calls are not bound (no kernels, another MuJoCo) makes them
+        # from Python.
+        self.__dict__.update(state)
+        self.mujoco_calls_from_c = bool(self.mujoco_calls_from_c and self.native and _MUJOCO_CALLS is not None)
 
     def _command_native(self, delta_pos: np.ndarray, delta_rot: np.ndarray, measured_pos: np.ndarray,
                         pose_params: np.ndarray | None = None) -> np.ndarray:

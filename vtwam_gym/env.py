@@ -60,6 +60,7 @@ DATA_ARRAYS = ("qpos", "qvel", "ctrl", "xpos", "xmat", "site_xpos", "site_xmat",
                "mocap_pos", "mocap_quat", "qfrc_applied", "xfrc_applied", "warning.number")
 TACTILE_SHAPE = (6, 35, 20)
 ACTION_DIM = 7
+GRIPPER_ACTUATOR = 7  # the fingers' position actuators: 7 and 8, after the arm's seven
 _KERNEL_ACTION_DTYPES = (np.dtype(np.float32), np.dtype(np.float64))  # native byte order: what the kernel reads
 # The home orientation: approach axis pointing down, fingers closing along world y, the wrist camera on the
 # robot side of the gripper looking forward and down.
@@ -152,12 +153,11 @@ class VTWAMEnv(gym.Env):
         self._tool_dofadr = self.model.jnt_dofadr[self.model.body_jntadr[self._tool]]
         self.controller.rest_qpos = _NOMINAL_ARM_GUESS.copy()
         self._home_q = home_joint_positions(self.controller, self.home_tcp_pos, DOWN, _NOMINAL_ARM_GUESS)
-        self._gripper_stroke = float(self._model_arrays.actuator_ctrlrange[7, 1]) * 2  # [m], both fingers
         # Whether the step's MuJoCo calls are made from C (action → ctrl with the IK's kinematics, and the physics
         # substeps): where the compiled kernels are bound to MuJoCo and the task keeps the base class's action
         # mapping.  Else the same calls are made from Python, with the same numbers.
-        base_mapping = type(self).gripper_target is VTWAMEnv.gripper_target and (
-            type(self)._apply_action is VTWAMEnv._apply_action)
+        base_mapping = all(getattr(type(self), name) is getattr(VTWAMEnv, name)
+                           for name in ("gripper_target", "_apply_action", "_validate_action", "_simulate"))
         self.mujoco_calls_from_c = self.controller.mujoco_calls_from_c and base_mapping
         self.xense = XensePads(self.model, ("left", "right"), self.sensor_config)
         self.tactile_reading = XenseReading.zeros(self.sensor_config.rows, self.sensor_config.cols, pads=2)
@@ -181,6 +181,12 @@ class VTWAMEnv(gym.Env):
         self._unstable = False
         self._contacts_now: dict[ContactPair, PairContacts] = {}
         self._tool_reach = 0.0  # |tool origin − TCP| in the grasp [m], set at reset
+
+    def __setstate__(self, state: dict) -> None:
+        # An environment unpickled where the MuJoCo calls are not bound (no kernels, another MuJoCo) makes them
+        # from Python (its controller's __setstate__ has decided).
+        self.__dict__.update(state)
+        self.mujoco_calls_from_c = bool(self.mujoco_calls_from_c and self.controller.mujoco_calls_from_c)
 
     # ------------------------------------------------------------ task hooks
     def build_scene(self, spec: mujoco.MjSpec) -> None:
@@ -327,7 +333,7 @@ class VTWAMEnv(gym.Env):
         if (self.mujoco_calls_from_c and type(action) is np.ndarray and action.shape == (ACTION_DIM,)
                 and action.dtype in _KERNEL_ACTION_DTYPES and action.flags.c_contiguous):
             if self.controller.command_action_native(action, self.data_arrays.site_xpos[self._tcp],
-                                                     self.data_arrays.ctrl, self._gripper_stroke):
+                                                     self.data_arrays.ctrl, GRIPPER_ACTUATOR):
                 return
         self._apply_action(self._validate_action(action))  # (raises for a NaN or infinite entry)
 
@@ -350,12 +356,14 @@ class VTWAMEnv(gym.Env):
         arrays = self.data_arrays
         # |action| ≤ 1 (validated), so the scaled deltas are within the controller's limits exactly.
         q_target = self.controller.command_action(action, arrays.site_xpos[self._tcp])
-        arrays.ctrl[:7] = q_target
-        arrays.ctrl[7:9] = self.gripper_target(action[6])
+        arrays.ctrl[:GRIPPER_ACTUATOR] = q_target
+        arrays.ctrl[GRIPPER_ACTUATOR:GRIPPER_ACTUATOR + 2] = self.gripper_target(action[6])
 
     def gripper_target(self, command: float) -> float:
         """Per-finger joint target [m] of gripper command ``command`` ∈ [-1, 1] (+1 closed)."""
-        return (1.0 - float(command)) / 2.0 * self._gripper_stroke / 2.0  # (Python floats: the same numbers)
+        # (Python floats: the same numbers as the compiled path's)
+        stroke = float(self._model_arrays.actuator_ctrlrange[GRIPPER_ACTUATOR, 1]) * 2
+        return (1.0 - float(command)) / 2.0 * stroke / 2.0
 
     def _simulate(self) -> None:
         model, data, option = self.model, self.data, self._model_arrays.opt
@@ -365,8 +373,10 @@ class VTWAMEnv(gym.Env):
             return
         bad_before = self._instability_warnings()
         option.disableflags |= _SENSORS_OFF
-        mujoco.mj_step(model, data, self.n_substeps - 1)
-        option.disableflags &= ~_SENSORS_OFF
+        try:
+            mujoco.mj_step(model, data, self.n_substeps - 1)
+        finally:  # (the flag cleared whether or not MuJoCo raised, as the kernel clears it)
+            option.disableflags &= ~_SENSORS_OFF
         mujoco.mj_step(model, data)
         self._contacts_now.clear()
         finite = all_finite(self.data_arrays.qpos) and all_finite(self.data_arrays.qvel)
@@ -563,13 +573,19 @@ class CoverageCells:
     def __init__(self, model: mujoco.MjModel, marker_geoms, done_rgba=None) -> None:
         self.model = model
         self.markers = np.asarray(marker_geoms, dtype=int)
-        # Which cells are done: read-only outside this class (mark_near and mark_done change it), so the count
-        # of done cells kept beside it stays true and the coverage needs no pass over the array.
-        self.done = np.zeros(len(self.markers), bool)
-        self.done.flags.writeable = False
+        # Which cells are done, changed only by mark_near and mark_done, so that the count kept beside it stays
+        # true and the coverage needs no pass over the array.
+        self._done = np.zeros(len(self.markers), bool)
         self._done_count = 0
         self.done_rgba = done_rgba
         self.newly_done = 0
+
+    @property
+    def done(self) -> np.ndarray:
+        """Which cells are done (N,) bool: a read-only view (:meth:`mark_near` and :meth:`mark_done` change it)."""
+        view = self._done.view()
+        view.flags.writeable = False
+        return view
 
     def mark_near(self, centres_world: np.ndarray | Callable[[], np.ndarray], points, radius: float) -> None:
         """Mark every cell whose centre (N, 3) [m] lies within ``radius`` [m] of one of ``points`` (k, 3).
@@ -585,14 +601,14 @@ class CoverageCells:
         if callable(centres_world):
             centres_world = centres_world()
         if KERNELS is not None:
-            new = np.empty(len(self.done), bool)
+            new = np.empty(len(self._done), bool)
             self.newly_done = KERNELS.cells_near(np.ascontiguousarray(centres_world, dtype=float), points,
-                                                 self.done, new, radius * radius)
+                                                 self._done, new, radius * radius)
         else:
             offsets = centres_world[None, :, :] - points[:, None, :]  # (k, N, 3)
             dx, dy, dz = offsets[..., 0], offsets[..., 1], offsets[..., 2]
             near = ((dx * dx + dz * dz) + dy * dy < radius * radius).any(axis=0)
-            new = near & ~self.done
+            new = near & ~self._done
             self.newly_done = int(np.count_nonzero(new))
         if self.newly_done:
             self._add_done(new, self.newly_done)
@@ -600,7 +616,7 @@ class CoverageCells:
     def mark_done(self, cells) -> int:
         """Mark the cells of a boolean mask (N,) done (scripted probes and tests); returns how many are new.
         Unlike :meth:`mark_near` it leaves :attr:`newly_done` (the last update's reward) as it is."""
-        new = np.asarray(cells, dtype=bool).reshape(len(self.done)) & ~self.done
+        new = np.asarray(cells, dtype=bool).reshape(len(self._done)) & ~self._done
         count = int(np.count_nonzero(new))
         if count:
             self._add_done(new, count)
@@ -608,9 +624,7 @@ class CoverageCells:
 
     def _add_done(self, new: np.ndarray, count: int) -> None:
         """Mark ``count`` new cells (mask ``new``, none of them done yet) done, their markers too."""
-        self.done.flags.writeable = True
-        self.done |= new
-        self.done.flags.writeable = False
+        self._done |= new
         self._done_count += count
         if self.done_rgba is None:
             self.model.geom_rgba[self.markers[new], 3] = 0.0
@@ -619,12 +633,12 @@ class CoverageCells:
 
     @property
     def fraction(self) -> float:
-        return self._done_count / len(self.done)  # (the count kept as cells get done: no pass over the array)
+        return self._done_count / len(self._done)  # (the count kept as cells get done: no pass over the array)
 
     @property
     def progress_reward(self) -> float:
         """Newly done cells of the last update, as a fraction of all cells."""
-        return self.newly_done / len(self.done)
+        return self.newly_done / len(self._done)
 
 
 class SurfaceTaskEnv(VTWAMEnv):
