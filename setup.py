@@ -1,4 +1,4 @@
-"""The compiled kernels (``vtwam_gym/_kernels.c``, CPython's C API only); everything else is in pyproject.toml.
+"""The compiled kernels (``vtwam_gym/_kernels.c``, CPython's C API and MuJoCo's headers); the rest is in pyproject.toml.
 
 The extension is optional: without a C compiler the install goes on and ``vtwam_gym`` runs the same models in
 numpy (``vtwam_gym.numerics.native_kernels()`` tells which).  No fused multiply-adds (``-ffp-contract=off``), so

@@ -8,7 +8,9 @@
  * Arguments are objects with the buffer protocol (numpy arrays): C-contiguous, float64 ('d') or int64 (the
  * contact fields of mjData, strided views of its contact structs, are read through their strides), and
  * every size and index is checked before anything is written, so a wrong argument raises instead of
- * reading or writing out of bounds.
+ * reading or writing out of bounds.  Where MuJoCo's headers were found at build time (VTWAM_MUJOCO_HEADERS),
+ * the kernels of the last section also take MjModel and MjData objects, read their structs in place and call
+ * MuJoCo itself (see there).
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
