@@ -939,18 +939,30 @@ def test_mujoco_calling_kernels_refuse_data_of_another_model(wipe_vase):
 
 
 @needs_mujoco_calls
-def test_an_env_pickled_on_the_compiled_path_steps_where_the_kernels_are_off(tmp_path):
+@pytest.mark.parametrize("elsewhere", ["kernels_unbound", "no_kernels"])
+def test_an_env_pickled_on_the_compiled_path_steps_where_the_kernels_are_off(tmp_path, elsewhere):
+    """Unpickled in a process whose kernels are not bound to MuJoCo (built without its headers, another MuJoCo)
+    the env makes the MuJoCo calls from Python, with the same numbers; in one without kernels at all
+    (VTWAM_DISABLE_KERNELS), every object that chose a kernel computes with numpy (numpy's rounding)."""
     import pickle
 
     env = gym.make("VTWAM/WipeVase-v0", camera=False).unwrapped
     env.reset(seed=0)
     path = tmp_path / "env.pkl"
     path.write_bytes(pickle.dumps(env))
-    # A process whose kernels are not bound to MuJoCo (as with kernels built without its headers, or another
-    # MuJoCo version): the unpickled env makes the MuJoCo calls from Python.
-    code = ("import pickle, sys, numpy as np; from vtwam_gym import numerics; numerics._mujoco_calls = None; "
+    unbind = "numerics._mujoco_calls = None; " if elsewhere == "kernels_unbound" else ""
+    code = ("import pickle, sys, numpy as np; from vtwam_gym import numerics; " + unbind +
             "env = pickle.loads(open(sys.argv[1], 'rb').read()); obs, *_ = env.step(np.zeros(7, np.float32)); "
-            "print(env.mujoco_calls_from_c, env.controller.mujoco_calls_from_c, obs['proprio'].tobytes().hex())")
-    out = subprocess.run([sys.executable, "-c", code, str(path)], capture_output=True, text=True, check=True)
+            "print(env.mujoco_calls_from_c, env.controller.native, env.xense.native, "
+            "' '.join(map(repr, obs['proprio'].tolist())))")
+    variables = {**os.environ, numerics.DISABLE_KERNELS_VARIABLE: "1" if elsewhere == "no_kernels" else "0"}
+    out = subprocess.run([sys.executable, "-c", code, str(path)], capture_output=True, text=True, check=True,
+                         env=variables).stdout.split()
     expected, *_ = env.step(np.zeros(7, np.float32))
-    assert out.stdout.split() == ["False", "False", expected["proprio"].tobytes().hex()]
+    native = str(elsewhere == "kernels_unbound")
+    assert out[:3] == ["False", native, native]
+    proprio = np.array([float(x) for x in out[3:]], np.float32)
+    if elsewhere == "kernels_unbound":
+        np.testing.assert_array_equal(proprio, expected["proprio"])
+    else:
+        np.testing.assert_allclose(proprio, expected["proprio"], atol=1e-6)

@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 
-from vtwam_gym.numerics import KERNELS, ArrayViews, as_basic_index, clip, mujoco_calls
+from vtwam_gym.numerics import KERNELS, ArrayViews, KernelChoice, as_basic_index, clip, mujoco_calls
 from vtwam_gym.robot import JOINT_NAMES
 
 try:
@@ -55,7 +55,7 @@ class ControllerLimits:
 
 
 @dataclass
-class CartesianController:
+class CartesianController(KernelChoice):
     """Damped-least-squares IK from a commanded TCP pose to arm joint targets.
 
     Args:
@@ -220,7 +220,7 @@ class CartesianController:
     def __setstate__(self, state: dict) -> None:
         # A controller unpickled where the MuJoCo calls are not bound (no kernels, another MuJoCo) makes them
         # from Python.
-        self.__dict__.update(state)
+        super().__setstate__(state)  # (numpy where this process has no kernels)
         self.mujoco_calls_from_c = bool(self.mujoco_calls_from_c and self.native and _MUJOCO_CALLS is not None)
 
     def _command_native(self, delta_pos: np.ndarray, delta_rot: np.ndarray, measured_pos: np.ndarray,

@@ -70,6 +70,19 @@ def _bind_mujoco(kernels: ModuleType | None) -> ModuleType | None:
     return kernels
 
 
+class KernelChoice:
+    """Base of the objects that pick the compiled kernels or numpy at construction (their ``native`` flag).
+    Unpickled or copied in a process without the kernels, such an object computes with numpy instead of failing
+    on the kernel it was made for (the same model; numpy's rounding)."""
+
+    native: bool
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        if KERNELS is None:
+            self.native = False
+
+
 def native_kernels() -> bool:
     """Whether the compiled kernels are in use (else numpy computes the same models, a few times slower)."""
     return KERNELS is not None

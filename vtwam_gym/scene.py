@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from vtwam_gym.numerics import KERNELS, mujoco_calls
+from vtwam_gym.numerics import KERNELS, KernelChoice, mujoco_calls
 
 # Whether the contact kernel reads an MjData's contacts in place (where the MuJoCo calls are bound) rather than
 # through the strided views that data.contact makes at each access.
@@ -138,7 +138,7 @@ class PairContacts:
 _NO_CONTACTS = PairContacts(np.zeros((0, 3)), np.zeros(0), np.zeros(0))
 
 
-class ContactPair:
+class ContactPair(KernelChoice):
     """Selects the contacts between two disjoint geom sets ``geoms_a`` and ``geoms_b`` (ids) from
     ``mjData.contact``: one table lookup per contact instead of set tests, because tasks read them every step
     (through :meth:`vtwam_gym.env.VTWAMEnv.contacts`, which reads each pair once per control step).

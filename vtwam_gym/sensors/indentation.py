@@ -29,7 +29,7 @@ from collections.abc import Sequence
 import mujoco
 import numpy as np
 
-from vtwam_gym.numerics import KERNELS, ArrayViews, mujoco_calls
+from vtwam_gym.numerics import KERNELS, ArrayViews, KernelChoice, mujoco_calls
 
 # Whether the kernel reads an MjData's contacts in place (where the MuJoCo calls are bound) rather than through
 # the strided view data.contact.geom makes at each access.
@@ -41,7 +41,7 @@ _ANALYTIC_SHAPES = {int(t) for t in (_G.mjGEOM_PLANE, _G.mjGEOM_SPHERE, _G.mjGEO
                                      _G.mjGEOM_CYLINDER, _G.mjGEOM_BOX)}
 
 
-class TaxelIndentation:
+class TaxelIndentation(KernelChoice):
     """Penetration depths (P, N) [m] at the N vertices of P plate geoms.
 
     Args:

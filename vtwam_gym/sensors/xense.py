@@ -43,7 +43,7 @@ from dataclasses import dataclass, replace
 import mujoco
 import numpy as np
 
-from vtwam_gym.numerics import KERNELS, ArrayViews, clip, mujoco_calls
+from vtwam_gym.numerics import KERNELS, ArrayViews, KernelChoice, clip, mujoco_calls
 from vtwam_gym.sensors.indentation import TaxelIndentation, plate_mesh
 
 # Whether the compiled path reads the MjData in place in one call (xense_read; where the MuJoCo calls are bound).
@@ -191,7 +191,7 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return a[:, _NEXT_AXIS] * b[:, _PREVIOUS_AXIS] - a[:, _PREVIOUS_AXIS] * b[:, _NEXT_AXIS]
 
 
-class XensePads:
+class XensePads(KernelChoice):
     """The sim Xense sensors of several pads, evaluated together in one vectorised pass.
 
     All arrays carry a leading pad axis in the order of ``sides``.  The environment reads both fingers with
