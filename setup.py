@@ -8,7 +8,7 @@ root vectorise (sqrt then no longer sets errno, which nothing reads; its results
 Where the mujoco package is importable at build time (pyproject.toml's build requirements pin the version the
 package runs with), its C headers compile the kernels that call MuJoCo from C (the control step's kinematics and
 physics substeps, ``VTWAM_MUJOCO_HEADERS``); they bind to the loaded libmujoco at run time and only where it is
-the headers' version (``vtwam_gym.numerics.mujoco_calls``).
+the headers' version (``vtwam_gym.numerics.MUJOCO_CALLS``).
 """
 
 import os

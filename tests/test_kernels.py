@@ -632,7 +632,7 @@ def test_proprio_kernel_equals_the_numpy_layout(monkeypatch):
 
 # ------------------------------------------------------------ MuJoCo calls from C
 
-needs_mujoco_calls = pytest.mark.skipif(numerics.mujoco_calls() is None,
+needs_mujoco_calls = pytest.mark.skipif(numerics.MUJOCO_CALLS is None,
                                         reason="kernels not compiled with MuJoCo's headers, or another MuJoCo")
 
 
@@ -750,6 +750,8 @@ def test_mujoco_calling_kernels_refuse_bad_arguments(wipe_vase):
     assert command() is True
     with pytest.raises(ValueError, match="7 float32 or float64"):
         command(action=np.zeros(6))
+    with pytest.raises(ValueError, match=r"shape \(7,\)"):
+        command(action=np.zeros((7, 1)))
     with pytest.raises(ValueError, match="jacobian must hold"):
         command(jac=np.zeros((6, 3)))
     with pytest.raises(ValueError, match="dof_index"):
@@ -867,7 +869,7 @@ def test_kernels_compiled_with_mujoco_headers_bind_to_the_installed_mujoco():
     test of the MuJoCo-calling kernels would skip unnoticed."""
     if not hasattr(numerics.KERNELS, "bind_mujoco"):
         pytest.skip("kernels compiled without MuJoCo's headers")
-    assert numerics.mujoco_calls() is numerics.KERNELS
+    assert numerics.MUJOCO_CALLS is numerics.KERNELS
     env = gym.make("VTWAM/WipeVase-v0", camera=False)
     assert env.unwrapped.mujoco_calls_from_c and env.unwrapped.controller.mujoco_calls_from_c
     env.close()
@@ -950,7 +952,7 @@ def test_an_env_pickled_on_the_compiled_path_steps_where_the_kernels_are_off(tmp
     env.reset(seed=0)
     path = tmp_path / "env.pkl"
     path.write_bytes(pickle.dumps(env))
-    unbind = "numerics._mujoco_calls = None; " if elsewhere == "kernels_unbound" else ""
+    unbind = "numerics.MUJOCO_CALLS = None; " if elsewhere == "kernels_unbound" else ""
     code = ("import pickle, sys, numpy as np; from vtwam_gym import numerics; " + unbind +
             "env = pickle.loads(open(sys.argv[1], 'rb').read()); obs, *_ = env.step(np.zeros(7, np.float32)); "
             "print(env.mujoco_calls_from_c, env.controller.native, env.xense.native, "

@@ -1433,8 +1433,9 @@ static PyObject *arm_command(PyObject *self, PyObject *const *args, Py_ssize_t n
     }
     b[ACTION].held = 1;
     const int single = format_is(&b[ACTION].view, KIND_F32);
-    if ((!single && !format_is(&b[ACTION].view, KIND_F64)) || count_of(&b[ACTION]) != 7) {
-        PyErr_SetString(PyExc_ValueError, "action must hold 7 float32 or float64 values");
+    if ((!single && !format_is(&b[ACTION].view, KIND_F64)) || b[ACTION].view.ndim != 1
+        || b[ACTION].view.shape[0] != 7) {
+        PyErr_SetString(PyExc_ValueError, "action must be 7 float32 or float64 values of shape (7,)");
         goto done;
     }
     if (get_buffer(arrays[QADR], &b[QADR], KIND_I64, 0, -1, names[QADR])) goto done;
@@ -1574,7 +1575,7 @@ static PyMethodDef methods[] = {
      "One damped-least-squares IK iteration (see vtwam_gym.control.CartesianController.solve_ik)."},
 #ifdef VTWAM_MUJOCO_HEADERS
     {"bind_mujoco", (PyCFunction)(void (*)(void))bind_mujoco, METH_FASTCALL,
-     "Bind the MuJoCo functions the MuJoCo-calling kernels use (see vtwam_gym.numerics.mujoco_calls)."},
+     "Bind the MuJoCo functions the MuJoCo-calling kernels use (see vtwam_gym.numerics.MUJOCO_CALLS)."},
     {"simulate", (PyCFunction)(void (*)(void))simulate, METH_FASTCALL,
      "One control step's physics substeps (see vtwam_gym.env.VTWAMEnv._simulate)."},
     {"xense_read", (PyCFunction)(void (*)(void))xense_read, METH_FASTCALL,

@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 
-from vtwam_gym.numerics import KERNELS, ArrayViews, KernelChoice, as_basic_index, clip, mujoco_calls
+from vtwam_gym.numerics import KERNELS, MUJOCO_CALLS, ArrayViews, KernelChoice, as_basic_index, clip
 from vtwam_gym.robot import JOINT_NAMES
 
 try:
@@ -36,11 +36,6 @@ try:
         return _umath_linalg.inv(matrix, signature="d->d")
 except ImportError:  # a numpy without the private module: the public function computes the same
     _inverse = np.linalg.inv
-
-
-# Bound when this module is imported (after mujoco), so that a controller unpickled in another process finds the
-# kernels bound there too.
-_MUJOCO_CALLS = mujoco_calls()
 
 
 @dataclass(frozen=True)
@@ -95,7 +90,7 @@ class CartesianController(KernelChoice):
         self._qadr_array = np.array([self.model.joint(n).qposadr[0] for n in JOINT_NAMES], dtype=np.int64)
         # Whether a whole action runs in one compiled call, MuJoCo's kinematics included (else the calls are made
         # from Python, the same numbers).
-        self.mujoco_calls_from_c = self.native and _MUJOCO_CALLS is not None
+        self.mujoco_calls_from_c = self.native and MUJOCO_CALLS is not None
         self._dofadr = np.array([self.model.joint(n).dofadr[0] for n in JOINT_NAMES], dtype=np.int64)
         self._qlow = np.array([self.model.joint(n).range[0] for n in JOINT_NAMES])
         self._qhigh = np.array([self.model.joint(n).range[1] for n in JOINT_NAMES])
@@ -221,7 +216,7 @@ class CartesianController(KernelChoice):
         # A controller unpickled where the MuJoCo calls are not bound (no kernels, another MuJoCo) makes them
         # from Python.
         super().__setstate__(state)  # (numpy where this process has no kernels)
-        self.mujoco_calls_from_c = bool(self.mujoco_calls_from_c and self.native and _MUJOCO_CALLS is not None)
+        self.mujoco_calls_from_c = bool(self.mujoco_calls_from_c and self.native and MUJOCO_CALLS is not None)
 
     def _command_native(self, delta_pos: np.ndarray, delta_rot: np.ndarray, measured_pos: np.ndarray,
                         pose_params: np.ndarray | None = None) -> np.ndarray:

@@ -330,12 +330,12 @@ class VTWAMEnv(gym.Env):
         if self._unstable:
             self._validate_action(action)  # (a bad action is reported first, as ever)
             raise RuntimeError("step() called after the episode ended with physics_unstable; call reset()")
-        if (self.mujoco_calls_from_c and type(action) is np.ndarray and action.shape == (ACTION_DIM,)
-                and action.dtype in _KERNEL_ACTION_DTYPES and action.flags.c_contiguous):
-            if self.controller.command_action_native(action, self.data_arrays.site_xpos[self._tcp],
-                                                     self.data_arrays.ctrl, GRIPPER_ACTUATOR):
-                return
-        self._apply_action(self._validate_action(action))  # (raises for a NaN or infinite entry)
+        # (the kernel takes a C-contiguous float32 or float64 array of 7; anything else, or a NaN, takes the Python
+        # path, which converts it or raises)
+        if self.mujoco_calls_from_c and self.controller.command_action_native(
+                action, self.data_arrays.site_xpos[self._tcp], self.data_arrays.ctrl, GRIPPER_ACTUATOR):
+            return
+        self._apply_action(self._validate_action(action))
 
     def _validate_action(self, action) -> np.ndarray:
         """The action as float64 (7,), clipped to [-1, 1]; ValueError for a wrong shape or a NaN/inf entry."""

@@ -29,26 +29,10 @@ KERNELS: ModuleType | None = _load_kernels()
 
 _MUJOCO_FUNCTIONS = ("mj_step", "mj_kinematics", "mj_comPos", "mj_jacSite", "_mjPRIVATE_setTlsLogHandler",
                      "_mjPRIVATE_getGlobalLogHandler", "mj_version")
-_mujoco_calls: ModuleType | None | bool = False  # False: not tried yet
-
-
-def mujoco_calls() -> ModuleType | None:
-    """The compiled kernels that call MuJoCo from C (``simulate``, ``arm_command``), bound to the functions of
-    the libmujoco that the mujoco package loaded; None where they cannot be used, and the environment then makes
-    the same calls from Python with the same numbers.
-
-    They are used where the kernels were compiled with MuJoCo's headers (setup.py), the loaded library exports
-    the functions (including the thread-local log handler MuJoCo's own bindings catch errors with) and is the
-    headers' version, so that the struct layouts agree.  Bound once, at the first call (after ``mujoco`` is
-    imported: the environment imports it first, with ``MUJOCO_GL`` set).
-    """
-    global _mujoco_calls
-    if _mujoco_calls is False:
-        _mujoco_calls = _bind_mujoco(KERNELS)
-    return _mujoco_calls
 
 
 def _bind_mujoco(kernels: ModuleType | None) -> ModuleType | None:
+    """:data:`MUJOCO_CALLS`: the kernels bound to the loaded libmujoco, or None."""
     if kernels is None or not hasattr(kernels, "bind_mujoco"):
         return None
     import ctypes
@@ -68,6 +52,16 @@ def _bind_mujoco(kernels: ModuleType | None) -> ModuleType | None:
     if not kernels.bind_mujoco(*addresses, mujoco.MjModel, mujoco.MjData, mujoco.FatalError):
         return None  # another MuJoCo version than the headers the kernels were compiled with
     return kernels
+
+
+# The compiled kernels that call MuJoCo and read its structs in place (``simulate``, ``arm_command``,
+# ``xense_read``, and ``pair_contacts`` / ``taxel_depths`` given an MjData), bound at import to the functions of the
+# libmujoco that the mujoco package loaded (``import vtwam_gym`` has set MUJOCO_GL before); None where they cannot
+# be used, and the same calls are then made from Python with the same numbers.  They are used where the kernels
+# were compiled with MuJoCo's headers (setup.py), the loaded library exports the functions (the thread-local log
+# handler MuJoCo's own bindings catch errors with included) and is the headers' version, so that the struct
+# layouts agree.
+MUJOCO_CALLS: ModuleType | None = _bind_mujoco(KERNELS)
 
 
 class KernelChoice:

@@ -8,11 +8,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from vtwam_gym.numerics import KERNELS, KernelChoice, mujoco_calls
-
-# Whether the contact kernel reads an MjData's contacts in place (where the MuJoCo calls are bound) rather than
-# through the strided views that data.contact makes at each access.
-_CONTACTS_IN_PLACE = mujoco_calls() is not None
+from vtwam_gym.numerics import KERNELS, MUJOCO_CALLS, KernelChoice
 
 
 def look_at_quat(pos, target, up=(0.0, 0.0, 1.0)) -> list[float]:
@@ -170,7 +166,7 @@ class ContactPair(KernelChoice):
             return _NO_CONTACTS
         if self.native:
             positions, normal, penetration = np.empty((ncon, 3)), np.empty(ncon), np.empty(ncon)
-            if _CONTACTS_IN_PLACE:
+            if MUJOCO_CALLS is not None:  # the MjData's contacts read in place (no views made by data.contact)
                 count = KERNELS.pair_contacts(data, self._side, positions, normal, penetration)
             else:
                 contacts = data.contact

@@ -29,11 +29,7 @@ from collections.abc import Sequence
 import mujoco
 import numpy as np
 
-from vtwam_gym.numerics import KERNELS, ArrayViews, KernelChoice, mujoco_calls
-
-# Whether the kernel reads an MjData's contacts in place (where the MuJoCo calls are bound) rather than through
-# the strided view data.contact.geom makes at each access.
-_CONTACTS_IN_PLACE = mujoco_calls() is not None
+from vtwam_gym.numerics import KERNELS, MUJOCO_CALLS, ArrayViews, KernelChoice
 
 _G = mujoco.mjtGeom
 SHAPE_SKIPPED = -1  # a geom whose depth is not evaluated (a mesh without an SDF octree, as MuJoCo skips it)
@@ -102,7 +98,7 @@ class TaxelIndentation(KernelChoice):
         arrays = self._arrays
         if arrays is None or arrays.source is not data:
             arrays = self._arrays = ArrayViews(data, ("geom_xpos", "geom_xmat"))
-        contacts = data if _CONTACTS_IN_PLACE else data.contact.geom
+        contacts = data if MUJOCO_CALLS is not None else data.contact.geom  # (in place: no view made)
         KERNELS.taxel_depths(contacts, self.geom_weld, self.geom_shape, self._model_arrays.geom_size,
                              arrays.geom_xpos, arrays.geom_xmat, self.plate_geoms, self._reach, self._vertex_rows,
                              out)

@@ -43,11 +43,8 @@ from dataclasses import dataclass, replace
 import mujoco
 import numpy as np
 
-from vtwam_gym.numerics import KERNELS, ArrayViews, KernelChoice, clip, mujoco_calls
+from vtwam_gym.numerics import KERNELS, MUJOCO_CALLS, ArrayViews, KernelChoice, clip
 from vtwam_gym.sensors.indentation import TaxelIndentation, plate_mesh
-
-# Whether the compiled path reads the MjData in place in one call (xense_read; where the MuJoCo calls are bound).
-_READ_IN_PLACE = mujoco_calls() is not None
 
 
 @dataclass(frozen=True)
@@ -339,7 +336,7 @@ class XensePads(KernelChoice):
             self._prepare_kernels(cfg)  # (the config is frozen: its parameters change with it)
         deformation, force = np.empty(self._field_shape), np.empty(self._field_shape)
         wrench = np.empty(self._wrench_shape)
-        if self.indentation.native and _READ_IN_PLACE:  # the depths and the model in one call on data in place
+        if self.indentation.native and MUJOCO_CALLS is not None:  # depths and model in one call, data in place
             KERNELS.xense_read(self.model, data, *self._read_arguments, deformation, force, wrench, observation_out)
         else:
             arrays = self._arrays
