@@ -10,7 +10,7 @@ and state, in two versions:
   ``vtwam_gym.sensors.indentation`` and the Xense model).
 * ``floor_with_native_sensors``: the same with the model's MuJoCo sensors evaluated once, in the last substep,
   as the environment runs them.  Earlier rounds' target: the model then carried MuJoCo's native tactile
-  sensors (30–99 µs per control step in ``benchmarks/indentation_cost.py``, 85–165 µs as the previous round's
+  sensors (35–120 µs per control step in ``benchmarks/indentation_cost.py``, 85–165 µs as the previous round's
   floors differed), which this floor counted as the floor's.  Since the indentation is
   computed without them (the same depths in a sixth to a third of the time), the model's sensors are only the
   pads' contact sensors and the two floors differ by microseconds; the ratio to this one is kept for comparison.
