@@ -864,11 +864,11 @@ def test_coverage_fraction_is_the_done_count_and_the_mask_is_read_only():
 
 
 @needs_kernels
-def test_kernels_compiled_with_mujoco_headers_bind_to_the_installed_mujoco():
-    """A build that found MuJoCo's headers must bind (the same MuJoCo pinned at build and run time): else every
-    test of the MuJoCo-calling kernels would skip unnoticed."""
-    if not hasattr(numerics.KERNELS, "bind_mujoco"):
-        pytest.skip("kernels compiled without MuJoCo's headers")
+def test_kernels_are_compiled_with_mujoco_headers_and_bind_to_the_installed_mujoco():
+    """The build requirements pin the MuJoCo the package runs with, so the kernels are compiled with its headers
+    and bind to it: else every test of the MuJoCo-calling kernels would skip unnoticed (a build without the
+    headers still runs, making those calls from Python)."""
+    assert hasattr(numerics.KERNELS, "bind_mujoco"), "kernels compiled without MuJoCo's headers (setup.py)"
     assert numerics.MUJOCO_CALLS is numerics.KERNELS
     env = gym.make("VTWAM/WipeVase-v0", camera=False)
     assert env.unwrapped.mujoco_calls_from_c and env.unwrapped.controller.mujoco_calls_from_c
