@@ -237,9 +237,9 @@ static void *mujoco_struct(PyObject *obj, PyObject *type, const char *name) {
     return pointer;
 }
 
-/* The fields of data's contact structs as strided views, where a kernel takes an MjData instead of them
- * (held = 0: nothing to release): geom (ncon, 2) int32, efc_address (ncon,) int32, pos (ncon, 3) and dist
- * (ncon,) float64, and efc_force (nefc,) float64. */
+/* A view made here of `rows` rows of a MuJoCo struct field (`width` items of `kind` each, or one where width is
+ * 0), `row_stride` bytes apart, where a kernel reads an MjModel or MjData in place of a numpy view (held = 0:
+ * nothing to release). */
 static void struct_field(Buffer *buf, const void *first, Py_ssize_t rows, Py_ssize_t row_stride, Py_ssize_t width,
                          int kind) {
     memset(buf, 0, sizeof(*buf));
@@ -256,6 +256,8 @@ static void struct_field(Buffer *buf, const void *first, Py_ssize_t rows, Py_ssi
     v->len = rows * (width > 0 ? width : 1) * v->itemsize;
 }
 
+/* data's contact fields as strided views (the arguments that are not NULL): geom (ncon, 2) int32, efc_address
+ * (ncon,) int32, pos (ncon, 3) and dist (ncon,) float64. */
 static void contact_views(const mjData *d, Buffer *geom, Buffer *efc_address, Buffer *pos, Buffer *dist) {
     const mjContact *c = d->contact;
     const Py_ssize_t n = d->ncon, stride = sizeof(mjContact);
@@ -1075,6 +1077,35 @@ static PyObject *contact_taxels(PyObject *self, PyObject *const *args, Py_ssize_
     return PyLong_FromLong(most);
 }
 
+/* A C-contiguous float32 or float64 buffer (*single: whether float32); 0, or -1 with a ValueError naming it. */
+static int get_real_buffer(PyObject *obj, Buffer *buf, const char *name, int *single) {
+    if (PyObject_GetBuffer(obj, &buf->view, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) != 0) {
+        PyErr_Format(PyExc_ValueError, "%s must be a C-contiguous float32 or float64 array", name);
+        return -1;
+    }
+    buf->held = 1;
+    *single = format_is(&buf->view, KIND_F32);
+    if (!*single && !format_is(&buf->view, KIND_F64)) {
+        PyErr_Format(PyExc_ValueError, "%s must have dtype float32 or float64", name);
+        return -1;
+    }
+    return 0;
+}
+
+/* out = clip(values, low, high) in float64 (as numpy's minimum(maximum(value, low), high)); whether every value
+ * is finite.  values: a buffer from get_real_buffer. */
+static int clip_finite(const Buffer *values, int single, double low, double high, double *out) {
+    int finite = 1;
+    for (Py_ssize_t i = 0, n = count_of(values); i < n; i++) {
+        const double value = single ? (double)((const float *)values->view.buf)[i]
+                                    : ((const double *)values->view.buf)[i];
+        finite &= isfinite(value) != 0;
+        const double raised = value < low ? low : value;
+        out[i] = raised > high ? high : raised;
+    }
+    return finite;
+}
+
 /* finite_clipped(values float32 or float64 (n,), low, high, out float64 (n,)) -> bool
  *
  * out = clip(values, low, high) as float64; False (out unspecified) if any value is NaN or infinite. */
@@ -1088,29 +1119,13 @@ static PyObject *finite_clipped(PyObject *self, PyObject *const *args, Py_ssize_
     PyObject *result = NULL;
     if (get_buffer(args[3], &b[1], KIND_F64, 1, -1, "out")) goto done;
     const Py_ssize_t n = count_of(&b[1]);
-    if (PyObject_GetBuffer(args[0], &b[0].view, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) != 0) {
-        PyErr_SetString(PyExc_ValueError, "values must be a C-contiguous float32 or float64 array");
-        goto done;
-    }
-    b[0].held = 1;
-    const int single = format_is(&b[0].view, KIND_F32);
-    if (!single && !format_is(&b[0].view, KIND_F64)) {
-        PyErr_SetString(PyExc_ValueError, "values must have dtype float32 or float64");
-        goto done;
-    }
+    int single;
+    if (get_real_buffer(args[0], &b[0], "values", &single)) goto done;
     if (count_of(&b[0]) != n) {
         PyErr_Format(PyExc_ValueError, "values must hold %zd values, got %zd", n, count_of(&b[0]));
         goto done;
     }
-    double *out = b[1].view.buf;
-    int finite = 1;
-    for (Py_ssize_t i = 0; i < n; i++) {
-        const double value = single ? (double)((const float *)b[0].view.buf)[i] : ((const double *)b[0].view.buf)[i];
-        finite &= isfinite(value) != 0;
-        const double raised = value < low ? low : value;  /* minimum(maximum(value, low), high), as numpy */
-        out[i] = raised > high ? high : raised;
-    }
-    result = PyBool_FromLong(finite);
+    result = PyBool_FromLong(clip_finite(&b[0], single, low, high, b[1].view.buf));
 done:
     release_all(b, 2);
     return result;
@@ -1427,14 +1442,9 @@ static PyObject *arm_command(PyObject *self, PyObject *const *args, Py_ssize_t n
     memset(b, 0, sizeof(b));
     PyObject *result = NULL;
     volatile int failed = 0;
-    if (PyObject_GetBuffer(arrays[ACTION], &b[ACTION].view, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) != 0) {
-        PyErr_SetString(PyExc_ValueError, "action must be a C-contiguous float32 or float64 array");
-        goto done;
-    }
-    b[ACTION].held = 1;
-    const int single = format_is(&b[ACTION].view, KIND_F32);
-    if ((!single && !format_is(&b[ACTION].view, KIND_F64)) || b[ACTION].view.ndim != 1
-        || b[ACTION].view.shape[0] != 7) {
+    int single;
+    if (get_real_buffer(arrays[ACTION], &b[ACTION], names[ACTION], &single)) goto done;
+    if (b[ACTION].view.ndim != 1 || b[ACTION].view.shape[0] != 7) {
         PyErr_SetString(PyExc_ValueError, "action must be 7 float32 or float64 values of shape (7,)");
         goto done;
     }
@@ -1458,15 +1468,7 @@ static PyObject *arm_command(PyObject *self, PyObject *const *args, Py_ssize_t n
     if (indices_within(&b[QADR], m->nq, names[QADR]) || indices_within(&b[DOF], m->nv, names[DOF])) goto done;
 
     double action[7];
-    int finite = 1;
-    for (int i = 0; i < 7; i++) {
-        const double value = single ? (double)((const float *)b[ACTION].view.buf)[i]
-                                    : ((const double *)b[ACTION].view.buf)[i];
-        finite &= isfinite(value) != 0;
-        const double raised = value < -1.0 ? -1.0 : value;  /* as finite_clipped */
-        action[i] = raised > 1.0 ? 1.0 : raised;
-    }
-    if (!finite) {
+    if (!clip_finite(&b[ACTION], single, -1.0, 1.0, action)) {
         result = Py_False;
         Py_INCREF(result);
         goto done;
@@ -1529,11 +1531,12 @@ static PyObject *xense_read(PyObject *self, PyObject *const *args, Py_ssize_t na
     Buffer taxel[TD_NBUF], xense[XM_NBUF];
     memset(taxel, 0, sizeof(taxel));
     memset(xense, 0, sizeof(xense));
-    PyObject *const taxel_objs[TD_NBUF] = {args[DATA], args[WELD], args[SHAPE], NULL, NULL, NULL, args[PLATES],
+    PyObject *const taxel_objs[TD_NBUF] = {NULL, args[WELD], args[SHAPE], NULL, NULL, NULL, args[PLATES],
                                            args[REACH], args[VERTICES], args[RAW_DEPTH]};
     PyObject *const xense_objs[XM_NBUF] = {
         NULL, args[RAW_DEPTH], NULL, NULL, args[CONTACT], args[SITES], args[BASIS_R], args[BASIS_C], args[FILTER],
         args[PARAMS], args[DEFORMATION], args[FORCE], args[WRENCH], nargs == NARGS ? args[OBSERVATION] : NULL};
+    contact_views(d, &taxel[TD_CONTACT], NULL, NULL, NULL);
     struct_field(&taxel[TD_SIZE], m->geom_size, m->ngeom, 3 * sizeof(mjtNum), 3, KIND_F64);
     struct_field(&taxel[TD_XPOS], d->geom_xpos, m->ngeom, 3 * sizeof(mjtNum), 3, KIND_F64);
     struct_field(&taxel[TD_XMAT], d->geom_xmat, m->ngeom, 9 * sizeof(mjtNum), 9, KIND_F64);
