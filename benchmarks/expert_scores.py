@@ -1,6 +1,7 @@
 """Scripted-expert scores per task: nominal, with disturbances, and open loop with disturbances.
 
-Each setting runs the same fixed seeds (0 … N−1) and reports the paper's score per trial and the mean.
+Each setting runs the same fixed seeds (``--first-seed`` … ``--first-seed`` + N − 1, by default 0 … N−1) and
+reports the paper's score per trial and the mean.
 Targets (per task): expert ≥ 0.9 nominal and ≥ 0.8 with disturbances; the same plan open loop
 (``tactile_feedback=False``) ≤ 0.5 with disturbances — the task needs touch.
 
@@ -59,12 +60,6 @@ def run_episode(env_id: str, seed: int, disturbance: bool, tactile_feedback: boo
     }
 
 
-def _native_kernels() -> bool:
-    from vtwam_gym.numerics import native_kernels
-
-    return native_kernels()
-
-
 def _run_job(job: tuple) -> tuple:
     env_id, setting, seed = job
     return env_id, setting, run_episode(env_id, seed, **SETTINGS[setting])
@@ -75,7 +70,9 @@ def main() -> None:
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--tasks", nargs="*", default=list(vtwam_gym.TASK_NAMES))
-    parser.add_argument("--seeds", type=int, default=20)
+    parser.add_argument("--seeds", type=int, default=20, help="number of seeds per setting")
+    parser.add_argument("--first-seed", type=int, default=0,
+                        help="seeds first_seed ... first_seed + seeds - 1 (the evaluation seeds start at 100000)")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--settings", nargs="*", default=list(SETTINGS))
     parser.add_argument("--out", default=None)
@@ -83,7 +80,8 @@ def main() -> None:
     args = parser.parse_args()
 
     env_ids = [vtwam_gym.task_id(t) for t in args.tasks]
-    jobs = [(e, s, seed) for e in env_ids for s in args.settings for seed in range(args.seeds)]
+    seeds = range(args.first_seed, args.first_seed + args.seeds)
+    jobs = [(e, s, seed) for e in env_ids for s in args.settings for seed in seeds]
     start = time.perf_counter()
     episodes: dict[str, dict[str, list]] = {e: {s: [] for s in args.settings} for e in env_ids}
     with ProcessPoolExecutor(max_workers=args.workers) as pool:
@@ -112,8 +110,7 @@ def main() -> None:
         "command": " ".join(["python"] + sys.argv),
         "platform": platform.platform(),
         "cores": os.cpu_count(),
-        "native_kernels": _native_kernels(),  # compiled sensor model and IK (else numpy)
-        "seeds": list(range(args.seeds)),
+        "seeds": list(seeds),
         "wall_s": time.perf_counter() - start,
         "results": results,
     }

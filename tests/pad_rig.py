@@ -6,7 +6,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
-from vtwam_gym.robot import RobotConfig, native_tactile_sensors_xml, pad_contact_sensors_xml
+from vtwam_gym.robot import RobotConfig, pad_sensors_xml
 from vtwam_gym.sensors.xense import XenseConfig, XenseSensor
 
 
@@ -60,8 +60,7 @@ def rig_xml(indenter: str, two_pads: bool = False, friction: float = 1.0) -> str
     <motor name="fx" joint="ix"/><motor name="fy" joint="iy"/><motor name="fz" joint="iz"/>
   </actuator>
   <sensor>
-    {native_tactile_sensors_xml(sides, mesh="plate")}
-    {pad_contact_sensors_xml(sides)}
+    {pad_sensors_xml(sides, mesh="plate")}
   </sensor>
 </mujoco>"""
 

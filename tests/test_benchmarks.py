@@ -20,16 +20,31 @@ def _load_benchmark(name: str = "env_throughput"):
     return module
 
 
-def test_env_throughput_reports_env_floor_and_native_sensor_floor():
+def test_env_throughput_reports_the_env_and_its_floor_on_one_time_base():
     result = _load_benchmark().measure_task("VTWAM/WipeVase-v0", steps=6)
-    for key in ("camera_steps_per_s", "no_camera_steps_per_s", "floor_steps_per_s", "camera_over_floor",
-                "camera_over_floor_with_native_sensors", "floor_with_native_sensors_ms_median"):
+    for key in ("camera_steps_per_s", "no_camera_steps_per_s", "floor_steps_per_s", "camera_over_floor"):
         assert math.isfinite(result[key]) and result[key] > 0, key
-    # The ratios are the same medians divided: floors and the camera step are on one time base.
+    # The ratio is the same medians divided: the floor and the camera step are on one time base.
     assert math.isclose(result["camera_over_floor"], result["step_ms_camera_median"] / result["floor_ms_median"])
-    assert math.isclose(result["camera_over_floor_with_native_sensors"],
-                        result["step_ms_camera_median"] / result["floor_with_native_sensors_ms_median"])
     assert result["n_substeps"] == 17
+
+
+def test_env_throughput_floor_replays_the_step_the_env_took():
+    """The floor's physics, run from the state a step started in with the controls that step set, ends in the
+    state the environment reached (so the floor times the same work, not some other trajectory)."""
+    import gymnasium as gym
+
+    benchmark = _load_benchmark()
+    env = gym.make("VTWAM/InsertPlug-v0")
+    floor = benchmark.Floor(env)
+    ends = []
+    benchmark._expert_steps(env, 5, before_step=floor.remember_start,
+                            on_step=lambda _: (floor.run(), ends.append((floor.replay.qpos.copy(),
+                                                                         env.unwrapped.data.qpos.copy()))))
+    for replayed, reached in ends:
+        np.testing.assert_array_equal(replayed, reached)
+    floor.close()
+    env.close()
 
 
 def test_env_throughput_breakdown_times_every_part_of_a_step():
@@ -40,16 +55,6 @@ def test_env_throughput_breakdown_times_every_part_of_a_step():
     assert result["step_ms_median"] > max(result["part_ms_median"].values())
     assert result["read_tactile_warm_ms_median"] > 0
     assert result["solve_ik_warm_ms_median"] > 0
-
-
-def test_cold_numpy_calls_reports_every_call_under_every_condition():
-    module = _load_benchmark("cold_numpy_calls")
-    result = module.measure(rounds=3)
-    names = [name for name, _ in module._calls()]
-    assert set(result) == {"after_render", "after_physics", "after_sleep", "back_to_back"}
-    for condition in result.values():
-        assert list(condition["per_call_us_median"]) == names
-        assert all(us > 0 for us in condition["per_call_us_median"].values())
 
 
 def test_reference_rollouts_are_reproducible_and_compare_sees_a_signed_zero(tmp_path):
@@ -77,12 +82,12 @@ def test_speed_plot_draws_the_committed_reports_and_refuses_other_json(tmp_path)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     results = BENCHMARKS / "results"
-    out = module.plot([results / "env_throughput.json", results / "env_throughput_numpy.json"], tmp_path / "s.png")
+    out = module.plot(results / "env_throughput.json", tmp_path / "s.png")
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 10_000
     other = tmp_path / "other.json"
     other.write_text(json.dumps({"benchmark": "expert_scores", "results": []}))
     with pytest.raises(ValueError, match="not a benchmarks/env_throughput.py report"):
-        module.plot([other], tmp_path / "t.png")
+        module.plot(other, tmp_path / "t.png")
 
 
 def test_render_cost_times_each_wrist_setting_against_its_reversal():
@@ -117,38 +122,6 @@ def test_render_cost_round_geoms_variant_redraws_wipe_vase_dirt_and_restores_the
     assert result["changed_pixels_per_frame_max"]["round_scene_geoms"] > 0  # the dirt is in view
 
 
-def test_watch_summary_counts_each_target_over_runs_and_refuses_other_reports(tmp_path):
-    import json
-
-    import pytest
-
-    module = _load_benchmark("watch_summary")
-
-    def row(task, camera_ms, floor_ms, native_ms):
-        return {"task": task, "camera_steps_per_s": 1e3 / camera_ms, "camera_over_floor": camera_ms / floor_ms,
-                "camera_over_floor_with_native_sensors": camera_ms / native_ms, "floor_ms_median": floor_ms,
-                "floor_with_native_sensors_ms_median": native_ms}
-
-    runs = [[row("A", 1.9, 1.4, 1.5), row("B", 2.2, 1.6, 1.8)],  # 526 and 455 steps/s; 1.36, 1.38 sensors off
-            [row("A", 1.5, 1.2, 1.3), row("B", 1.6, 1.3, 1.4)]]
-    for i, results in enumerate(runs):
-        (tmp_path / f"run_{i}.json").write_text(json.dumps({"benchmark": "env_throughput", "results": results}))
-    summary = module.summarise(module.load_runs(tmp_path))
-    assert summary["task_measurements"] == 4 and summary["runs_with_every_task_at_least_500"] == 1
-    assert summary["camera_steps_per_s_at_least_500"]["met"] == 3
-    assert summary["camera_over_floor_at_most_1.3"]["met"] == 2
-    assert summary["camera_over_floor_with_native_sensors_at_most_1.3"]["met"] == 4
-    # bands of the target's floor (sensors off): 714, 625, 833 and 769 steps/s
-    assert summary["reaching_500_by_floor_band"] == {"600-700": {"reach_500": 0, "of": 1},
-                                                     "700-800": {"reach_500": 2, "of": 2},
-                                                     "800-900": {"reach_500": 1, "of": 1}}
-    assert summary["slowest_task_per_run"] == ["B", "B"]
-    assert [steal for steal, _ in summary["steal_fraction_and_slowest_floor_per_run"]] == [None, None]
-    (tmp_path / "other.json").write_text(json.dumps({"benchmark": "render_cost", "results": []}))
-    with pytest.raises(ValueError, match="not a benchmarks/env_throughput.py report"):
-        module.load_runs(tmp_path)
-
-
 def test_steal_fraction_is_the_steal_ticks_over_all_ticks():
     _report = _load_benchmark("_report")
     before = [100, 0, 50, 800, 0, 0, 0, 50]
@@ -165,20 +138,3 @@ def test_island_cost_compares_both_settings_from_the_same_states():
     assert math.isclose(result["off_over_on"],
                         result["physics_ms_median_islands_off"] / result["physics_ms_median_islands_on"])
     assert result["end_states_bitwise_identical"] is True
-
-
-def test_paired_runs_summary_gives_each_task_its_speedup_per_pair():
-    module = _load_benchmark("paired_runs")
-
-    def report(speeds):
-        return {"results": [{"task": task, "camera_steps_per_s": v} for task, v in speeds.items()]}
-
-    pairs = [(report({"A": 400, "B": 500}), report({"A": 440, "B": 500})),
-             (report({"A": 300, "B": 450}), report({"A": 360, "B": 540})),
-             (report({"A": 500, "B": 400}), report({"A": 525, "B": 400}))]
-    summary = module.summarise(pairs)
-    assert summary["A"]["baseline_camera_steps_per_s"] == [400, 300, 500]
-    assert summary["A"]["this_tree_camera_steps_per_s"] == [440, 360, 525]
-    assert math.isclose(summary["A"]["speedup_median"], 1.1)
-    assert math.isclose(summary["A"]["speedup_min"], 1.05) and math.isclose(summary["A"]["speedup_max"], 1.2)
-    assert math.isclose(summary["B"]["speedup_median"], 1.0) and math.isclose(summary["B"]["speedup_max"], 1.2)

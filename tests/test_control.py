@@ -102,29 +102,30 @@ def test_arm_links_never_collide_with_each_other(env):
             assert not (b1 in arm_bodies and b2 in arm_bodies)
 
 
-def test_command_within_limits_equals_command_for_deltas_inside_the_limits(env):
-    """The environment skips the controller's clip (its actions are already in [-1, 1]); for deltas inside the
-    limits both entry points must give the same joint targets bit for bit, and the clip must act outside."""
+def test_command_action_is_the_command_of_the_scaled_and_clipped_action(env):
+    """An action's arm part is its entries clipped to [-1, 1] times the per-step limits; a delta beyond a limit
+    moves the commanded pose exactly as far as the limit does."""
     env.reset(seed=3)
     controller = env.unwrapped.controller
     lim = controller.limits
     measured = env.unwrapped.data.site_xpos[env.unwrapped._tcp].copy()
     state = (controller.target_pos.copy(), controller.target_mat.copy(), controller.q_target.copy())
 
-    def run(method, delta_pos, delta_rot):
+    def run(method, *args):
         controller.target_pos, controller.target_mat, controller.q_target = (x.copy() for x in state)
-        return method(delta_pos, delta_rot, measured)
+        return method(*args)
 
     rng = np.random.default_rng(0)
     for _ in range(20):
-        action = rng.uniform(-1.0, 1.0, 6)
-        action[rng.integers(6)] = rng.choice([-1.0, 1.0])  # a component at the limit
-        dp, dr = action[:3] * lim.max_delta_pos, action[3:] * lim.max_delta_rot
-        np.testing.assert_array_equal(run(controller.command, dp, dr), run(controller.command_within_limits, dp, dr))
+        action = rng.uniform(-1.5, 1.5, 7)
+        arm = np.clip(action[:6], -1.0, 1.0)
+        np.testing.assert_array_equal(
+            run(controller.command_action, action, measured),
+            run(controller.command, arm[:3] * lim.max_delta_pos, arm[3:] * lim.max_delta_rot, measured))
     too_far = np.array([3 * lim.max_delta_pos, 0.0, 0.0])
-    clipped = run(controller.command, too_far, np.zeros(3))
-    assert not np.array_equal(clipped, run(controller.command_within_limits, too_far, np.zeros(3)))
-    np.testing.assert_array_equal(clipped, run(controller.command, too_far / 3, np.zeros(3)))
+    at_limit = run(controller.command, too_far / 3, np.zeros(3), measured)
+    np.testing.assert_array_equal(run(controller.command, too_far, np.zeros(3), measured), at_limit)
+    assert not np.array_equal(at_limit, run(controller.command, too_far / 6, np.zeros(3), measured))
 
 
 @pytest.mark.parametrize("bad", [{"damping": 0.0}, {"damping": float("nan")}, {"iterations": 0}])
@@ -138,8 +139,8 @@ def test_rotation_below_the_threshold_leaves_the_commanded_orientation_as_it_is(
     controller = env.unwrapped.controller
     measured = env.unwrapped.data.site_xpos[env.unwrapped._tcp].copy()
     before = controller.target_mat.copy()
-    controller.command_within_limits(np.zeros(3), np.array([1e-13, 0.0, 0.0]), measured)
+    controller.command(np.zeros(3), np.array([1e-13, 0.0, 0.0]), measured)
     np.testing.assert_array_equal(controller.target_mat, before)
-    controller.command_within_limits(np.zeros(3), np.array([1e-6, 0.0, 0.0]), measured)
+    controller.command(np.zeros(3), np.array([1e-6, 0.0, 0.0]), measured)
     assert not np.array_equal(controller.target_mat, before)
     np.testing.assert_allclose(controller.target_mat, _axis_angle_to_mat(np.array([1e-6, 0.0, 0.0])) @ before)

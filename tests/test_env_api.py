@@ -280,8 +280,6 @@ def test_a_copied_env_steps_its_own_state_never_the_original():
         np.testing.assert_array_equal(env.data.qpos, qpos)  # the original did not move
         np.testing.assert_array_equal(env.controller._kin.qpos, kin_qpos)
         assert np.abs(twin.data.qpos - qpos).max() > 1e-4  # the copy did
-        if twin.xense._arrays is not None:  # (the numpy path and the in-place kernel read the MjData, no views)
-            assert np.shares_memory(twin.xense._arrays.sensordata, twin.data.sensordata)
         # and its observation is of its own state: the same as the original stepped the same way
     reference = copy.deepcopy(env)
     for _ in range(5):

@@ -11,7 +11,6 @@ import pytest
 from pad_rig import Rig, rig_xml
 
 from vtwam_gym.robot import RobotConfig
-from vtwam_gym.sensors import xense as xense_module
 from vtwam_gym.sensors.xense import (
     ElastomerFilter,
     XenseConfig,
@@ -247,26 +246,6 @@ def test_model_without_pad_contact_sensor_is_refused():
     assert without != xml
     with pytest.raises(ValueError, match="left_pad_contact"):
         XenseSensor(mujoco.MjModel.from_xml_string(without), "left")
-
-
-@pytest.mark.parametrize("tangential", [0.05, 1.0, 3.0])
-def test_shear_clip_shortcut_equals_the_clipped_field(tangential, monkeypatch):
-    """measure_numpy() skips the ±h clip of the traction shear when it provably cannot bind; the result must be the
-    clipped field bit for bit, whether the clip binds (a hard drag) or not (a gentle one)."""
-    rig = Rig(SPHERE, start=(0.0, 0.0, -0.0135))
-    rig.settle([0, 0, -6.0])
-    rig.settle([tangential, 0, -6.0], 0.05)
-    numpy_sensor = XenseSensor(rig.model, "left", native=False)  # (the compiled kernel always clips)
-    shortcut = numpy_sensor.measure(rig.data)
-    monkeypatch.setattr(xense_module, "_CLIP_FREE_BOUND", 0.0)  # always clip
-    clipped = numpy_sensor.measure(rig.data)
-    for field in ("deformation", "force", "resultant"):
-        np.testing.assert_array_equal(getattr(shortcut, field), getattr(clipped, field))
-    # The rig covers both sides of the bound: a gentle drag leaves the clip idle, a hard one makes it bind.
-    config = rig.left.config
-    traction_shear = clipped.force[..., 0] / config.taxel_shear_stiffness
-    binds = np.abs(traction_shear).max() > config.gel_thickness_mm
-    assert binds == (tangential >= 1.0)
 
 
 def test_in_contact_needs_three_taxels_on_one_pad():

@@ -27,6 +27,8 @@ TASK_ENTRY_POINTS: dict[str, str] = {
     "VTWAM/InsertTube-v0": "vtwam_gym.tasks.insert_tube:InsertTubeEnv",
 }
 TASKS: tuple[str, ...] = tuple(TASK_ENTRY_POINTS)
+# Each task's horizon in control steps (30 Hz), stated here only: the registry's time limit and the env's
+# ``max_episode_steps`` (which scales the dense reward's per-step terms) both read it.
 MAX_EPISODE_STEPS: dict[str, int] = {
     "VTWAM/WipeVase-v0": 300,
     "VTWAM/WipeBoard-v0": 360,

@@ -34,7 +34,7 @@ import mujoco  # noqa: E402  (MUJOCO_GL must be set before the first import)
 from vtwam_gym.camera import FixedCameraRenderer, wrist_camera_renderer  # noqa: E402
 from vtwam_gym.control import ROTATION_6D_INDEX, CartesianController, home_joint_positions  # noqa: E402
 from vtwam_gym.disturbances import DisturbancePlan, DisturbanceSet, draw_plan  # noqa: E402
-from vtwam_gym.numerics import KERNELS, ArrayViews, all_finite, as_basic_index, clip  # noqa: E402
+from vtwam_gym.numerics import ArrayViews  # noqa: E402
 from vtwam_gym.robot import (  # noqa: E402
     FINGER_JOINT_NAMES,
     IMAGE_SIZE,
@@ -61,7 +61,6 @@ DATA_ARRAYS = ("qpos", "qvel", "ctrl", "xpos", "xmat", "site_xpos", "site_xmat",
 TACTILE_SHAPE = (6, 35, 20)
 ACTION_DIM = 7
 GRIPPER_ACTUATOR = 7  # the fingers' position actuators: 7 and 8, after the arm's seven
-_KERNEL_ACTION_DTYPES = (np.dtype(np.float32), np.dtype(np.float64))  # native byte order: what the kernel reads
 # The home orientation: approach axis pointing down, fingers closing along world y, the wrist camera on the
 # robot side of the gripper looking forward and down.
 DOWN = np.array([[-1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0]])
@@ -101,7 +100,6 @@ class VTWAMEnv(gym.Env):
 
     task_name: ClassVar[str] = ""
     instruction: ClassVar[str] = ""
-    max_episode_steps: ClassVar[int] = 300
     surface_task: ClassVar[bool] = True
     disturbances: ClassVar[DisturbanceSet] = DisturbanceSet()
     tool_body: ClassVar[str] = "tool"
@@ -109,6 +107,15 @@ class VTWAMEnv(gym.Env):
     home_tcp_pos: ClassVar[tuple[float, float, float]] = (0.45, 0.0, 0.32)
     home_jitter: ClassVar[float] = 0.01
     view_camera: ClassVar[str] = "scene"
+
+    @property
+    def max_episode_steps(self) -> int:
+        """The task's horizon [control steps]: ``vtwam_gym.MAX_EPISODE_STEPS``, which also registers the id's
+        time limit (``gym.make(..., max_episode_steps=N)`` shortens an episode; the dense reward's per-step
+        scale stays the task's)."""
+        import vtwam_gym
+
+        return vtwam_gym.MAX_EPISODE_STEPS[vtwam_gym.task_id(self.task_name)]
 
     def __init__(
         self,
@@ -142,10 +149,9 @@ class VTWAMEnv(gym.Env):
         self._nominal = self._snapshot_model()
 
         self.controller = CartesianController(self.model)
-        self._arm_qadr = as_basic_index([self.model.joint(n).qposadr[0] for n in JOINT_NAMES])
+        self._arm_qadr = np.array([self.model.joint(n).qposadr[0] for n in JOINT_NAMES])
         self._arm_dofadr = np.array([self.model.joint(n).dofadr[0] for n in JOINT_NAMES])
         self._finger_qadr = np.array([self.model.joint(n).qposadr[0] for n in FINGER_JOINT_NAMES], dtype=np.int64)
-        self._arm_qadr_array = np.array([self.model.joint(n).qposadr[0] for n in JOINT_NAMES], dtype=np.int64)
         self._finger_dofadr = np.array([self.model.joint(n).dofadr[0] for n in FINGER_JOINT_NAMES])
         self._tcp = self.model.site("tcp").id
         self._tool = self.model.body(self.tool_body).id
@@ -153,12 +159,6 @@ class VTWAMEnv(gym.Env):
         self._tool_dofadr = self.model.jnt_dofadr[self.model.body_jntadr[self._tool]]
         self.controller.rest_qpos = _NOMINAL_ARM_GUESS.copy()
         self._home_q = home_joint_positions(self.controller, self.home_tcp_pos, DOWN, _NOMINAL_ARM_GUESS)
-        # Whether the step's MuJoCo calls are made from C (action → ctrl with the IK's kinematics, and the physics
-        # substeps): where the compiled kernels are bound to MuJoCo and the task keeps the base class's action
-        # mapping.  Else the same calls are made from Python, with the same numbers.
-        base_mapping = all(getattr(type(self), name) is getattr(VTWAMEnv, name)
-                           for name in ("gripper_target", "_apply_action", "_validate_action", "_simulate"))
-        self.mujoco_calls_from_c = self.controller.mujoco_calls_from_c and base_mapping
         self.xense = XensePads(self.model, ("left", "right"), self.sensor_config)
         self.tactile_reading = XenseReading.zeros(self.sensor_config.rows, self.sensor_config.cols, pads=2)
         self._renderer: FixedCameraRenderer | None = None  # the wrist camera, created at the first frame
@@ -181,12 +181,6 @@ class VTWAMEnv(gym.Env):
         self._unstable = False
         self._contacts_now: dict[ContactPair, PairContacts] = {}
         self._tool_reach = 0.0  # |tool origin − TCP| in the grasp [m], set at reset
-
-    def __setstate__(self, state: dict) -> None:
-        # An environment unpickled where the MuJoCo calls are not bound (no kernels, another MuJoCo) makes them
-        # from Python (its controller's __setstate__ has decided).
-        self.__dict__.update(state)
-        self.mujoco_calls_from_c = bool(self.mujoco_calls_from_c and self.controller.mujoco_calls_from_c)
 
     # ------------------------------------------------------------ task hooks
     def build_scene(self, spec: mujoco.MjSpec) -> None:
@@ -325,61 +319,44 @@ class VTWAMEnv(gym.Env):
 
     # --------------------------------------------------------------- helpers
     def _command(self, action) -> None:
-        """Validate ``action`` and set the actuators' targets from it (ValueError for a wrong shape or a NaN/inf
-        entry; RuntimeError after an unstable episode's end)."""
+        """Set the actuators' targets from ``action`` (7,): the arm's joint targets from the Cartesian controller
+        and both fingers' target from the gripper command.  ValueError for a wrong shape or a NaN/inf entry;
+        RuntimeError after an unstable episode's end."""
+        action = self._validate_action(action)
         if self._unstable:
-            self._validate_action(action)  # (a bad action is reported first, as ever)
             raise RuntimeError("step() called after the episode ended with physics_unstable; call reset()")
-        # (the kernel takes a C-contiguous float32 or float64 array of 7; anything else, or a NaN, takes the Python
-        # path, which converts it or raises)
-        if self.mujoco_calls_from_c and self.controller.command_action_native(
-                action, self.data_arrays.site_xpos[self._tcp], self.data_arrays.ctrl, GRIPPER_ACTUATOR):
-            return
-        self._apply_action(self._validate_action(action))
+        ctrl = self.data_arrays.ctrl
+        ctrl[:GRIPPER_ACTUATOR] = self.controller.command_action(action, self.data_arrays.site_xpos[self._tcp])
+        ctrl[GRIPPER_ACTUATOR:GRIPPER_ACTUATOR + 2] = self.gripper_target(action[6])
 
     def _validate_action(self, action) -> np.ndarray:
         """The action as float64 (7,), clipped to [-1, 1]; ValueError for a wrong shape or a NaN/inf entry."""
-        arr = np.asarray(action)
+        arr = np.asarray(action, dtype=np.float64)
         if arr.shape != (ACTION_DIM,):
             raise ValueError(f"action must have shape ({ACTION_DIM},), got {arr.shape}")
-        if KERNELS is not None and arr.dtype in _KERNEL_ACTION_DTYPES and arr.flags.c_contiguous:
-            clipped = np.empty(ACTION_DIM)
-            if KERNELS.finite_clipped(arr, -1.0, 1.0, clipped):  # check and clip in one compiled pass
-                return clipped
-        else:
-            arr = arr.astype(np.float64)
-            if all_finite(arr):
-                return clip(arr, -1.0, 1.0)
-        raise ValueError(f"action must be finite, got {arr.tolist()}")
-
-    def _apply_action(self, action: np.ndarray) -> None:
-        arrays = self.data_arrays
-        # |action| ≤ 1 (validated), so the scaled deltas are within the controller's limits exactly.
-        q_target = self.controller.command_action(action, arrays.site_xpos[self._tcp])
-        arrays.ctrl[:GRIPPER_ACTUATOR] = q_target
-        arrays.ctrl[GRIPPER_ACTUATOR:GRIPPER_ACTUATOR + 2] = self.gripper_target(action[6])
+        if not np.isfinite(arr).all():
+            raise ValueError(f"action must be finite, got {arr.tolist()}")
+        return arr.clip(-1.0, 1.0)
 
     def gripper_target(self, command: float) -> float:
-        """Per-finger joint target [m] of gripper command ``command`` ∈ [-1, 1] (+1 closed)."""
-        # (Python floats: the same numbers as the compiled path's)
-        stroke = float(self._model_arrays.actuator_ctrlrange[GRIPPER_ACTUATOR, 1]) * 2
+        """Per-finger joint target [m] of gripper command ``command`` ∈ [-1, 1] (+1 closed): the target opening
+        is ``(1 − command) / 2`` of the stroke, shared by the two fingers."""
+        stroke = 2.0 * float(self._model_arrays.actuator_ctrlrange[GRIPPER_ACTUATOR, 1])
         return (1.0 - float(command)) / 2.0 * stroke / 2.0
 
     def _simulate(self) -> None:
+        """The control step's physics substeps, MuJoCo's sensors evaluated in the last one only; marks the
+        episode unstable if MuJoCo reported a divergence or the state is no longer finite."""
         model, data, option = self.model, self.data, self._model_arrays.opt
-        if self.mujoco_calls_from_c:  # (the same calls from C: kernel simulate)
-            self._unstable = not KERNELS.simulate(model, data, self.n_substeps)
-            self._contacts_now.clear()
-            return
         bad_before = self._instability_warnings()
         option.disableflags |= _SENSORS_OFF
         try:
             mujoco.mj_step(model, data, self.n_substeps - 1)
-        finally:  # (the flag cleared whether or not MuJoCo raised, as the kernel clears it)
+        finally:  # (the flag cleared whether or not MuJoCo raised)
             option.disableflags &= ~_SENSORS_OFF
         mujoco.mj_step(model, data)
         self._contacts_now.clear()
-        finite = all_finite(self.data_arrays.qpos) and all_finite(self.data_arrays.qvel)
+        finite = np.isfinite(self.data_arrays.qpos).all() and np.isfinite(self.data_arrays.qvel).all()
         if self._instability_warnings() > bad_before or not finite:
             self._unstable = True
 
@@ -439,10 +416,6 @@ class VTWAMEnv(gym.Env):
         """Proprioception (17,) float32 in :data:`PROPRIO_LAYOUT` order."""
         arrays = self.data_arrays
         out = np.empty(PROPRIO_DIM, np.float32)
-        if KERNELS is not None:  # (the same numbers in one call)
-            KERNELS.proprio(arrays.site_xpos, arrays.site_xmat, arrays.qpos, self._finger_qadr,
-                            self._arm_qadr_array, out, self._tcp)
-            return out
         qpos = arrays.qpos  # filled in place: fewer small arrays than a concatenation
         out[:3] = arrays.site_xpos[self._tcp]
         out[3:9] = arrays.site_xmat[self._tcp][ROTATION_6D_INDEX]
@@ -471,21 +444,15 @@ class VTWAMEnv(gym.Env):
         info.update(self.task_info())
         return info
 
-    def tool_axis_point(self, distance: float) -> tuple[float, float, float]:
-        """World position [m], as floats, of the point ``distance`` [m] along the tool body's z axis from its
-        origin (the third column of its rotation times the distance: R @ (0, 0, d), to the bit)."""
-        arrays = self.data_arrays
-        x, y, z = arrays.xpos[self._tool].tolist()
-        axis = arrays.xmat[self._tool].tolist()[2::3]
-        return x + distance * axis[0], y + distance * axis[1], z + distance * axis[2]
+    def tool_axis_point(self, distance: float) -> np.ndarray:
+        """World position (3,) [m] of the point ``distance`` [m] along the tool body's z axis from its origin."""
+        tool_rotation = self.data_arrays.xmat[self._tool].reshape(3, 3)
+        return self.data_arrays.xpos[self._tool] + tool_rotation @ np.array([0.0, 0.0, distance])
 
     def tool_dropped(self) -> bool:
-        """Whether the tool has left the grasp (more than 4 cm from the TCP)."""
-        tool_x, tool_y, tool_z = self.data_arrays.xpos[self._tool].tolist()
-        tcp_x, tcp_y, tcp_z = self.data_arrays.site_xpos[self._tcp].tolist()
-        dx, dy, dz = tool_x - tcp_x, tool_y - tcp_y, tool_z - tcp_z
-        limit = 0.04 + self._tool_reach
-        return dx * dx + dy * dy + dz * dz > limit * limit
+        """Whether the tool has left the grasp (its origin more than 4 cm further from the TCP than in the grasp)."""
+        offset = self.data_arrays.xpos[self._tool] - self.data_arrays.site_xpos[self._tcp]
+        return float(offset @ offset) > (0.04 + self._tool_reach) ** 2
 
     # ----------------------------------------------------------- disturbances
     def _snapshot_model(self) -> dict[str, np.ndarray]:
@@ -591,25 +558,17 @@ class CoverageCells:
         """Mark every cell whose centre (N, 3) [m] lies within ``radius`` [m] of one of ``points`` (k, 3).
 
         ``centres_world`` may be a function returning the centres: it is called only when there are points
-        (most control steps have none, and the step is cheaper without placing the cells).  A cell is near a
-        point when the squared distance ``(dx² + dz²) + dy²`` is below ``radius²`` (the summation order numpy's
-        einsum used here, spelled out so that the compiled kernel and numpy decide alike on every machine)."""
+        (most control steps have none, and the step is cheaper without placing the cells)."""
         self.newly_done = 0
         if len(points) == 0:
             return
         points = np.ascontiguousarray(points, dtype=float).reshape(-1, 3)
         if callable(centres_world):
             centres_world = centres_world()
-        if KERNELS is not None:
-            new = np.empty(len(self._done), bool)
-            self.newly_done = KERNELS.cells_near(np.ascontiguousarray(centres_world, dtype=float), points,
-                                                 self._done, new, radius * radius)
-        else:
-            offsets = centres_world[None, :, :] - points[:, None, :]  # (k, N, 3)
-            dx, dy, dz = offsets[..., 0], offsets[..., 1], offsets[..., 2]
-            near = ((dx * dx + dz * dz) + dy * dy < radius * radius).any(axis=0)
-            new = near & ~self._done
-            self.newly_done = int(np.count_nonzero(new))
+        offsets = centres_world[None, :, :] - points[:, None, :]  # (k, N, 3)
+        near = (np.einsum("knd,knd->kn", offsets, offsets) < radius * radius).any(axis=0)
+        new = near & ~self._done
+        self.newly_done = int(np.count_nonzero(new))
         if self.newly_done:
             self._add_done(new, self.newly_done)
 

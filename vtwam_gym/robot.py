@@ -8,9 +8,7 @@ Every joint is position controlled; :mod:`vtwam_gym.control` turns Cartesian com
 The gripper is a Robotiq 2F-85-like parallel gripper: two fingers on slide joints with an 85 mm total stroke
 (0 to 42.5 mm each), a force-limited position actuator per finger, and a compliant gel pad on the inner face
 of each finger.  Each pad carries a ``builtin="plate"`` mesh with one vertex per taxel, where the sim Xense
-sensor measures the indentation (see :mod:`vtwam_gym.sensors.indentation`; MuJoCo's native tactile sensor on
-the same plates with ``RobotConfig(native_tactile_sensors=True)``, and by default where the compiled kernels are
-missing).
+sensor reads the indentation from MuJoCo's ``tactile`` sensor on that plate (:func:`pad_sensors_xml`).
 
 Frames (all right-handed):
 
@@ -42,8 +40,6 @@ from dataclasses import dataclass
 
 import mujoco
 import numpy as np
-
-from vtwam_gym.numerics import native_kernels
 
 # UFACTORY xArm7 modified-DH parameters, one row per joint i: (a_{i-1} [m], alpha_{i-1} [rad], d_i [m]).
 XARM7_MDH: tuple[tuple[float, float, float], ...] = (
@@ -100,19 +96,6 @@ class RobotConfig:
     pad_solimp: tuple[float, float, float, float, float] = (0.6, 0.95, 0.001, 0.5, 2.0)
     finger_length: float = 0.045
     timestep: float = 1.0 / 510.0
-    # MuJoCo's native tactile sensor on each plate (left_tactile, right_tactile): 34-140 µs per control step.
-    # The compiled kernel computes the same depths in a sixth to a third of that (vtwam_gym.sensors.indentation),
-    # numpy in 4-8 times it (benchmarks/indentation_cost.py); so None (the default) adds them only where the
-    # compiled kernels are missing, and the
-    # numpy path reads its depths from them.  True also serves to compare, or to see MuJoCo's taxel shading.
-    native_tactile_sensors: bool | None = None
-
-    @property
-    def with_native_tactile_sensors(self) -> bool:
-        """Whether the model carries MuJoCo's native tactile sensors (``native_tactile_sensors`` resolved)."""
-        if self.native_tactile_sensors is None:
-            return not native_kernels()
-        return bool(self.native_tactile_sensors)
 
     @property
     def pad_half_length(self) -> float:
@@ -298,27 +281,26 @@ def robot_xml(cfg: RobotConfig | None = None) -> str:
               ctrlrange="0 {cfg.gripper_stroke / 2:.6g}" forcerange="-{cfg.finger_force} {cfg.finger_force}"/>
   </actuator>
   <sensor>
-    {native_tactile_sensors_xml() if cfg.with_native_tactile_sensors else ""}
-    {pad_contact_sensors_xml()}
+    {pad_sensors_xml()}
   </sensor>
 </mujoco>"""
 
 
-def native_tactile_sensors_xml(sides: tuple[str, ...] = ("left", "right"), mesh: str = "taxel_plate") -> str:
-    """MJCF of MuJoCo's native tactile sensor ``{side}_tactile`` on each pad's taxel plate (see
-    ``RobotConfig.native_tactile_sensors``)."""
-    return "\n    ".join(f'<tactile name="{side}_tactile" geom="{side}_pad_surface" mesh="{mesh}"/>' for side in sides)
+def pad_sensors_xml(sides: tuple[str, ...] = ("left", "right"), mesh: str = "taxel_plate") -> str:
+    """MJCF of the sensors the sim Xense model reads on each pad (:mod:`vtwam_gym.sensors.xense`):
 
-
-def pad_contact_sensors_xml(sides: tuple[str, ...] = ("left", "right")) -> str:
-    """MJCF of each pad's contact sensor: the net contact wrench on geom ``{side}_pad`` (MuJoCo's
-    ``reduce="netforce"``: force and torque in the world frame, at the force-weighted contact centroid),
-    which the sim Xense sensor turns into the pad's resultant and shear."""
-    return "\n    ".join(
-        f'<contact name="{side}_pad_contact" geom1="{side}_pad" num="1" reduce="netforce" '
-        f'data="found force torque pos"/>'
-        for side in sides
-    )
+    * ``{side}_tactile``: MuJoCo's tactile sensor on the taxel plate ``{side}_pad_surface`` (mesh ``mesh``), whose
+      depth channel is the penetration at each taxel;
+    * ``{side}_pad_contact``: the net contact wrench on geom ``{side}_pad`` (``reduce="netforce"``: force and
+      torque in the world frame, at the force-weighted contact centroid), which the model turns into the pad's
+      resultant and shear.
+    """
+    rows = []
+    for side in sides:
+        rows.append(f'<tactile name="{side}_tactile" geom="{side}_pad_surface" mesh="{mesh}"/>')
+        rows.append(f'<contact name="{side}_pad_contact" geom1="{side}_pad" num="1" reduce="netforce" '
+                    f'data="found force torque pos"/>')
+    return "\n    ".join(rows)
 
 
 # Position-servo stiffness per joint [N·m/rad], critically damped (dampratio 1): stiff enough that a 1 cm

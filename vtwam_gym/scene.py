@@ -8,8 +8,6 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from vtwam_gym.numerics import KERNELS, MUJOCO_CALLS, KernelChoice
-
 
 def look_at_quat(pos, target, up=(0.0, 0.0, 1.0)) -> list[float]:
     """Quaternion (w, x, y, z) of a MuJoCo camera at ``pos`` looking at ``target`` (cameras look along −z)."""
@@ -134,47 +132,27 @@ class PairContacts:
 _NO_CONTACTS = PairContacts(np.zeros((0, 3)), np.zeros(0), np.zeros(0))
 
 
-class ContactPair(KernelChoice):
+class ContactPair:
     """Selects the contacts between two disjoint geom sets ``geoms_a`` and ``geoms_b`` (ids) from
     ``mjData.contact``: one table lookup per contact instead of set tests, because tasks read them every step
-    (through :meth:`vtwam_gym.env.VTWAMEnv.contacts`, which reads each pair once per control step).
+    (through :meth:`vtwam_gym.env.VTWAMEnv.contacts`, which reads each pair once per control step)."""
 
-    ``native``: select them in the compiled kernel (``pair_contacts`` in ``vtwam_gym/_kernels.c``, one call on
-    mjData's contact fields; the same numbers) or, if False, in numpy.  None: the kernel where it was built and
-    the model's friction cones are elliptic (its normal force is the contact's first constraint row)."""
-
-    def __init__(self, model: mujoco.MjModel, geoms_a, geoms_b, native: bool | None = None) -> None:
+    def __init__(self, model: mujoco.MjModel, geoms_a, geoms_b) -> None:
         geoms_a, geoms_b = np.atleast_1d(geoms_a).astype(int), np.atleast_1d(geoms_b).astype(int)
         if np.intersect1d(geoms_a, geoms_b).size:
             raise ValueError(f"ContactPair: geom sets overlap: {np.intersect1d(geoms_a, geoms_b).tolist()}")
         self.model = model
-        self._side = np.zeros(model.ngeom, np.int64)  # bit 1: in set a, bit 2: in set b (the kernel's dtype)
+        self._side = np.zeros(model.ngeom, np.int64)  # bit 1: in set a, bit 2: in set b
         self._side[geoms_a] = 1
         self._side[geoms_b] = 2
         # With elliptic cones the first efc row of a contact is its normal force; otherwise ask MuJoCo.
         self._elliptic = model.opt.cone == mujoco.mjtCone.mjCONE_ELLIPTIC
         self._force6 = np.zeros(6)
-        kernel_fits = KERNELS is not None and self._elliptic
-        if native and not kernel_fits:
-            raise ValueError("ContactPair(native=True) needs the compiled kernels and elliptic friction cones")
-        self.native = kernel_fits if native is None else bool(native)
 
     def read(self, data: mujoco.MjData) -> PairContacts:
         """The active contacts (excluded / inactive ones skipped) between the two sets now."""
-        ncon = data.ncon
-        if ncon == 0:
+        if data.ncon == 0:
             return _NO_CONTACTS
-        if self.native:
-            positions, normal, penetration = np.empty((ncon, 3)), np.empty(ncon), np.empty(ncon)
-            if MUJOCO_CALLS is not None:  # the MjData's contacts read in place (no views made by data.contact)
-                count = KERNELS.pair_contacts(data, self._side, positions, normal, penetration)
-            else:
-                contacts = data.contact
-                count = KERNELS.pair_contacts(contacts.geom, contacts.efc_address, contacts.pos, contacts.dist,
-                                              data.efc_force, self._side, positions, normal, penetration)
-            if count == 0:
-                return _NO_CONTACTS
-            return PairContacts(positions[:count], normal[:count], penetration[:count])
         contacts = data.contact
         side = self._side[contacts.geom]
         hits = np.flatnonzero((side[:, 0] | side[:, 1]) == 3)

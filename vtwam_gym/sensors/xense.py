@@ -4,9 +4,8 @@
 Model, per pad (pad frame: x along the finger, y across it, z into the gel; see :mod:`vtwam_gym.robot`):
 
 1. **Normal indentation** ``d ≥ 0`` at each taxel (a vertex of a ``builtin="plate"`` mesh): the raw penetration
-   depth of the touching geoms there, as MuJoCo's native ``tactile`` sensor reports it, bit for bit, computed
-   without the native sensor's slip channels (:mod:`vtwam_gym.sensors.indentation`).  Clipped at the gel
-   thickness.
+   depth of the touching geoms there, from MuJoCo's ``tactile`` sensor on the plate (its depth channel; the
+   robot carries one per pad, ``{side}_tactile``).  Clipped at the gel thickness.
 2. **Elastomer coupling**: the gel spreads a point load into a smooth bump and is clamped at its frame.
    ``dz = (I − ℓ²∇²)⁻¹ d`` with zero (clamped) border — a screened-Poisson smoothing with spread length ℓ,
    solved exactly in the sine basis of the Dirichlet Laplacian (four small matrix products).  The
@@ -15,8 +14,7 @@ Model, per pad (pad frame: x along the finger, y across it, z into the gel; see 
    ``mjData.efc_force`` of the pad's contacts, rotated into the pad frame) is spread over the taxels in
    proportion to the local pressure ``dz`` and divided by the per-taxel shear stiffness ``G·A/h``.  MuJoCo's
    friction cone gives stick (shear holds under a static tangential load) and slip (shear capped at μ·Fn).
-   (MuJoCo's native tactile sensor also reports unsigned slip speeds, not displacements; step 1 does not compute
-   them.)
+   (MuJoCo's tactile sensor also reports unsigned slip speeds, not displacements; the model does not use them.)
 4. **Imperfections** (all off by default, seeded per episode): white noise, per-episode gain and bias,
    dead taxels, and a latency of whole frames.
 
@@ -26,13 +24,10 @@ centre, in the pad frame.  Sign convention: the force is the one the object exer
 gives ``Fz > 0, dz > 0`` and an object dragged toward +x gives ``Fx > 0, dx > 0``.
 
 Cost: the environment reads the sensor after the last physics substep of a control step (MuJoCo's sensors,
-here the pads' contact sensors, are disabled with ``mjDSBL_SENSOR`` in the others), so the depth, the contact
-forces and the field are computed once per control step and describe the same instant.  :class:`XensePads`
-evaluates the indentation and the model of both fingers in two calls of compiled kernels (``taxel_depths``
-and ``xense_measure`` in ``vtwam_gym/_kernels.c``, built at install where there is a C compiler), or, without
-them, in vectorised numpy (:meth:`XensePads.measure_numpy`, the reference the kernels are tested against; the
-model agrees to ~1e-15 mm, the depths bit for bit).  Times: ``benchmarks/env_throughput.py --breakdown``
-(``read_tactile``).
+here the pads' tactile and contact sensors, are disabled with ``mjDSBL_SENSOR`` in the others), so the depth,
+the contact forces and the field are computed once per control step and describe the same instant.
+:class:`XensePads` evaluates both fingers in one vectorised numpy pass.  Times:
+``benchmarks/env_throughput.py --breakdown`` (``_read_tactile``).
 """
 
 from __future__ import annotations
@@ -42,9 +37,6 @@ from dataclasses import dataclass, replace
 
 import mujoco
 import numpy as np
-
-from vtwam_gym.numerics import KERNELS, MUJOCO_CALLS, ArrayViews, KernelChoice, clip
-from vtwam_gym.sensors.indentation import TaxelIndentation, plate_mesh
 
 
 @dataclass(frozen=True)
@@ -188,7 +180,7 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return a[:, _NEXT_AXIS] * b[:, _PREVIOUS_AXIS] - a[:, _PREVIOUS_AXIS] * b[:, _NEXT_AXIS]
 
 
-class XensePads(KernelChoice):
+class XensePads:
     """The sim Xense sensors of several pads, evaluated together in one vectorised pass.
 
     All arrays carry a leading pad axis in the order of ``sides``.  The environment reads both fingers with
@@ -198,22 +190,16 @@ class XensePads(KernelChoice):
     Args:
         model: compiled model with, for each side, geoms ``{side}_pad`` (collision) and ``{side}_pad_surface``
             (taxel plate: a mesh with one vertex per taxel), site ``{side}_pad_frame`` and a contact sensor
-            ``{side}_pad_contact`` (:func:`vtwam_gym.robot.pad_contact_sensors_xml`).
+            ``{side}_pad_contact`` and a tactile sensor ``{side}_tactile`` on the plate
+            (:func:`vtwam_gym.robot.pad_sensors_xml`).
         sides: the pads, e.g. ``("left", "right")``.
         config: sensor parameters, shared by the pads.
-        native: compute the model with the compiled kernel (``vtwam_gym/_kernels.c``) or, if False, with numpy;
-            the two agree to rounding (~1e-15 mm).  None: the kernel where it was built
-            (:func:`vtwam_gym.numerics.native_kernels`).
     """
 
     def __init__(self, model: mujoco.MjModel, sides: tuple[str, ...] = ("left", "right"),
-                 config: XenseConfig | None = None, native: bool | None = None) -> None:
+                 config: XenseConfig | None = None) -> None:
         if not sides:
             raise ValueError("XensePads needs at least one side")
-        if native and KERNELS is None:
-            raise ValueError("XensePads(native=True) needs the compiled kernels, which this install lacks "
-                             "(no C compiler when vtwam was installed, or VTWAM_DISABLE_KERNELS is set)")
-        self.native = KERNELS is not None if native is None else bool(native)
         self.model = model
         self.sides = tuple(sides)
         self._config: XenseConfig | None = None
@@ -222,21 +208,18 @@ class XensePads(KernelChoice):
         self.pad_geoms = np.array([model.geom(f"{side}_pad").id for side in self.sides])
         self.frame_sites = np.array([model.site(f"{side}_pad_frame").id for side in self.sides])
         n_taxel = cfg.rows * cfg.cols
-        plates, orders, contact_index, xy = [], [], [], []
+        depth_index, contact_index, xy = [], [], []
         for side, site in zip(self.sides, self.frame_sites, strict=True):
             plate = _taxel_plate(model, side, n_taxel, cfg)
             order, taxel_xy_mm = _taxel_order(model, plate, int(site), cfg)
-            plates.append(plate)
-            orders.append(order)
+            # The plate's depths in row-major pad order (row along x, col along y): the first N values of its
+            # tactile sensor are the depths at the mesh's vertices.
+            depth_index.append(_tactile_sensor_address(model, side, plate) + order)
             contact_index.append(_pad_contact_sensor_address(model, side) + np.arange(_PAD_CONTACT_DIM))
             xy.append(taxel_xy_mm)
-        # The indentation of every taxel, in row-major pad order (row along x, col along y).
-        self.indentation = TaxelIndentation(model, plates, np.stack(orders), native=self.native)
-        self._raw_depth = np.empty((self.n_pads, cfg.rows, cfg.cols))  # the kernel's input, rewritten each step
+        self._depth_index = np.stack(depth_index).reshape(self.n_pads, cfg.rows, cfg.cols)  # into sensordata
         self._contact_index = np.stack(contact_index)  # (P, 10) into sensordata
         self.taxel_xy_mm = np.stack(xy)  # (P, rows, cols, 2), taxel centres in each pad's frame
-        self._kernel_params_config: XenseConfig | None = None  # the config self._kernel_params were made for
-        self._arrays: ArrayViews | None = None  # views of the MjData last measured
         self.reset(np.random.default_rng(0))
 
     @property
@@ -259,19 +242,6 @@ class XensePads(KernelChoice):
             self._filter = ElastomerFilter(value.rows, value.cols, value.spread_mm / value.pitch_mm,
                                            spacing=value.pitch_mm,
                                            gradient_gain=-value.poisson_ratio * value.gel_thickness_mm)
-            self._kernel_constants = None  # made from the filter at the next native measure
-
-    def _native_constants(self) -> tuple[np.ndarray, ...]:
-        """The compiled kernel's fixed arguments: indices into ``sensordata`` and ``site_*``, the sine bases
-        and the spectral filter (see ``xense_measure`` in ``vtwam_gym/_kernels.c``)."""
-        filt = self._filter
-        for basis in (filt.basis_r, filt.basis_c):  # the kernel multiplies by B where the solve has Bᵀ
-            if not np.array_equal(basis, basis.T):
-                raise AssertionError("the Dirichlet sine basis must be exactly symmetric")
-        as_int64 = lambda values: np.ascontiguousarray(values, dtype=np.int64)  # noqa: E731
-        return (as_int64(self._contact_index[:, 0]), as_int64(self.frame_sites),
-                np.ascontiguousarray(filt.basis_r), np.ascontiguousarray(filt.basis_c),
-                np.ascontiguousarray(filt.filter))
 
     @property
     def n_pads(self) -> int:
@@ -312,60 +282,20 @@ class XensePads(KernelChoice):
         return (force_moment @ frame_mat).reshape(-1, 6)  # row vectors times R: into each pad's frame
 
     def raw_depth_mm(self, data: mujoco.MjData) -> np.ndarray:
-        """The raw penetration depth (P, rows, cols) [mm] (:mod:`vtwam_gym.sensors.indentation`: the native
-        tactile sensor's depth channel), clipped at the gel thickness."""
-        cfg = self.config
-        depth = self.indentation.depths(data).reshape(self.n_pads, cfg.rows, cfg.cols)
+        """The raw penetration depth (P, rows, cols) [mm] (the tactile sensors' depth channel, from the last
+        ``mj_step`` or ``mj_forward`` with sensors on), clipped at the gel thickness."""
+        depth = data.sensordata[self._depth_index]  # (P, rows, cols) [m], a new array
         np.multiply(depth, 1e3, out=depth)
-        return np.minimum(depth, cfg.gel_thickness_mm, out=depth)
+        return np.minimum(depth, self.config.gel_thickness_mm, out=depth)
 
     def measure(self, data: mujoco.MjData, observation_out: np.ndarray | None = None) -> XenseReading:
         """The ideal (noise-free, latency-free) reading (leading pad axis) of the current simulation state.
 
-        A pad whose gel is not indented reads exactly zero, resultant included.  Computed by the compiled
-        kernel where :attr:`native` is set, else by :meth:`measure_numpy`; both run the model below.
-        ``observation_out`` (float32, (pads·3, rows, cols)), if given, receives the deformation channel-first
-        (:func:`deformation_observation`), written by the kernel as it goes."""
-        if not self.native:
-            reading = self.measure_numpy(data)
-            if observation_out is not None:
-                deformation_observation(reading, out=observation_out)
-            return reading
-        cfg = self._config
-        if self._kernel_constants is None or cfg is not self._kernel_params_config:
-            self._prepare_kernels(cfg)  # (the config is frozen: its parameters change with it)
-        deformation, force = np.empty(self._field_shape), np.empty(self._field_shape)
-        wrench = np.empty(self._wrench_shape)
-        if self.indentation.native and MUJOCO_CALLS is not None:  # depths and model in one call, data in place
-            KERNELS.xense_read(self.model, data, *self._read_arguments, deformation, force, wrench, observation_out)
-        else:
-            arrays = self._arrays
-            if arrays is None or arrays.source is not data:  # (views of the MjData's arrays, made once per MjData)
-                arrays = self._arrays = ArrayViews(data, ("sensordata", "site_xpos", "site_xmat"))
-            self.indentation.depths(data, self._raw_depth)
-            KERNELS.xense_measure(arrays.sensordata, self._raw_depth, arrays.site_xpos, arrays.site_xmat,
-                                  *self._kernel_constants, self._kernel_params, deformation, force, wrench,
-                                  observation_out)
-        return XenseReading(deformation.transpose(0, 2, 3, 1), force.transpose(0, 2, 3, 1), wrench)
-
-    def _prepare_kernels(self, cfg: XenseConfig) -> None:
-        """The compiled kernels' fixed arguments for config ``cfg``."""
-        if self._kernel_constants is None:
-            self._kernel_constants = self._native_constants()
-        self._kernel_params = np.array([1e3, cfg.gel_thickness_mm, 1.0 / cfg.taxel_shear_stiffness,
-                                        -cfg.poisson_ratio * cfg.gel_thickness_mm / (2.0 * cfg.pitch_mm)])
-        self._kernel_params_config = cfg
-        self._field_shape = (self.n_pads, 3, cfg.rows, cfg.cols)
-        self._wrench_shape = (self.n_pads, 6)
-        ind = self.indentation  # xense_read's: the indentation's geometry, then xense_measure's own
-        self._read_arguments = (*ind.kernel_geometry, self._raw_depth, *self._kernel_constants, self._kernel_params)
-
-    def measure_numpy(self, data: mujoco.MjData) -> XenseReading:
-        """:meth:`measure` in numpy: the sensor model step by step (the reference the compiled kernel is
-        tested against)."""
+        A pad whose gel is not indented reads exactly zero, resultant included.  ``observation_out`` (float32,
+        (pads·3, rows, cols)), if given, receives the deformation channel-first (:func:`deformation_observation`).
+        """
         cfg = self.config
         depth = self.raw_depth_mm(data)  # (no early exit without contact: the tasks' pads always hold a tool)
-        thickness = cfg.gel_thickness_mm
         smooth, bulge_x, bulge_y = self._filter.with_gradient(depth)
         # Fields are built channel-first (P, 3, rows, cols), the layout of the observation, and returned as
         # channel-last views.
@@ -382,13 +312,12 @@ class XensePads(KernelChoice):
         # Shear: the tangential traction over the taxel's shear stiffness, clipped at the gel thickness; plus
         # the bulge −ν h ∇dz.
         shear = deformation[:, :2]
-        compliance = 1.0 / cfg.taxel_shear_stiffness
-        np.multiply(force[:, :2], compliance, out=shear)
-        # With dz ≤ h, |traction / k| ≤ h wherever |τ| / k < 1 (τ = per_dz): the clip is then the identity.
-        if max(map(abs, per_dz[:, :2].ravel().tolist())) * compliance >= _CLIP_FREE_BOUND:
-            clip(shear, -thickness, thickness, out=shear)
+        np.multiply(force[:, :2], 1.0 / cfg.taxel_shear_stiffness, out=shear)
+        np.clip(shear, -cfg.gel_thickness_mm, cfg.gel_thickness_mm, out=shear)
         shear[:, 0] += bulge_x
         shear[:, 1] += bulge_y
+        if observation_out is not None:
+            np.copyto(observation_out.reshape(deformation.shape), deformation, casting="same_kind")
         return XenseReading(deformation.transpose(0, 2, 3, 1), force.transpose(0, 2, 3, 1), wrench)
 
     def read(self, data: mujoco.MjData, observation_out: np.ndarray | None = None) -> XenseReading:
@@ -420,22 +349,38 @@ class XensePads(KernelChoice):
 
 _PAD_CONTACT_DIM = 10  # found, force (3), torque (3), centroid (3)
 _TINY = np.finfo(float).tiny  # the smallest normal float: a divisor that is never zero
-_CLIP_FREE_BOUND = 1.0 - 1e-9  # below it, rounding cannot take dz · τ / k past h (dz ≤ h up to tens of ulps)
 
 
 def _pad_contact_sensor_address(model: mujoco.MjModel, side: str) -> int:
-    """sensordata address of pad ``side``'s net-wrench contact sensor (see robot.pad_contact_sensors_xml)."""
+    """sensordata address of pad ``side``'s net-wrench contact sensor (see robot.pad_sensors_xml)."""
     name = f"{side}_pad_contact"
     try:
         sensor = model.sensor(name)
     except KeyError as err:
-        raise ValueError(f"the model has no contact sensor {name!r}: add robot.pad_contact_sensors_xml() to its "
+        raise ValueError(f"the model has no contact sensor {name!r}: add robot.pad_sensors_xml() to its "
                          f"<sensor> block") from err
     pad = model.geom(f"{side}_pad").id
     if (sensor.type[0] != mujoco.mjtSensor.mjSENS_CONTACT or int(sensor.dim[0]) != _PAD_CONTACT_DIM
             or sensor.objid[0] != pad):
         raise ValueError(f"sensor {name!r} must be a contact sensor on geom {side}_pad with "
                          f'num="1" reduce="netforce" data="found force torque pos"')
+    return int(sensor.adr[0])
+
+
+def _tactile_sensor_address(model: mujoco.MjModel, side: str, plate: int) -> int:
+    """sensordata address of pad ``side``'s tactile sensor ``{side}_tactile`` on its taxel plate, whose first
+    ``mesh_vertnum`` values are the depths [m] at the plate mesh's vertices (see robot.pad_sensors_xml)."""
+    name = f"{side}_tactile"
+    try:
+        sensor = model.sensor(name)
+    except KeyError as err:
+        raise ValueError(f"the model has no tactile sensor {name!r}: add robot.pad_sensors_xml() to its "
+                         f"<sensor> block") from err
+    mesh = model.geom_dataid[plate]
+    if (sensor.type[0] != mujoco.mjtSensor.mjSENS_TACTILE or sensor.refid[0] != plate or sensor.objid[0] != mesh
+            or sensor.cutoff[0] != 0 or sensor.noise[0] != 0):
+        raise ValueError(f"sensor {name!r} must be a tactile sensor on geom {side}_pad_surface and its mesh, "
+                         f"without cutoff or noise (the Xense model adds its own imperfections)")
     return int(sensor.adr[0])
 
 
@@ -448,13 +393,11 @@ class XenseSensor:
             site ``{side}_pad_frame`` and a contact sensor ``{side}_pad_contact``.
         side: ``"left"`` or ``"right"``.
         config: sensor parameters.
-        native: the compiled kernel or numpy, as in :class:`XensePads`.
     """
 
-    def __init__(self, model: mujoco.MjModel, side: str, config: XenseConfig | None = None,
-                 native: bool | None = None) -> None:
+    def __init__(self, model: mujoco.MjModel, side: str, config: XenseConfig | None = None) -> None:
         self.side = side
-        self._pads = XensePads(model, (side,), config, native)
+        self._pads = XensePads(model, (side,), config)
         self.pad_geom = int(self._pads.pad_geoms[0])
         self.frame_site = int(self._pads.frame_sites[0])
         self.taxel_xy_mm = self._pads.taxel_xy_mm[0]
@@ -495,7 +438,9 @@ def _taxel_plate(model: mujoco.MjModel, side: str, n_taxel: int, cfg: XenseConfi
         geom = model.geom(name).id
     except KeyError as err:
         raise ValueError(f"the model has no taxel plate geom {name!r}") from err
-    count = int(model.mesh_vertnum[plate_mesh(model, geom)])
+    if model.geom_type[geom] != mujoco.mjtGeom.mjGEOM_MESH:
+        raise ValueError(f"taxel plate geom {name!r} must be a mesh geom (its vertices are the taxels)")
+    count = int(model.mesh_vertnum[model.geom_dataid[geom]])
     if count != n_taxel:
         raise ValueError(f"taxel plate {name!r} has {count} vertices, config expects {cfg.rows}×{cfg.cols}")
     return geom
@@ -545,11 +490,5 @@ def in_contact(tactile: np.ndarray, threshold_mm: float = XenseConfig.contact_th
     Contact = at least ``min_taxels`` taxels of one pad with ``dz`` above ``threshold_mm``.  The same rule
     labels contact phases for AVTAG.
     """
-    # The kernel compares in float32, as numpy compares a float32 array with a Python number (a numpy float64
-    # threshold would make numpy compare in float64).
-    if (KERNELS is not None and type(threshold_mm) in (float, int) and tactile.dtype == np.float32
-            and tactile.flags.c_contiguous):
-        taxels = tactile.shape[-2] * tactile.shape[-1]
-        return KERNELS.contact_taxels(tactile, taxels, threshold_mm) >= min_taxels  # the same rule, compiled
     touching = tactile[2::3] > threshold_mm  # dz of each pad (P, rows, cols)
     return int(touching.sum(axis=(1, 2)).max()) >= min_taxels

@@ -74,7 +74,6 @@ class InsertPlugEnv(VTWAMEnv):
     task_name = "InsertPlug"
     grasp_width = 2 * HANDLE_HALF_WIDTH
     instruction = "insert the plug into the socket"
-    max_episode_steps = 300
     surface_task = False
     home_tcp_pos = (0.47, 0.0, 0.22)
     disturbances = DisturbanceSet(

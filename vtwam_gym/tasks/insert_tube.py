@@ -79,7 +79,6 @@ class InsertTubeEnv(VTWAMEnv):
     task_name = "InsertTube"
     grasp_width = 2 * TUBE_RADIUS
     instruction = "put the glass tube into the marked hole of the rack"
-    max_episode_steps = 400
     surface_task = False
     home_tcp_pos = (0.47, 0.0, 0.22)
     disturbances = DisturbanceSet(

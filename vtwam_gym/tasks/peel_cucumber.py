@@ -92,7 +92,6 @@ class PeelCucumberEnv(SurfaceTaskEnv):
     task_name = "PeelCucumber"
     grasp_width = 2 * HANDLE_RADIUS
     instruction = "peel a strip of skin along the top of the cucumber with the peeler"
-    max_episode_steps = 300
     surface_task = True
     home_tcp_pos = (0.45, 0.0, 0.30)
     disturbances = DisturbanceSet(

@@ -83,7 +83,6 @@ class SwipeCardEnv(VTWAMEnv):
     task_name = "SwipeCard"
     grasp_width = CARD_THICKNESS
     instruction = "swipe the card through the reader's slot"
-    max_episode_steps = 300
     surface_task = False
     home_tcp_pos = (0.45, 0.0, 0.20)
     disturbances = DisturbanceSet(

@@ -89,7 +89,6 @@ class WipeBoardEnv(SurfaceTaskEnv):
     task_name = "WipeBoard"
     grasp_width = 2 * HANDLE_RADIUS
     instruction = "erase the marker strokes on the whiteboard with the eraser"
-    max_episode_steps = 360
     surface_task = True
     home_tcp_pos = (0.45, 0.0, 0.30)
     disturbances = DisturbanceSet(

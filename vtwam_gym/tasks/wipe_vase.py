@@ -68,7 +68,6 @@ class WipeVaseEnv(SurfaceTaskEnv):
     task_name = "WipeVase"
     grasp_width = 2 * HANDLE_RADIUS
     instruction = "wipe the band on the vase with the sponge"
-    max_episode_steps = 300
     surface_task = True
     home_tcp_pos = (0.42, 0.0, 0.36)
     disturbances = DisturbanceSet(
