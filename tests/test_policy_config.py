@@ -1,8 +1,12 @@
 """VTWAMConfig: presets, validation, JSON round trip."""
 
 import pytest
+import torch
 
-from vtwam_policy import VARIANTS, VTWAMConfig
+from vtwam_policy import VARIANTS, VTWAM, VariantFlags, VTWAMConfig, build_attention_mask
+from vtwam_policy.evaluation import default_mode
+from vtwam_policy.model import make_synthetic_batch
+from vtwam_policy.train import TrainConfig
 
 
 def test_tiny_preset_windows():
@@ -49,3 +53,45 @@ def test_variant_properties():
     assert not VTWAMConfig.tiny("dp_tactile").predicts_future
     assert VTWAMConfig.tiny("vtwam").uses_avtag
     assert not VTWAMConfig.tiny("asym_tseq").uses_avtag
+    assert not VTWAMConfig.tiny("vtwam", lambda_avtag=0.0).uses_avtag
+    assert VTWAMConfig.tiny("asym_t0").flags.action_sees_tactile == "first_frame"
+    assert default_mode("sym") == "joint" and default_mode("vtwam") == "visual_cache"
+
+
+@pytest.mark.parametrize("name", ["vt-wam", "VTWAM", "", "M4"])
+def test_unknown_variant_is_refused_everywhere(name):
+    message = f"unknown variant {name!r}; known variants: " + ", ".join(VARIANTS)
+    for call in (
+        lambda: VTWAMConfig.tiny(name),
+        lambda: VTWAMConfig.paper(name),
+        lambda: build_attention_mask(4, 12, 9, 5, name, n_first_tactile=3),
+        lambda: default_mode(name),
+        lambda: TrainConfig(variant=name).validate(),
+    ):
+        with pytest.raises(ValueError) as error:
+            call()
+        assert str(error.value) == message
+
+
+def test_inconsistent_flags_refused():
+    with pytest.raises(ValueError, match="action_sees_tactile"):
+        VariantFlags("M9", "x", action_sees_tactile="last_frame")
+    with pytest.raises(ValueError, match="tactile expert"):
+        VariantFlags("M9", "x", has_tactile_expert=False, uses_avtag=True)
+    with pytest.raises(ValueError, match="symmetric"):
+        VariantFlags("M9", "x", symmetric_attention=True, action_sees_tactile="first_frame")
+
+
+def test_a_new_variant_is_one_table_entry(monkeypatch):
+    """Adding a variant touches only the table: config, mask, model, loss and default mode follow its flags."""
+    flags = VariantFlags("M2+", "M2 with AVTAG", action_sees_tactile="first_frame", uses_avtag=True)
+    monkeypatch.setitem(VARIANTS, "asym_t0_avtag", flags)
+    config = VTWAMConfig.tiny("asym_t0_avtag")
+    assert VTWAMConfig.from_json(config.to_json()) == config and config.uses_avtag
+    torch.manual_seed(0)
+    model = VTWAM(config)
+    reference = VTWAM(VTWAMConfig.tiny("asym_t0"))
+    assert torch.equal(model.attention_mask, reference.attention_mask)
+    losses = model.loss(make_synthetic_batch(config, 2))
+    assert losses["loss_avtag"].requires_grad  # in the total loss, not a detached diagnostic
+    assert default_mode("asym_t0_avtag") == "visual_cache"

@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from vtwam_policy import build_attention_mask
+from vtwam_policy import VARIANTS, build_attention_mask
 
 F_V, N_V, F_T, N_T, S_A = 4, 12, 3, 9, 5
 V, FV, XV = slice(0, N_V), slice(0, F_V), slice(F_V, N_V)  # all, first-frame, future visual
@@ -80,3 +80,33 @@ def test_bad_counts_rejected():
         build_attention_mask(N_V + 1, N_V, N_T, S_A)
     with pytest.raises(ValueError, match="variant"):
         build_attention_mask(F_V, N_V, N_T, S_A, "nope")
+
+
+@pytest.mark.parametrize("variant", sorted(VARIANTS))
+def test_table_flags_give_the_documented_mask(variant):
+    """Each entry of the variants table, through its flags alone: the mask the docstring describes."""
+    flags = VARIANTS[variant]
+    n_tactile, n_first_tactile = (N_T, F_T) if flags.has_tactile_expert else (0, None)
+    mask = build_attention_mask(F_V, N_V, n_tactile, S_A, variant, n_first_tactile=n_first_tactile)
+    total = N_V + n_tactile + S_A
+    assert mask.shape == (total, total)
+    if flags.symmetric_attention:
+        assert all_true(mask)
+        return
+    tactile, action = slice(N_V, N_V + n_tactile), slice(N_V + n_tactile, total)
+    first_tactile, future_tactile = slice(N_V, N_V + F_T), slice(N_V + F_T, N_V + n_tactile)
+    assert all_false(block(mask, V, tactile)) and all_false(block(mask, slice(0, N_V + n_tactile), action))
+    assert all_false(block(mask, slice(N_V, total), XV))  # visual-cache inference is exact
+    assert all_true(block(mask, action, FV)) and all_true(block(mask, action, action))
+    assert flags.visual_cache_exact and flags.default_mode == "visual_cache"
+    if flags.has_tactile_expert and flags.action_sees_tactile == "first_frame":
+        assert all_true(block(mask, action, first_tactile)) and all_false(block(mask, action, future_tactile))
+    elif flags.has_tactile_expert:
+        assert all_true(block(mask, action, tactile))
+
+
+def test_tactile_tokens_refused_without_tactile_expert():
+    for variant, flags in VARIANTS.items():
+        if not flags.has_tactile_expert:
+            with pytest.raises(ValueError, match="no tactile tokens"):
+                build_attention_mask(F_V, N_V, N_T, S_A, variant, n_first_tactile=F_T)

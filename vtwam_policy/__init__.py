@@ -1,7 +1,7 @@
 """VT-WAM model library: config, tokenizers, MoT backbone, flow matching, AVTAG, the model."""
 
 from vtwam_policy.avtag import avtag_loss, relative_attention
-from vtwam_policy.config import VARIANTS, ExpertConfig, VTWAMConfig
+from vtwam_policy.config import VARIANTS, ExpertConfig, VariantFlags, VTWAMConfig, variant_flags
 from vtwam_policy.model import VTWAM, TokenLayout, compute_normalization, read_checkpoint_config
 from vtwam_policy.mot import MoTBackbone, build_attention_mask
 from vtwam_policy.tokenizers import (
@@ -19,6 +19,7 @@ __all__ = [
     "VARIANTS",
     "VTWAM",
     "VTWAMConfig",
+    "VariantFlags",
     "ExpertConfig",
     "TokenLayout",
     "MoTBackbone",
@@ -34,5 +35,6 @@ __all__ = [
     "relative_attention",
     "tactile_reconstruction_metrics",
     "tokenize_instruction",
+    "variant_flags",
     "visual_reconstruction_metrics",
 ]

@@ -2,7 +2,8 @@
 
 One dataclass, two presets (``tiny`` for CPU, ``paper`` for the paper's scale) and a JSON round
 trip. Every window length (future visual frames, tactile frames, action chunk) lives here, so
-the data pipeline and the model read the same numbers.
+the data pipeline and the model read the same numbers. So does the table of variants
+(:data:`VARIANTS`: name -> :class:`VariantFlags`), the one place where the variants differ.
 """
 
 from __future__ import annotations
@@ -10,17 +11,84 @@ from __future__ import annotations
 import dataclasses
 import json
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
-#: variant name -> (paper label, short description)
-VARIANTS: dict[str, str] = {
-    "vtwam": "M4: asymmetric MoT attention over the full tactile sequence + AVTAG",
-    "asym_tseq": "M3: asymmetric MoT attention over the full tactile sequence, no AVTAG",
-    "asym_t0": "M2: asymmetric MoT attention, action sees the first tactile frame only",
-    "sym": "M1: symmetric (full) attention between all modalities",
-    "fastwam": "M0: Fast-WAM, vision + action only, no tactile expert",
-    "dp_tactile": "action-only flow matching conditioned on current vision and touch",
+ACTION_TACTILE_VIEWS = ("sequence", "first_frame")
+
+
+@dataclass(frozen=True)
+class VariantFlags:
+    """Every switch that makes one model variant differ from another: the only place where a
+    variant's behaviour is decided. The model, the attention mask, the losses and the evaluation
+    read these flags (through :attr:`VTWAMConfig.flags`) and never compare variant names, so a new
+    variant is one new entry in :data:`VARIANTS`.
+
+    ``label``: the paper's name for it (M0-M4). ``description``: one line for listings.
+    ``has_tactile_expert``: a tactile VAE, expert and tactile tokens (False: vision + action).
+    ``predicts_future``: joint flow matching over future vision (and touch) besides the action
+    chunk; False: action-only flow matching on the current frames.
+    ``action_sees_tactile``: the action queries' tactile keys, ``"sequence"`` (every tactile
+    token, the paper's M_{a->t} = 0) or ``"first_frame"`` (the current tactile frame only).
+    ``symmetric_attention``: every token attends to every token, in place of the asymmetric
+    MoT mask; touch and action then see future vision, so visual-cache inference is not exact.
+    ``uses_avtag``: the AVTAG loss is part of the total loss (weighted by ``lambda_avtag``);
+    the other tactile variants report it, detached, as a diagnostic.
+    """
+
+    label: str
+    description: str
+    has_tactile_expert: bool = True
+    predicts_future: bool = True
+    action_sees_tactile: Literal["sequence", "first_frame"] = "sequence"
+    symmetric_attention: bool = False
+    uses_avtag: bool = False
+
+    def __post_init__(self) -> None:
+        if self.action_sees_tactile not in ACTION_TACTILE_VIEWS:
+            raise ValueError(
+                f"action_sees_tactile must be one of {ACTION_TACTILE_VIEWS}, got {self.action_sees_tactile!r}"
+            )
+        if not self.has_tactile_expert and (self.uses_avtag or self.action_sees_tactile != "sequence"):
+            raise ValueError("a variant without a tactile expert can neither use AVTAG nor restrict tactile keys")
+        if self.symmetric_attention and self.action_sees_tactile != "sequence":
+            raise ValueError("symmetric attention shows every tactile token to the action; it has no first_frame view")
+
+    @property
+    def visual_cache_exact(self) -> bool:
+        """Visual-cache inference gives the joint mode's action chunk only when neither touch nor
+        action attends to future vision, i.e. under the asymmetric mask."""
+        return not self.symmetric_attention
+
+    @property
+    def default_mode(self) -> str:
+        """Inference mode unless one is asked for: ``visual_cache`` where it is exact, else ``joint``."""
+        return "visual_cache" if self.visual_cache_exact else "joint"
+
+
+#: variant name -> its flags (the paper's ablations M0-M4 and the tactile diffusion-policy baseline)
+VARIANTS: dict[str, VariantFlags] = {
+    "vtwam": VariantFlags(
+        "M4", "asymmetric MoT attention over the full tactile sequence + AVTAG", uses_avtag=True
+    ),
+    "asym_tseq": VariantFlags("M3", "asymmetric MoT attention over the full tactile sequence, no AVTAG"),
+    "asym_t0": VariantFlags(
+        "M2", "asymmetric MoT attention, action sees the first tactile frame only", action_sees_tactile="first_frame"
+    ),
+    "sym": VariantFlags("M1", "symmetric (full) attention between all modalities", symmetric_attention=True),
+    "fastwam": VariantFlags("M0", "Fast-WAM, vision + action only, no tactile expert", has_tactile_expert=False),
+    "dp_tactile": VariantFlags(
+        "DP + tactile", "action-only flow matching conditioned on current vision and touch", predicts_future=False
+    ),
 }
+
+
+def variant_flags(variant: str) -> VariantFlags:
+    """The flags of ``variant``; a ``ValueError`` naming the known variants for any other name."""
+    flags = VARIANTS.get(variant) if isinstance(variant, str) else None
+    if flags is None:
+        raise ValueError(f"unknown variant {variant!r}; known variants: {', '.join(VARIANTS)}")
+    return flags
+
 
 VISUAL_TOKENIZERS = ("small", "wan")
 
@@ -131,17 +199,23 @@ class VTWAMConfig:
 
     # ------------------------------------------------------------ derived sizes
     @property
+    def flags(self) -> VariantFlags:
+        """The switches of ``variant`` (see :class:`VariantFlags`)."""
+        return variant_flags(self.variant)
+
+    @property
     def has_tactile(self) -> bool:
-        return self.variant != "fastwam"
+        return self.flags.has_tactile_expert
 
     @property
     def predicts_future(self) -> bool:
-        """False for ``dp_tactile``: only the action chunk is denoised."""
-        return self.variant != "dp_tactile"
+        """False for action-only variants (``dp_tactile``): only the action chunk is denoised."""
+        return self.flags.predicts_future
 
     @property
     def uses_avtag(self) -> bool:
-        return self.variant == "vtwam" and self.lambda_avtag > 0
+        """The AVTAG term is in the total loss: the variant's flag, and a positive weight."""
+        return self.flags.uses_avtag and self.lambda_avtag > 0
 
     @property
     def attention_width(self) -> int:
@@ -180,8 +254,7 @@ class VTWAMConfig:
     # --------------------------------------------------------------- validation
     def validate(self) -> None:
         """Raise ``ValueError`` naming the first inconsistent field."""
-        if self.variant not in VARIANTS:
-            raise ValueError(f"variant must be one of {sorted(VARIANTS)}, got {self.variant!r}")
+        variant_flags(self.variant)
         if self.visual_tokenizer not in VISUAL_TOKENIZERS:
             raise ValueError(
                 f"visual_tokenizer must be one of {VISUAL_TOKENIZERS}, got {self.visual_tokenizer!r}"

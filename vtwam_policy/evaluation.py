@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from vtwam_policy.config import variant_flags
 from vtwam_policy.model import VTWAM, _atomic_write
 from vtwam_policy.rollout import DEFAULT_EXECUTE_STEPS, ChunkExecutor
 
@@ -38,9 +39,10 @@ VIDEO_FRAME_STRIDE = 2  # render every 2nd control step: a 15 fps GIF of a 30 Hz
 
 
 def default_mode(variant: str) -> str:
-    """Inference mode of an evaluation unless one is asked for: ``visual_cache``, except ``sym``,
-    whose tactile and action tokens attend to future vision and which therefore runs ``joint``."""
-    return "joint" if variant == "sym" else "visual_cache"
+    """Inference mode of an evaluation unless one is asked for: ``visual_cache``, except for variants
+    whose tactile and action tokens attend to future vision (``sym``), which run ``joint``
+    (:attr:`VariantFlags.default_mode <vtwam_policy.config.VariantFlags.default_mode>`)."""
+    return variant_flags(variant).default_mode
 
 
 def evaluation_seeds(trials: int, seed_base: int = EVAL_SEED_BASE) -> list[int]:

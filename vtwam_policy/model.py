@@ -628,9 +628,9 @@ class VTWAM(nn.Module):
         if mode not in ("visual_cache", "joint"):
             raise ValueError(f"mode must be 'visual_cache' or 'joint', got {mode!r}")
         config, layout = self.config, self.layout
-        if mode == "visual_cache" and config.variant == "sym":
+        if mode == "visual_cache" and not config.flags.visual_cache_exact:
             raise ValueError(
-                "variant 'sym' lets tactile and action tokens attend to future vision, so "
+                f"variant {config.variant!r} lets tactile and action tokens attend to future vision, so "
                 "visual-cache inference would change its output; use mode='joint'"
             )
         steps = num_steps or config.num_inference_steps

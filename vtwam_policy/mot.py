@@ -15,7 +15,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from vtwam_policy.avtag import average_over_layers, relative_attention
-from vtwam_policy.config import VARIANTS
+from vtwam_policy.config import variant_flags
 
 MODALITIES = ("visual", "tactile", "action")
 
@@ -33,7 +33,8 @@ def build_attention_mask(
     Returns a bool tensor (N, N), N = n_visual + n_tactile + n_action, **True where the query row
     may attend to the key column** (the paper's 0 entries; False is its -inf).
 
-    ``vtwam``, ``asym_tseq``, ``dp_tactile`` (the paper's equations):
+    The rules follow the variant's flags (:class:`~vtwam_policy.config.VariantFlags`).
+    Asymmetric mask (``vtwam``, ``asym_tseq``, ``dp_tactile``; the paper's equations):
       - visual rows: no tactile or action keys (M_{v->t}, M_{v->a} = -inf). Within vision the
         first-frame tokens see only the first frame and future-frame tokens see all vision, so the
         visual anchor never depends on noisy tokens (this makes visual-cache inference exact).
@@ -45,13 +46,14 @@ def build_attention_mask(
         attention within touch.
       - action rows: the first visual frame (M_{a->v}), all tactile tokens (M_{a->t} = 0), all
         action tokens.
-    ``asym_t0``: as above, but action rows see only the first ``n_first_tactile`` tactile tokens.
-    ``sym``: every token sees every token (all True).
-    ``fastwam``: no tactile expert; ``n_tactile`` must be 0 (a ValueError otherwise), rules as
-      ``vtwam`` on the remaining blocks.
+    ``action_sees_tactile == "first_frame"`` (``asym_t0``): as above, but action rows see only the
+      first ``n_first_tactile`` tactile tokens (which must then be given).
+    ``symmetric_attention`` (``sym``): every token sees every token (all True).
+    no tactile expert (``fastwam``): ``n_tactile`` must be 0 (a ValueError otherwise), rules as
+      the asymmetric mask on the remaining blocks.
+    An unknown variant name is a ``ValueError``.
     """
-    if variant not in VARIANTS:
-        raise ValueError(f"variant must be one of {sorted(VARIANTS)}, got {variant!r}")
+    flags = variant_flags(variant)
     for name, value in (("n_visual", n_visual), ("n_tactile", n_tactile), ("n_action", n_action)):
         if value < 0:
             raise ValueError(f"{name} must be >= 0, got {value}")
@@ -59,13 +61,14 @@ def build_attention_mask(
         raise ValueError(f"n_first_visual must be in [0, n_visual={n_visual}], got {n_first_visual}")
     if n_first_tactile is not None and not 0 <= n_first_tactile <= n_tactile:
         raise ValueError(f"n_first_tactile must be in [0, n_tactile={n_tactile}], got {n_first_tactile}")
-    if variant == "fastwam" and n_tactile != 0:
-        raise ValueError(f"variant 'fastwam' has no tactile tokens; n_tactile must be 0, got {n_tactile}")
-    if variant == "asym_t0" and n_first_tactile is None:
-        raise ValueError("variant 'asym_t0' needs n_first_tactile (the tokens of the first tactile frame)")
+    first_frame_only = flags.action_sees_tactile == "first_frame"
+    if not flags.has_tactile_expert and n_tactile != 0:
+        raise ValueError(f"variant {variant!r} has no tactile tokens; n_tactile must be 0, got {n_tactile}")
+    if first_frame_only and n_first_tactile is None:
+        raise ValueError(f"variant {variant!r} needs n_first_tactile (the tokens of the first tactile frame)")
 
     total = n_visual + n_tactile + n_action
-    if variant == "sym":
+    if flags.symmetric_attention:
         return torch.ones(total, total, dtype=torch.bool)
 
     mask = torch.zeros(total, total, dtype=torch.bool)
@@ -86,7 +89,7 @@ def build_attention_mask(
         mask[n_visual + n_first_tactile : n_visual + n_tactile, tactile] = True
 
     mask[action, first_visual] = True
-    if variant == "asym_t0":
+    if first_frame_only:
         mask[action, n_visual : n_visual + n_first_tactile] = True
     else:
         mask[action, tactile] = True

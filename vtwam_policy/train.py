@@ -48,7 +48,7 @@ import torch
 import torch.distributed as dist
 from torch import nn
 
-from vtwam_policy.config import VARIANTS, VTWAMConfig
+from vtwam_policy.config import VTWAMConfig, variant_flags
 from vtwam_policy.model import VTWAM, _atomic_write, save_figure
 from vtwam_policy.tokenizers import pretrain_tactile_vae, pretrain_visual_vae
 
@@ -94,8 +94,7 @@ class TrainConfig:
     progress: bool = True
 
     def validate(self) -> None:
-        if self.variant not in VARIANTS:
-            raise ValueError(f"unknown variant {self.variant!r}; known: {', '.join(VARIANTS)}")
+        variant_flags(self.variant)
         positive = ("steps", "batch_size", "checkpoint_every", "keep_checkpoints", "tokenizer_windows")
         for name in positive + (("demos",) if self.demos is not None else ()):
             value = getattr(self, name)
