@@ -183,10 +183,8 @@ def test_residual_at_initial_weights_gives_exactly_the_base_actions(base_model):
     # ... and the same actions as the plain ChunkExecutor evaluation path on the same seed.
     env = gym.make("VTWAM/WipeVase-v0", disturbance=True, max_episode_steps=12)
     executor = ChunkExecutor(base_model, execute_steps=2, instruction=env.unwrapped.instruction)
-    env.reset(seed=0)
-    observation, _ = env.reset(seed=3)
+    observation, _ = env.reset(seed=3)  # (a new env's first reset; the residual env's was its second)
     executor.reset(3)
-    # the residual env above made one throw-away reset (privileged sizing), as evaluation does
     for expected in base_only:
         action = executor(observation)
         np.testing.assert_array_equal(action, expected)

@@ -97,8 +97,10 @@ class ResidualActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             ``clip(base + scale * residual, -1, 1)``; the default 0.1 is 10 % of each command's full scale
             (0.5 mm / step, 5 mrad / step, 0.1 of the gripper command).
         privileged: also put the simulator's privileged state into the observation (key ``privileged``) for an
-            asymmetric critic; a deployed policy must not read it.  Sizing it takes one throw-away
-            ``reset(seed=0)`` of ``env`` at construction.
+            asymmetric critic; a deployed policy must not read it.  Sizing it takes one ``reset(seed=0)`` of
+            ``env`` at construction (the state exists only after a reset).  No episode depends on that reset,
+            each being a function of its seed alone; it does seed ``env``'s generator, which later unseeded
+            resets then continue.
 
     Observation: the inner observation plus ``base_action`` (7,) (what the base policy will do now, before the
     residual) and ``tactile_features`` (14,) (:func:`tactile_features` of the current tactile frame).
@@ -128,7 +130,7 @@ class ResidualActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             "tactile_features": spaces.Box(-np.inf, np.inf, (TACTILE_FEATURE_DIM,), np.float32),
         }
         if self.privileged:
-            # A task's privileged state exists only after a reset: one throw-away reset (seed 0) sizes it.
+            # A task's privileged state exists only after a reset: one reset (seed 0) sizes it.
             env.reset(seed=0)
             dim = _privileged_vector(env).shape[0]
             extra["privileged"] = spaces.Box(-np.inf, np.inf, (dim,), np.float32)

@@ -103,9 +103,6 @@ def evaluate_policy(
     kwargs = {"max_episode_steps": max_episode_steps} if max_episode_steps is not None else {}
     env = gym.make(env_id, render_mode="rgb_array", disturbance=disturbance, **kwargs)
     executor = ChunkExecutor(model, mode=mode, execute_steps=execute_steps, instruction=env.unwrapped.instruction)
-    # A new env's first reset differs from later resets with the same seed (vtwam_gym/env.py: the IK
-    # posture prior); one throw-away reset makes every trial a function of its seed alone.
-    env.reset(seed=0)
     records, started = [], time.perf_counter()
     try:
         for index, seed in enumerate(tqdm(seeds, desc=f"eval {model.config.variant}", disable=not progress)):

@@ -266,7 +266,6 @@ def evaluate_residual(env, residual_fn, trials: int, label: str, checkpoint: str
 
     seeds = evaluation_seeds(trials, seed_base)
     executor = _ResidualExecutor(env, residual_fn)
-    env.reset(seed=0)  # a new env's first reset differs from later ones (see vtwam_policy/evaluation.py)
     started = time.perf_counter()
     records = [run_trial(env, executor, seed)[0] for seed in tqdm(seeds, desc=f"eval {label}", disable=not progress,
                                                                    leave=False)]
