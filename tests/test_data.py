@@ -100,6 +100,26 @@ def test_episode_holds_steps_in_physical_units(dataset):
     assert not torch.equal(episode["wrist_rgb"][0], episode["wrist_rgb"][-1])
 
 
+def test_episodes_of_one_env_equal_each_in_a_new_env(dataset_dir, dataset):
+    """The collection ran its three episodes in one environment (seed 2 after the disturbed seed 1, and closed
+    it at the end); each stored episode equals, bit for bit, its seed rolled out in a new environment."""
+    assert not data_module._ENVS
+    records = json.loads((dataset_dir / "dataset.json").read_text())["episodes"]
+    assert [(r["seed"], r["disturbed"]) for r in records] == [(0, False), (1, True), (2, False)]
+    for index, record in enumerate(records):
+        env = data_module._make_env(vtwam_gym.task_id(TASK))
+        try:
+            fresh_record, fresh = data_module._rollout(env, vtwam_gym.make_expert(env), record["seed"],
+                                                       record["disturbed"])
+        finally:
+            env.close()
+        stored = dataset.episode(index)
+        for key in data_module.EPISODE_KEYS:
+            assert stored[key].numpy().tobytes() == fresh[key].numpy().tobytes(), (record["seed"], key)
+        fresh_record = json.loads(json.dumps(fresh_record))
+        assert {k: record[k] for k in fresh_record} == fresh_record
+
+
 # ----------------------------------------------------------------------------- windows
 
 

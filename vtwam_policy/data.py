@@ -33,6 +33,7 @@ row and is flagged in the ``*_is_pad`` masks.  The window shape comes from a :cl
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import json
 import math
@@ -278,22 +279,38 @@ def _make_env(env_id: str):
     return gym.make(env_id, camera=True)
 
 
+#: This process's environment of each task, made at its first episode and reused by the next ones (a new one
+#: costs ~0.3 s; an episode is a function of its seed alone, whatever the env ran before:
+#: tests/test_episode_determinism.py).
+_ENVS: dict[str, Any] = {}
+
+
+def _env(env_id: str):
+    env = _ENVS.get(env_id)
+    if env is None:
+        env = _ENVS[env_id] = _make_env(env_id)
+    return env
+
+
+def close_envs() -> None:
+    """Close the environments this process keeps for :func:`run_expert_episode` (a later episode makes anew)."""
+    while _ENVS:
+        _ENVS.popitem()[1].close()
+
+
+atexit.register(close_envs)  # (a worker process's environment, closed when the process exits)
+
+
 def run_expert_episode(env_id: str, seed: int, disturbed: bool) -> tuple[dict, TensorDict]:
-    """Roll out the task's expert for one episode.
+    """Roll out the task's expert for one episode, in this process's environment of the task.
 
     Returns ``(record, steps)``: the record (seed, length T, final score, success, disturbance plan) and
     the episode TensorDict of batch size [T + 1] described in the module docstring.
     """
     import vtwam_gym
 
-    # A new env per episode (~0.3 s): an episode is then a function of its seed alone, whichever worker
-    # runs it and whatever ran before.  (Reusing one env is not: its first reset differs from later resets
-    # with the same seed, because the IK posture prior starts elsewhere; see vtwam_gym/env.py.)
-    env = _make_env(env_id)
-    try:
-        return _rollout(env, vtwam_gym.make_expert(env, tactile_feedback=True), seed, disturbed)
-    finally:
-        env.close()
+    env = _env(env_id)
+    return _rollout(env, vtwam_gym.make_expert(env, tactile_feedback=True), seed, disturbed)
 
 
 def _rollout(env, expert, seed: int, disturbed: bool) -> tuple[dict, TensorDict]:
@@ -523,8 +540,9 @@ def collect_demonstrations(
     says so (a share ``disturbed_fraction`` of the attempts).  An attempt that does not succeed
     (``info["is_success"]`` false at its end) is discarded unless ``keep_failed``; new attempts are
     drawn until ``episodes`` are kept or ``max_attempts`` (default ``3 · episodes + 10``) have run.
-    ``workers`` processes roll out episodes, each in a new environment of its own (``workers=1`` runs
-    them in this process).  A lock file refuses a second collection into the same ``out`` meanwhile.
+    ``workers`` processes roll out episodes, each process all of its episodes in one environment of its own
+    (``workers=1`` runs them in this process, and closes its environment at the end).  A lock file refuses a
+    second collection into the same ``out`` meanwhile.
     Rerun on the same ``out`` after an interruption, it keeps every complete episode, deletes
     half-written ones and skips seeds already tried.  ``progress(kept, failed, episodes)`` is called
     once at the start and after every attempt.  When done it writes ``stats.json`` and the final
@@ -601,6 +619,8 @@ def _collect(
                 progress(len(kept), len(failed), episodes)
     finally:
         executor.shutdown(wait=True, cancel_futures=True)
+        if workers == 1:
+            close_envs()
 
     stats = compute_dataset_stats(
         [_map_episode(episodes_dir / _episode_dirname(s), kept[s]["length"]) for s in sorted(kept)]
