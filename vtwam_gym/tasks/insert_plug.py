@@ -38,8 +38,6 @@ sensor noise.
 
 from __future__ import annotations
 
-import math
-
 import mujoco
 import numpy as np
 
@@ -119,12 +117,14 @@ class InsertPlugEnv(VTWAMEnv):
         """World position (3,) [m] of the centre of the pin's tip face."""
         return np.array(self.tool_axis_point(PIN_TIP))
 
+    def hole_pos(self) -> np.ndarray:
+        """World position (3,) [m] of the hole's mouth centre (the true one: the socket body's origin)."""
+        return self.data.mocap_pos[self._socket_mocap].copy()
+
     def insertion_state(self) -> tuple[float, float, bool]:
         """(depth [m] of the pin tip below the socket face, lateral distance [m] of the pin axis from the hole
         axis, whether the tip is inside the hole's footprint)."""
-        socket_x, socket_y, socket_z = self.data_arrays.mocap_pos[self._socket_mocap].tolist()
-        tip_x, tip_y, tip_z = self.tool_axis_point(PIN_TIP)  # (pin_tip, as floats)
-        return insertion_measures(tip_x - socket_x, tip_y - socket_y, socket_z - tip_z, HOLE_HALF)
+        return insertion_measures(self.pin_tip() - self.hole_pos(), HOLE_HALF)
 
     def update_progress(self) -> None:
         self._insertion = self.insertion_state()  # this control step's; task_info reports it too
@@ -161,10 +161,15 @@ class InsertPlugEnv(VTWAMEnv):
         return InsertionExpert(self, geometry, tactile_feedback=tactile_feedback)
 
 
-def insertion_measures(dx: float, dy: float, depth: float, hole_half: tuple[float, float]) -> tuple[float, float, bool]:
-    """(depth [m], lateral distance [m], inside the hole's footprint) of a tip offset (dx, dy) [m] from the hole's
-    axis and ``depth`` [m] below its mouth, for a rectangular hole of half widths ``hole_half`` [m]."""
-    return depth, math.sqrt(dx * dx + dy * dy), abs(dx) <= hole_half[0] and abs(dy) <= hole_half[1]
+def insertion_measures(tip_from_mouth: np.ndarray, hole_half: tuple[float, float]) -> tuple[float, float, bool]:
+    """(depth [m] below the mouth, lateral distance [m] from the hole's axis, inside the hole's footprint) of a
+    tool tip for a rectangular hole of half widths ``hole_half`` (2,) [m] along world x, y.
+
+    ``tip_from_mouth`` (3,) [m]: the tip's position minus the hole's mouth centre, world axes (the holes of the
+    insertion tasks do not turn: their axis is world z, pointing out of the hole)."""
+    lateral = tip_from_mouth[:2]
+    inside = bool((np.abs(lateral) <= hole_half).all())
+    return float(-tip_from_mouth[2]), float(np.linalg.norm(lateral)), inside
 
 
 def insertion_potential(depth_fraction: float, lateral: float) -> float:

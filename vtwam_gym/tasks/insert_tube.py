@@ -65,6 +65,7 @@ POSITION_ERROR = 0.003  # hidden offset of the true rack from the planned one, p
 NOMINAL = {"x": 0.50, "y": 0.0, "top": 0.08}
 PLAN_RANGE = 0.02  # the planned rack position varies by this much per axis [m]
 GENTLE_FORCE = (0.5, 15.0)  # [N]
+DOWNWARD = np.array([0.0, 0.0, -1.0])  # world frame
 # The expert's raster: the tube tip follows the commanded path only to a few tenths of a mm (the arm lags the
 # command, and a 0.3° tilt in the grasp moves the tip 0.4 mm), so lines twice the clearance apart leave gaps
 # that a whole pass can miss the hole through; 1.5 × the clearance does not.  The square covers the hidden
@@ -125,9 +126,9 @@ class InsertTubeEnv(VTWAMEnv):
         return np.array(self.tool_axis_point(TUBE_TIP))
 
     def tube_tilt(self) -> float:
-        """Angle [rad] between the tube axis and the vertical."""
-        axis_z = float(self.data.xmat[self._tool, 8])  # the z component of the tool's z axis
-        return math.acos(min(max(-axis_z, -1.0), 1.0))
+        """Angle [rad] between the tube axis (the tool's z axis, toward the tip) and straight down."""
+        tube_axis = self.data.xmat[self._tool].reshape(3, 3)[:, 2]  # world frame, unit
+        return math.acos(float(np.clip(tube_axis @ DOWNWARD, -1.0, 1.0)))
 
     def target_hole_pos(self) -> np.ndarray:
         """World position (3,) [m] of the target hole's mouth centre (the true one)."""
@@ -136,10 +137,7 @@ class InsertTubeEnv(VTWAMEnv):
     def insertion_state(self) -> tuple[float, float, bool]:
         """(depth [m] of the tube tip below the rim, lateral distance [m] of the tip from the target hole's
         axis, whether the tip is inside that hole's footprint)."""
-        rack_x, rack_y, rack_z = self.data_arrays.mocap_pos[self._rack_mocap].tolist()
-        tip_x, tip_y, tip_z = self.tool_axis_point(TUBE_TIP)  # (tube_tip, as floats)
-        hole_y = rack_y + _hole_y(self.target_hole)  # (target_hole_pos, without its arrays)
-        return insertion_measures(tip_x - rack_x, tip_y - hole_y, rack_z - tip_z, (HOLE_HALF, HOLE_HALF))
+        return insertion_measures(self.tube_tip() - self.target_hole_pos(), (HOLE_HALF, HOLE_HALF))
 
     def update_progress(self) -> None:
         self._insertion = self.insertion_state()  # this control step's; task_info reports it too

@@ -179,9 +179,7 @@ class PeelCucumberEnv(SurfaceTaskEnv):
 
     def update_progress(self) -> None:
         contacts = self._blade_contacts()
-        # The deepest overlap, 0 without contact: max(initial=0.0)'s number, without numpy's reduction machinery
-        # (a few contacts a step, and the call costs microseconds with the caches cold after the render).
-        self.depth = max([0.0, *contacts.penetrations.tolist()])
+        self.depth = float(contacts.penetrations.max(initial=0.0))  # the deepest overlap [m], 0 without contact
         self.jammed = self.depth > DEPTH_BAND[1]
         in_band = len(contacts) > 0 and DEPTH_BAND[0] <= self.depth <= DEPTH_BAND[1]
         self.cells.mark_near(self.cells_world, contacts.positions if in_band else [], PEEL_RADIUS)

@@ -50,7 +50,7 @@ import numpy as np
 from vtwam_gym.disturbances import DisturbanceSet, PushSpec, ShiftSpec
 from vtwam_gym.env import DOWN, VTWAMEnv
 from vtwam_gym.experts import TaskExpert, action_toward, axial_load
-from vtwam_gym.scene import ContactPair, add_free_tool, add_geom, add_mocap_body, add_scene_camera
+from vtwam_gym.scene import ContactPair, add_free_tool, add_geom, add_mocap_body, add_scene_camera, mocap_pose
 
 # Card: a thin plastic key card standing on edge between the pads [m].
 CARD_WIDTH = 0.030  # along the slot (tool x)
@@ -72,11 +72,8 @@ _BIN_CENTRES = (np.arange(N_BINS) + 0.5) / N_BINS * SLOT_LENGTH - SLOT_LENGTH / 
 _READ_HEIGHT = -SLOT_DEPTH + READ_BAND  # an edge point reads below this height in the slot frame [m] ...
 _READ_HALF_GAP = SLOT_GAP / 2 + 0.0005  # ... within this distance of the slot's midplane [m]
 N_EDGE_SAMPLES = 16  # points along the card's edge tested against the read band
-
-
-
-# Evenly spaced offsets [m] along the card's entering edge, from its centre, end to end.
-_EDGE_SAMPLES = tuple(np.linspace(-CARD_WIDTH / 2, CARD_WIDTH / 2, N_EDGE_SAMPLES).tolist())
+# Offsets (N_EDGE_SAMPLES,) [m] of the tested points along the card's entering edge, from its centre, end to end.
+_EDGE_SAMPLES = np.linspace(-CARD_WIDTH / 2, CARD_WIDTH / 2, N_EDGE_SAMPLES)
 
 
 class SwipeCardEnv(VTWAMEnv):
@@ -133,60 +130,47 @@ class SwipeCardEnv(VTWAMEnv):
         self._reader_geoms = np.array([self.model.geom(n).id for n in ("wall_left", "wall_right", "slot_floor")])
         self._card_on_reader = ContactPair(self.model, self._card, self._reader_geoms)
         self.swiped = np.zeros(N_BINS, bool)
-        self._swiped_count = 0  # np.count_nonzero(self.swiped), kept as cells are swiped
-        self._reader_rot = np.zeros(9)
         self._new_bins = 0
         self._in_slot = False
 
     # ------------------------------------------------------------- progress
+    # The slot frame: origin at the centre of the slot's top edge (the reader body's origin), x along the slot,
+    # y across it, z up.  A point at ``p`` in the world is at ``R.T @ (p - origin)`` in it.
     def reader_pose(self) -> tuple[np.ndarray, np.ndarray]:
-        """The slot frame now: origin (3,) at the centre of its top edge [m], rotation (3, 3) (x along the slot)."""
-        d = self.data
-        mat = np.zeros(9)
-        mujoco.mju_quat2Mat(mat, d.mocap_quat[self._reader_mocap])
-        return d.mocap_pos[self._reader_mocap].copy(), mat.reshape(3, 3)
+        """The slot frame now: origin (3,) [m] and rotation ``world_from_slot`` (3, 3) (columns: slot x, y, z)."""
+        return mocap_pose(self.data, self._reader_mocap)
 
-    def card_edge_line_in_slot_frame(self) -> tuple[list[float], list[float]]:
-        """The card's entering edge in the slot frame [m]: its midpoint (3,) and unit direction (3,), as lists
-        (the edge point at ``u`` ∈ [−W/2, W/2] along it is ``mid + u · direction``).  Plain floats: the step reads
-        this at every control step, where a handful of scalar products beat a dozen small numpy calls."""
-        d = self.data_arrays
-        m = d.geom_xmat[self._card].tolist()  # row-major (3, 3): column 0 runs along the edge, column 2 up
-        c = d.geom_xpos[self._card].tolist()
-        o = d.mocap_pos[self._reader_mocap].tolist()
-        mujoco.mju_quat2Mat(self._reader_rot, d.mocap_quat[self._reader_mocap])
-        r = self._reader_rot.tolist()
-        h = CARD_HEIGHT / 2
-        rel = (c[0] + h * m[2] - o[0], c[1] + h * m[5] - o[1], c[2] + h * m[8] - o[2])
-        mid = [rel[0] * r[j] + rel[1] * r[3 + j] + rel[2] * r[6 + j] for j in range(3)]  # rel @ R
-        direction = [m[0] * r[j] + m[3] * r[3 + j] + m[6] * r[6 + j] for j in range(3)]  # M[:, 0] @ R
-        return mid, direction
+    def card_edge_in_slot_frame(self) -> np.ndarray:
+        """The tested points of the card's entering edge, (N_EDGE_SAMPLES, 3) [m] in the slot frame, end to end."""
+        origin, world_from_slot = self.reader_pose()
+        world_from_card = self.data.geom_xmat[self._card].reshape(3, 3)  # columns: along the edge, across, toward it
+        edge_mid = self.data.geom_xpos[self._card] + CARD_HEIGHT / 2 * world_from_card[:, 2] - origin  # world axes
+        # The edge's midpoint and direction in slot axes, then the points along it.
+        mid, direction = world_from_slot.T @ edge_mid, world_from_slot.T @ world_from_card[:, 0]
+        return mid + _EDGE_SAMPLES[:, None] * direction
 
     def update_progress(self) -> None:
-        mid, direction = self.card_edge_line_in_slot_frame()
-        (mx, my, mz), (ux, uy, uz) = mid, direction
-        reading, lo, hi = 0, math.inf, -math.inf
-        for u in _EDGE_SAMPLES:  # the edge points inside the slot's read band, and their extent along it
-            x = mx + u * ux
-            if mz + u * uz < _READ_HEIGHT and abs(my + u * uy) < _READ_HALF_GAP and abs(x) <= SLOT_LENGTH / 2:
-                reading += 1
-                lo, hi = min(lo, x), max(hi, x)
-        self._in_slot = reading > 0
+        edge = self.card_edge_in_slot_frame()
+        along, across, height = edge.T
+        # The edge points inside the slot's read band: low enough, between the walls, within the slot's length.
+        reading = (height < _READ_HEIGHT) & (np.abs(across) < _READ_HALF_GAP) & (np.abs(along) <= SLOT_LENGTH / 2)
+        n_reading = int(np.count_nonzero(reading))
+        self._in_slot = n_reading > 0
         self._new_bins = 0
-        if reading >= 2:
+        if n_reading >= 2:  # the cells under the reading stretch of the edge, half a cell of reach either side
+            lo, hi = along[reading].min(), along[reading].max()
             half_bin = SLOT_LENGTH / N_BINS / 2
             new = (_BIN_CENTRES >= lo - half_bin) & (_BIN_CENTRES <= hi + half_bin) & ~self.swiped
             self._new_bins = int(np.count_nonzero(new))
-            if self._new_bins:
-                self.swiped |= new
-                self._swiped_count += self._new_bins
+            self.swiped |= new
 
     @property
     def progress(self) -> float:
-        return self._swiped_count / N_BINS
+        """The swiped fraction of the slot's cells."""
+        return np.count_nonzero(self.swiped) / N_BINS
 
     def score(self) -> float:
-        return 1.0 if self._swiped_count == N_BINS else 0.0
+        return 1.0 if self.swiped.all() else 0.0
 
     def contact_force(self) -> float:
         return self.contacts(self._card_on_reader).normal_force
