@@ -351,14 +351,19 @@ _PAD_CONTACT_DIM = 10  # found, force (3), torque (3), centroid (3)
 _TINY = np.finfo(float).tiny  # the smallest normal float: a divisor that is never zero
 
 
+def _named_sensor(model: mujoco.MjModel, name: str):
+    """The model's sensor ``name``; ValueError naming what to add where the model has none."""
+    try:
+        return model.sensor(name)
+    except KeyError as err:
+        raise ValueError(f"the model has no sensor {name!r}: add robot.pad_sensors_xml() to its <sensor> "
+                         f"block") from err
+
+
 def _pad_contact_sensor_address(model: mujoco.MjModel, side: str) -> int:
     """sensordata address of pad ``side``'s net-wrench contact sensor (see robot.pad_sensors_xml)."""
     name = f"{side}_pad_contact"
-    try:
-        sensor = model.sensor(name)
-    except KeyError as err:
-        raise ValueError(f"the model has no contact sensor {name!r}: add robot.pad_sensors_xml() to its "
-                         f"<sensor> block") from err
+    sensor = _named_sensor(model, name)
     pad = model.geom(f"{side}_pad").id
     if (sensor.type[0] != mujoco.mjtSensor.mjSENS_CONTACT or int(sensor.dim[0]) != _PAD_CONTACT_DIM
             or sensor.objid[0] != pad):
@@ -371,11 +376,7 @@ def _tactile_sensor_address(model: mujoco.MjModel, side: str, plate: int) -> int
     """sensordata address of pad ``side``'s tactile sensor ``{side}_tactile`` on its taxel plate, whose first
     ``mesh_vertnum`` values are the depths [m] at the plate mesh's vertices (see robot.pad_sensors_xml)."""
     name = f"{side}_tactile"
-    try:
-        sensor = model.sensor(name)
-    except KeyError as err:
-        raise ValueError(f"the model has no tactile sensor {name!r}: add robot.pad_sensors_xml() to its "
-                         f"<sensor> block") from err
+    sensor = _named_sensor(model, name)
     mesh = model.geom_dataid[plate]
     if (sensor.type[0] != mujoco.mjtSensor.mjSENS_TACTILE or sensor.refid[0] != plate or sensor.objid[0] != mesh
             or sensor.cutoff[0] != 0 or sensor.noise[0] != 0):
