@@ -258,3 +258,13 @@ def test_in_contact_needs_three_taxels_on_one_pad():
     assert not in_contact(tactile)
     tactile[5, 10, 11] = 1.01 * threshold  # a third taxel above it on the right pad
     assert in_contact(tactile)
+
+
+@pytest.mark.parametrize("missing", ["left_tactile", "right_pad_contact"])
+def test_pads_refuse_a_model_without_the_sensors_they_read(missing):
+    from vtwam_gym.robot import build_robot_spec
+
+    spec = build_robot_spec()
+    spec.delete(spec.sensor(missing))
+    with pytest.raises(ValueError, match=f"no sensor '{missing}'.*pad_sensors_xml"):
+        XensePads(spec.compile())
