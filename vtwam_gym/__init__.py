@@ -40,7 +40,13 @@ MAX_EPISODE_STEPS: dict[str, int] = {
 def _register() -> None:
     for env_id, entry_point in TASK_ENTRY_POINTS.items():
         if env_id not in gym.registry:
-            gym.register(id=env_id, entry_point=entry_point, max_episode_steps=MAX_EPISODE_STEPS[env_id])
+            # vector_entry_point: what gym.make_vec(env_id, num_envs=N) builds by default (vtwam_gym.vector)
+            gym.register(
+                id=env_id,
+                entry_point=entry_point,
+                max_episode_steps=MAX_EPISODE_STEPS[env_id],
+                vector_entry_point=f"vtwam_gym.vector:make_{task_name(env_id)}",
+            )
 
 
 def make_expert(env: gym.Env, tactile_feedback: bool = True):
