@@ -38,7 +38,6 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
 import vtwam_gym  # noqa: E402
-from vtwam_gym.numerics import native_kernels  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # benchmarks/_report.py
 from _report import add_task_arguments, cpu_time_counters, emit_report, report_header, steal_fraction  # noqa: E402
@@ -196,7 +195,6 @@ def main() -> None:
             # Share of the machine's CPU time that was idle during the run (low: other jobs shared the cores).
             "cpu_idle_fraction": _idle_fraction(counters_before, counters_after),
             "mujoco": mujoco.__version__,
-            "native_kernels": native_kernels(),
             "mujoco_gl": os.environ.get("MUJOCO_GL"),
             "lp_num_threads": os.environ.get("LP_NUM_THREADS"),
             "start_method": multiprocessing.get_start_method(),

@@ -14,8 +14,10 @@ def test_torchrl_gymenv_passes_check_env_specs():
     from torchrl.envs.utils import check_env_specs
 
     env = GymEnv("VTWAM/WipeVase-v0")
+    env.set_seed(0)
     check_env_specs(env)
-    rollout = env.rollout(5)
+    # (random actions below +0.8 on the gripper release the tool, which ends the episode: keep going past it)
+    rollout = env.rollout(5, break_when_any_done=False)
     assert rollout["next", "tactile"].shape == (5, 6, 35, 20)
     assert rollout["next", "wrist_rgb"].shape == (5, 128, 128, 3)
     env.close()

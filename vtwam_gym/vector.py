@@ -10,6 +10,9 @@ of N envs is done when the slowest of N + 1 processes, each just woken, has run;
 jobs share, a sleeping process gives its core away at every step.  Here the envs are split into one group per
 core and the main process steps the first group itself while each other group steps in a worker process: one
 process fewer to wait for, and the main process does an environment's work instead of sleeping.
+Each side polls its pipe for up to :data:`SPIN_SECONDS` before it blocks: on a virtual machine a core that
+halts while its process sleeps takes up to a millisecond to wake (measured here: a worker started 1.2 ms after
+the main process sent it a step of 1.2 ms), and a step's wait for the other side is shorter than that.
 Observations come back through shared memory (written in place by the workers, copied once in the main
 process); rewards, flags and infos through the pipe (a few hundred bytes).  ``benchmarks/vector_throughput.py``
 measures both against one environment and against two processes that never wait for each other.
@@ -30,6 +33,7 @@ from __future__ import annotations
 import ctypes
 import multiprocessing
 import os
+import time
 import traceback
 from typing import Any
 
@@ -105,6 +109,7 @@ def _worker(env_id: str, indices: range, env_kwargs: dict, buffers: dict, num_en
         group = _EnvGroup(env_id, indices, env_kwargs, buffers, num_envs, autoreset)
         pipe.send(("ok", None))
         while True:
+            _await(pipe)
             command, payload = pipe.recv()
             if command == "close":
                 break
@@ -121,6 +126,19 @@ def _worker(env_id: str, indices: range, env_kwargs: dict, buffers: dict, num_en
         if group is not None:
             group.close()
         pipe.close()
+
+
+SPIN_SECONDS = 0.002  # [s] how long a side polls for the other's message before it blocks (about two env steps)
+
+
+def _await(pipe, spin_seconds: float = SPIN_SECONDS) -> None:
+    """Return when ``pipe`` has a message: polled for up to ``spin_seconds`` (the core stays awake), then by a
+    blocking wait."""
+    deadline = time.perf_counter() + spin_seconds
+    while time.perf_counter() < deadline:
+        if pipe.poll():
+            return
+    pipe.poll(None)
 
 
 def _picklable(error: Exception) -> Exception:
@@ -283,6 +301,7 @@ class VTWAMVectorEnv(VectorEnv):
         answers, error = [], None
         for process, pipe, _ in self._workers:
             try:
+                _await(pipe)
                 status, answer = pipe.recv()
             except EOFError:
                 status, answer = (
