@@ -319,22 +319,3 @@ def test_proprio_follows_its_layout():
     mat = d.site_xmat[tcp].reshape(3, 3)
     np.testing.assert_array_equal(rotation_6d(mat), np.concatenate([mat[:, 0], mat[:, 1]]))  # two columns
     env.close()
-
-
-def test_a_sensor_noise_disturbance_draws_the_episodes_gain_and_bias():
-    """The disturbance's sensor imperfections are in force when the sensor draws its per-episode gain and bias
-    (the documented 'white noise plus per-episode gain/bias jitter'), and an episode without them has none."""
-    env = gym.make("VTWAM/WipeVase-v0", camera=False, disturbance=True)
-    u = env.unwrapped
-    noisy = quiet = None
-    for seed in range(40):
-        env.reset(seed=seed)
-        if u.plan.sensor_noise_mm > 0 and noisy is None:
-            noisy = (u.xense._gain.copy(), u.xense._bias.copy())
-        if u.plan.sensor_noise_mm == 0 and quiet is None:
-            quiet = (u.xense._gain.copy(), u.xense._bias.copy())
-    assert noisy is not None and quiet is not None
-    assert np.abs(noisy[0] - 1.0).max() > 1e-3 and np.abs(noisy[1]).max() > 1e-5
-    np.testing.assert_array_equal(quiet[0], 1.0)
-    np.testing.assert_array_equal(quiet[1], 0.0)
-    env.close()

@@ -269,9 +269,9 @@ class VTWAMEnv(gym.Env):
         self._apply_episode_disturbances()
         self._place_robot_and_tool(rng)
         self._tool_reach = float(np.linalg.norm(self.tool_grasp_pose()[0]))  # the grasp is fixed per episode
-        if self.plan.sensor_noise_mm > 0:  # (before the sensor's reset, which draws this episode's gain and bias)
-            self._set_sensor_noise(self.plan.sensor_noise_mm)
         self.xense.reset(rng)
+        if self.plan.sensor_noise_mm > 0:
+            self._set_sensor_noise(self.plan.sensor_noise_mm)
         self._settle()
         self._read_tactile()
         self.update_progress()
