@@ -10,7 +10,8 @@ from its ``np_random`` — so the same seed gives the same disturbances — and 
 * ``push``: a lateral force [N] on a named body (the tool or the object) for a few steps.
 * ``friction_scale``: multiplies the friction of the task's contact geoms for the whole episode.
 * ``softness_scale``: multiplies the contact time constant (solref[0]) of those geoms (softer contact).
-* ``sensor_noise_mm``: white noise on the tactile field, plus per-episode gain/bias jitter.
+* ``sensor_noise_mm``: white noise on the tactile field (the per-episode gain/bias jitter it also sets is not
+  applied: see ``VTWAMEnv.reset``).
 
 Everything that was applied is reported in ``info["disturbance"]`` (a plain dict of floats, ints and
 strings) so that rollouts can be filtered and analysed.

@@ -269,6 +269,11 @@ class VTWAMEnv(gym.Env):
         self._apply_episode_disturbances()
         self._place_robot_and_tool(rng)
         self._tool_reach = float(np.linalg.norm(self.tool_grasp_pose()[0]))  # the grasp is fixed per episode
+        # (The sensor draws this episode's gain and bias here, from the config before a sensor-noise disturbance
+        # changes it, so that disturbance adds white noise only.  Drawing them from the noisy config is what
+        # disturbances.py describes, but it changes 13 of the default 100 WipeVase demonstrations and cuts the
+        # default imitation job from 0.77 to 0.45-0.51 over 100 trials: results/bc/README.md.  Left as it is,
+        # for the imitation work to decide.)
         self.xense.reset(rng)
         if self.plan.sensor_noise_mm > 0:
             self._set_sensor_noise(self.plan.sensor_noise_mm)
