@@ -316,9 +316,10 @@ class XensePads:
         np.clip(shear, -cfg.gel_thickness_mm, cfg.gel_thickness_mm, out=shear)
         shear[:, 0] += bulge_x
         shear[:, 1] += bulge_y
+        reading = XenseReading(deformation.transpose(0, 2, 3, 1), force.transpose(0, 2, 3, 1), wrench)
         if observation_out is not None:
-            np.copyto(observation_out.reshape(deformation.shape), deformation, casting="same_kind")
-        return XenseReading(deformation.transpose(0, 2, 3, 1), force.transpose(0, 2, 3, 1), wrench)
+            deformation_observation(reading, out=observation_out)
+        return reading
 
     def read(self, data: mujoco.MjData, observation_out: np.ndarray | None = None) -> XenseReading:
         """The reading the sensor reports now: :meth:`measure` with imperfections and latency applied.

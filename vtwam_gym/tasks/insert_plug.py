@@ -114,7 +114,7 @@ class InsertPlugEnv(VTWAMEnv):
     # ------------------------------------------------------------- progress
     def pin_tip(self) -> np.ndarray:
         """World position (3,) [m] of the centre of the pin's tip face."""
-        return np.array(self.tool_axis_point(PIN_TIP))
+        return self.tool_axis_point(PIN_TIP)
 
     def hole_pos(self) -> np.ndarray:
         """World position (3,) [m] of the hole's mouth centre (the true one: the socket body's origin)."""

@@ -122,7 +122,7 @@ class InsertTubeEnv(VTWAMEnv):
     # ------------------------------------------------------------- progress
     def tube_tip(self) -> np.ndarray:
         """World position (3,) [m] of the centre of the tube's bottom face."""
-        return np.array(self.tool_axis_point(TUBE_TIP))
+        return self.tool_axis_point(TUBE_TIP)
 
     def tube_tilt(self) -> float:
         """Angle [rad] between the tube axis (the tool's z axis, toward the tip) and straight down."""
