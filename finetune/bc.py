@@ -6,7 +6,8 @@ pretraining, VT-WAM at the tiny preset, 20 nominal evaluation trials, a result t
 tensorboard/, eval.json, eval_video.gif).
 
     MUJOCO_GL=egl python finetune/bc.py [--task WipeVase] [--variant vtwam] [--demos 100] [--steps N]
-        [--batch-size B] [--device cpu|cuda] [--eval-trials 20] [--disturbance] [--out RUN] [--quick]
+        [--batch-size B] [--preset tiny|paper] [--model KEY=VALUE ...] [--device cpu|cuda] [--eval-trials 20]
+        [--disturbance] [--out RUN] [--quick]
     MUJOCO_GL=egl python finetune/bc.py --resume RUN          # continue a killed run from its last checkpoint
     torchrun --nproc_per_node 2 finetune/bc.py ...             # data parallel (gloo on CPU, NCCL on CUDA)
 
@@ -30,7 +31,7 @@ import torch.distributed as dist  # noqa: E402
 # Run from a checkout without installing: make the repository root importable.
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from vtwam_policy.config import VARIANTS  # noqa: E402
+from vtwam_policy.config import PRESETS, VARIANTS  # noqa: E402
 from vtwam_policy.train import TrainConfig, read_metrics, read_run_config, setup_distributed, train  # noqa: E402
 
 DEFAULTS = {"demos": 100, "eval_trials": 20}
@@ -44,7 +45,19 @@ QUICK = {
     "tokenizer_windows": 200,
     "checkpoint_every": 25,
 }
-TRAIN_FLAGS = ("task", "variant", "steps", "batch_size", "device", "seed")  # flags that map onto TrainConfig
+TRAIN_FLAGS = ("task", "variant", "preset", "steps", "batch_size", "device", "seed")  # flags onto TrainConfig
+
+
+def parse_model_override(text: str) -> tuple[str, object]:
+    """``KEY=VALUE`` -> (key, value): VALUE read as JSON (numbers, lists, objects, true/false), else kept as
+    a string. For ``--model``; the key is checked against VTWAMConfig's fields by TrainConfig.validate."""
+    key, separator, value = text.partition("=")
+    if not separator or not key:
+        raise argparse.ArgumentTypeError(f"--model takes KEY=VALUE (a VTWAMConfig field), got {text!r}")
+    try:
+        return key, json.loads(value)
+    except json.JSONDecodeError:
+        return key, value
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -52,9 +65,23 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     # Every default is None, so that an explicitly given flag can be told apart (on --resume).
     parser.add_argument("--task", default=None, help="task name, e.g. WipeVase (default WipeVase)")
     parser.add_argument("--variant", default=None, choices=list(VARIANTS), help="model variant (default vtwam)")
-    parser.add_argument("--demos", type=int, default=None,
-                        help="train on the first N demos of the data folder (default: all of them; 100 are "
-                        "collected if the folder is missing)")
+    parser.add_argument("--preset", default=None, choices=list(PRESETS), help="model size (default tiny)")
+    parser.add_argument(
+        "--model",
+        type=parse_model_override,
+        action="append",
+        default=None,
+        metavar="KEY=VALUE",
+        help="override a model config field of the preset (repeatable), e.g. --model visual_patch=2 "
+        '--model \'visual_expert={"width": 256, "ffn_width": 1024}\'',
+    )
+    parser.add_argument(
+        "--demos",
+        type=int,
+        default=None,
+        help="train on the first N demos of the data folder (default: all of them; 100 are "
+        "collected if the folder is missing)",
+    )
     parser.add_argument("--data", default=None, help="dataset folder (default data/<task>, data/<task>-quick)")
     parser.add_argument("--steps", type=int, default=None, help=f"optimiser steps (default {TrainConfig.steps})")
     parser.add_argument(
@@ -105,6 +132,8 @@ def resolve_config(args: argparse.Namespace) -> tuple[TrainConfig, Path]:
     """Training config and run folder: defaults <- --quick <- explicit flags (or, with --resume, the run's
     saved config <- explicit flags, which train() then checks for changes)."""
     given = {name: getattr(args, name) for name in TRAIN_FLAGS if getattr(args, name) is not None}
+    if args.model is not None:
+        given["model_overrides"] = dict(args.model)
     if args.tokenizer_steps is not None:
         given |= {"tactile_vae_steps": args.tokenizer_steps, "visual_vae_steps": args.tokenizer_steps}
     preset = QUICK if args.quick else {}
@@ -121,7 +150,10 @@ def resolve_config(args: argparse.Namespace) -> tuple[TrainConfig, Path]:
     values["progress"] = not args.no_progress
     values["demos"] = args.demos or preset.get("demos")  # None: every episode of the folder
     config = TrainConfig(**values)
-    config.validate()
+    try:
+        config.validate()
+    except ValueError as error:
+        raise SystemExit(f"bc.py: {error}") from error
     default_out = f"runs/bc/{task}-{config.variant}{'-quick' if args.quick else ''}"
     return config, Path(args.out or default_out)
 

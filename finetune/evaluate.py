@@ -20,7 +20,13 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from vtwam_policy.evaluation import default_mode, evaluate_policy, write_eval  # noqa: E402
+from vtwam_policy.evaluation import (  # noqa: E402
+    EVAL_SEED_BASE,
+    VALIDATION_SEED_BASE,
+    default_mode,
+    evaluate_policy,
+    write_eval,
+)
 from vtwam_policy.model import VTWAM  # noqa: E402
 from vtwam_policy.rollout import DEFAULT_EXECUTE_STEPS  # noqa: E402
 from vtwam_policy.train import CHECKPOINTS_DIR, resolve_checkpoint  # noqa: E402
@@ -32,6 +38,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--task", default="WipeVase", help="task name (default WipeVase)")
     parser.add_argument("--trials", type=int, default=20, help="trials, from seeds 100000, 100001, ...")
     parser.add_argument("--disturbance", action="store_true", help="turn the contact disturbances on")
+    parser.add_argument(
+        "--validation",
+        action="store_true",
+        help=f"the validation seeds ({VALIDATION_SEED_BASE}, ...) instead of the test seeds: for choosing "
+        "between models, so that the test seeds stay unseen",
+    )
     parser.add_argument(
         "--mode", default=None, choices=["visual_cache", "joint"], help="default visual_cache; sym: joint"
     )
@@ -61,7 +73,8 @@ def main(argv: list[str] | None = None) -> dict:
         raise SystemExit(f"error: {error}") from error
     run_dir = checkpoint.parent.parent if checkpoint.parent.name == CHECKPOINTS_DIR else checkpoint
     mode = args.mode or default_mode(model.config.variant)
-    suffix = ("_disturbance" if args.disturbance else "") + ("_joint" if args.mode == "joint" else "")
+    suffix = ("_validation" if args.validation else "") + ("_disturbance" if args.disturbance else "")
+    suffix += "_joint" if args.mode == "joint" else ""
     out = Path(args.out) if args.out else run_dir / f"eval{suffix}.json"
     video = None if args.no_video else Path(args.video) if args.video else out.with_name(f"{out.stem}_video.gif")
     result = evaluate_policy(
@@ -74,6 +87,7 @@ def main(argv: list[str] | None = None) -> dict:
         checkpoint=str(checkpoint),
         video_path=video,
         progress=not args.no_progress,
+        seed_base=VALIDATION_SEED_BASE if args.validation else EVAL_SEED_BASE,
     )
     write_eval(out, result)
     print(

@@ -67,9 +67,7 @@ class VariantFlags:
 
 #: variant name -> its flags (the paper's ablations M0-M4 and the tactile diffusion-policy baseline)
 VARIANTS: dict[str, VariantFlags] = {
-    "vtwam": VariantFlags(
-        "M4", "asymmetric MoT attention over the full tactile sequence + AVTAG", uses_avtag=True
-    ),
+    "vtwam": VariantFlags("M4", "asymmetric MoT attention over the full tactile sequence + AVTAG", uses_avtag=True),
     "asym_tseq": VariantFlags("M3", "asymmetric MoT attention over the full tactile sequence, no AVTAG"),
     "asym_t0": VariantFlags(
         "M2", "asymmetric MoT attention, action sees the first tactile frame only", action_sees_tactile="first_frame"
@@ -91,6 +89,8 @@ def variant_flags(variant: str) -> VariantFlags:
 
 
 VISUAL_TOKENIZERS = ("small", "wan")
+#: the named model sizes (:meth:`VTWAMConfig.preset`)
+PRESETS = ("tiny", "paper")
 
 
 @dataclass
@@ -197,6 +197,18 @@ class VTWAMConfig:
         config.validate()
         return config
 
+    @classmethod
+    def preset(cls, name: str, variant: str = "vtwam", **overrides: Any) -> VTWAMConfig:
+        """The preset ``name`` (one of :data:`PRESETS`) of ``variant``, with ``overrides`` of any field;
+        a ``ValueError`` naming an unknown preset or field."""
+        if name not in PRESETS:
+            raise ValueError(f"unknown model preset {name!r}; presets: {', '.join(PRESETS)}")
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(overrides) - known)
+        if unknown:
+            raise ValueError(f"unknown VTWAMConfig fields {unknown}")
+        return getattr(cls, name)(variant, **overrides)
+
     # ------------------------------------------------------------ derived sizes
     @property
     def flags(self) -> VariantFlags:
@@ -256,9 +268,7 @@ class VTWAMConfig:
         """Raise ``ValueError`` naming the first inconsistent field."""
         variant_flags(self.variant)
         if self.visual_tokenizer not in VISUAL_TOKENIZERS:
-            raise ValueError(
-                f"visual_tokenizer must be one of {VISUAL_TOKENIZERS}, got {self.visual_tokenizer!r}"
-            )
+            raise ValueError(f"visual_tokenizer must be one of {VISUAL_TOKENIZERS}, got {self.visual_tokenizer!r}")
         for name in ("visual_offsets", "tactile_offsets"):
             offsets = tuple(getattr(self, name))
             if not offsets or any(not isinstance(o, int) or o <= 0 for o in offsets):
@@ -290,9 +300,7 @@ class VTWAMConfig:
             if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
                 raise ValueError(f"{name} must be a positive int, got {value!r}")
         if self.image_size % self.visual_downsample:
-            raise ValueError(
-                f"visual_downsample ({self.visual_downsample}) must divide image_size ({self.image_size})"
-            )
+            raise ValueError(f"visual_downsample ({self.visual_downsample}) must divide image_size ({self.image_size})")
         if self.visual_latent_side % self.visual_patch:
             raise ValueError(
                 f"visual_patch ({self.visual_patch}) must divide the latent side ({self.visual_latent_side})"

@@ -52,6 +52,7 @@ import torch
 from tensordict import TensorDict
 
 from vtwam_policy.config import VTWAMConfig
+from vtwam_policy.latents import FrameLatents
 from vtwam_policy.model import compute_normalization
 from vtwam_policy.tokenizers import tokenize_instruction
 
@@ -827,11 +828,21 @@ class DemoDataset:
             raise ValueError(f"batch_size must be positive, got {batch_size}")
         return self.windows(torch.randint(self.num_windows, (batch_size,), generator=generator))
 
-    def windows(self, window_ids: torch.Tensor) -> TensorDict:
+    @property
+    def num_frames(self) -> int:
+        """Stored frames over all episodes (``T_e + 1`` per episode): the rows of a
+        :class:`~vtwam_policy.latents.FrameLatents` table of this dataset."""
+        return int((self.episode_lengths + 1).sum())
+
+    def windows(self, window_ids: torch.Tensor, latents: FrameLatents | None = None) -> TensorDict:
         """Training windows for the given window ids (B,), in the data contract of ``VTWAM.loss``:
         ``wrist_rgb`` uint8 (B, 1+F, 128, 128, 3), ``tactile`` float32 (B, 1+Tf, 6, 35, 20) mm,
         ``proprio`` (B, 17), ``action`` (B, S_a, 7), the ``*_is_pad`` masks, ``contact`` (B, S_a) and
-        ``instruction_tokens`` (B, L)."""
+        ``instruction_tokens`` (B, L).
+
+        With ``latents`` (this dataset's frames encoded once, :func:`~vtwam_policy.latents.encode_dataset_frames`)
+        the frames are replaced by their tokens: ``visual_tokens`` (B, (1+F)·P_v, D_v) and, if the
+        table has touch, ``tactile_tokens`` (B, (1+Tf)·P_t, D_t), frame-major as ``VTWAM.encode_*`` give them."""
         window_ids = torch.as_tensor(window_ids, dtype=torch.long)
         if window_ids.ndim != 1 or (
             window_ids.numel() and not (0 <= window_ids.min() and window_ids.max() < self.num_windows)
@@ -847,10 +858,17 @@ class DemoDataset:
         action_is_pad = action_rows >= lengths
         action_index = frame_start + torch.minimum(action_rows, lengths - 1)
         batch_size = len(window_ids)
+        visual_frames, tactile_frames = torch.minimum(visual_rows, lengths), torch.minimum(tactile_rows, lengths)
+        if latents is None:
+            frames = {
+                "wrist_rgb": self._gather("wrist_rgb", episodes, visual_frames),
+                "tactile": self._gather("tactile", episodes, tactile_frames),
+            }
+        else:
+            frames = self._gather_tokens(latents, frame_start + visual_frames, frame_start + tactile_frames)
         return TensorDict(
             {
-                "wrist_rgb": self._gather("wrist_rgb", episodes, torch.minimum(visual_rows, lengths)),
-                "tactile": self._gather("tactile", episodes, torch.minimum(tactile_rows, lengths)),
+                **frames,
                 "proprio": self._small["proprio"][frame_start[:, 0] + steps],
                 "action": self._small["action"][action_index],
                 "action_is_pad": action_is_pad,
@@ -861,6 +879,20 @@ class DemoDataset:
             },
             batch_size=[batch_size],
         )
+
+    def _gather_tokens(
+        self, latents: FrameLatents, visual_frames: torch.Tensor, tactile_frames: torch.Tensor
+    ) -> dict[str, torch.Tensor]:
+        """Tokens of global frame indices (B, K) -> {"visual_tokens", "tactile_tokens"} (B, K·P, D)."""
+        if latents.num_frames != self.num_frames:
+            raise ValueError(
+                f"the latent table holds {latents.num_frames} frames, this dataset {self.num_frames}: "
+                "it was encoded from another dataset"
+            )
+        tokens = {"visual_tokens": latents.visual[visual_frames].flatten(1, 2)}
+        if latents.tactile is not None:
+            tokens["tactile_tokens"] = latents.tactile[tactile_frames].flatten(1, 2)
+        return tokens
 
     def _gather(self, key: str, episodes: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
         """Rows (B, K) of episode-local frame indices -> (B, K, *frame) from the per-episode memmaps.

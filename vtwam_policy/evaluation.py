@@ -86,12 +86,14 @@ def evaluate_policy(
     video_path: str | os.PathLike | None = None,
     max_episode_steps: int | None = None,
     progress: bool = True,
+    seed_base: int = EVAL_SEED_BASE,
 ) -> dict[str, Any]:
     """Evaluate ``model`` on ``task`` by the protocol above; returns the ``eval.json`` payload.
 
     ``mode``: default :func:`default_mode`. ``video_path``: write trial 0 as an animated GIF there.
     ``max_episode_steps`` shortens the episodes (for smoke tests only; results with it are not the
-    paper's protocol).
+    paper's protocol). ``seed_base``: the first trial's seed, the test seeds by default;
+    :data:`VALIDATION_SEED_BASE` for model selection.
     """
     os.environ.setdefault("MUJOCO_GL", "egl")
     mode = mode or default_mode(model.config.variant)
@@ -101,7 +103,7 @@ def evaluate_policy(
     import vtwam_gym
 
     env_id = vtwam_gym.task_id(task)
-    seeds = evaluation_seeds(trials)
+    seeds = evaluation_seeds(trials, seed_base)
     kwargs = {"max_episode_steps": max_episode_steps} if max_episode_steps is not None else {}
     env = gym.make(env_id, render_mode="rgb_array", disturbance=disturbance, **kwargs)
     executor = ChunkExecutor(model, mode=mode, execute_steps=execute_steps, instruction=env.unwrapped.instruction)

@@ -126,9 +126,7 @@ class VTWAM(nn.Module):
 
         patch = config.visual_patch
         self.visual_token_dim = config.visual_latent_channels * patch * patch
-        self.tactile_token_dim = (
-            config.tactile_latent_channels * config.tactile_patch[0] * config.tactile_patch[1]
-        )
+        self.tactile_token_dim = config.tactile_latent_channels * config.tactile_patch[0] * config.tactile_patch[1]
         widths = {"visual": config.visual_expert.width, "action": config.action_expert.width}
         experts = {
             "visual": (config.visual_expert.width, config.visual_expert.ffn_width),
@@ -159,9 +157,7 @@ class VTWAM(nn.Module):
             nn.SiLU(),
             nn.Linear(config.time_embed_dim, config.time_embed_dim),
         )
-        self.instruction_embedding = nn.Embedding(
-            config.instruction_vocab, config.context_width, padding_idx=0
-        )
+        self.instruction_embedding = nn.Embedding(config.instruction_vocab, config.context_width, padding_idx=0)
         self.instruction_positions = nn.Parameter(
             torch.randn(1, config.instruction_length, config.context_width) * 0.02
         )
@@ -195,9 +191,7 @@ class VTWAM(nn.Module):
         )
         self.register_buffer(
             "default_instruction_tokens",
-            tokenize_instruction(
-                config.default_instruction, config.instruction_length, config.instruction_vocab
-            ),
+            tokenize_instruction(config.default_instruction, config.instruction_length, config.instruction_vocab),
             persistent=False,
         )
         self.register_buffer("proprio_mean", torch.zeros(config.proprio_dim))
@@ -212,9 +206,7 @@ class VTWAM(nn.Module):
     def _make_layout(config: VTWAMConfig) -> TokenLayout:
         per_visual, per_tactile = config.visual_tokens_per_frame, config.tactile_tokens_per_frame
         visual_frames = config.num_visual_frames if config.predicts_future else 1
-        tactile_frames = (
-            (config.num_tactile_frames if config.predicts_future else 1) if config.has_tactile else 0
-        )
+        tactile_frames = (config.num_tactile_frames if config.predicts_future else 1) if config.has_tactile else 0
         return TokenLayout(
             n_first_visual=per_visual,
             n_visual=visual_frames * per_visual,
@@ -237,8 +229,7 @@ class VTWAM(nn.Module):
                 value = torch.as_tensor(entry[part], dtype=torch.float32)
                 if value.shape != buffer.shape:
                     raise ValueError(
-                        f"stats[{key!r}][{part!r}] must have shape {tuple(buffer.shape)}, "
-                        f"got {tuple(value.shape)}"
+                        f"stats[{key!r}][{part!r}] must have shape {tuple(buffer.shape)}, got {tuple(value.shape)}"
                     )
                 if part == "std" and not bool((value > 0).all()):
                     raise ValueError(f"stats[{key!r}]['std'] must be positive")
@@ -328,9 +319,7 @@ class VTWAM(nn.Module):
         words = self.instruction_embedding(instruction_tokens) + self.instruction_positions
         proprio_token = self.proprio_projection((proprio.float() - self.proprio_mean) / self.proprio_std)
         context = torch.cat([words, proprio_token.unsqueeze(1)], dim=1)
-        valid = torch.cat(
-            [instruction_tokens != 0, torch.ones(batch, 1, dtype=torch.bool, device=proprio.device)], 1
-        )
+        valid = torch.cat([instruction_tokens != 0, torch.ones(batch, 1, dtype=torch.bool, device=proprio.device)], 1)
         return context, valid
 
     # --------------------------------------------------------------------------- denoiser
@@ -389,14 +378,9 @@ class VTWAM(nn.Module):
             if action_rows:
                 visible = self.attention_mask[first_action]
                 visual = [k for k, c in enumerate(key_columns) if c < layout.n_visual and visible[c]]
-                tactile = [
-                    k for k, c in enumerate(key_columns) if layout.n_visual <= c < first_action and visible[c]
-                ]
+                tactile = [k for k, c in enumerate(key_columns) if layout.n_visual <= c < first_action and visible[c]]
                 probe = AttentionProbe(
-                    *(
-                        torch.tensor(x, dtype=torch.long, device=device)
-                        for x in (action_rows, visual, tactile)
-                    )
+                    *(torch.tensor(x, dtype=torch.long, device=device) for x in (action_rows, visual, tactile))
                 )
             self._index_cache[cache_key] = (mask, probe)
         return self._index_cache[cache_key]
@@ -449,9 +433,7 @@ class VTWAM(nn.Module):
 
         Exact because the mask lets these tokens attend only to the anchor and themselves, never
         to the tokens being denoised; visual-cache inference computes them once per chunk."""
-        times = {
-            name: torch.zeros(value.shape[:2], device=value.device) for name, value in clean_tokens.items()
-        }
+        times = {name: torch.zeros(value.shape[:2], device=value.device) for name, value in clean_tokens.items()}
         columns = self._full_indices(clean_tokens, {})
         mask, _ = self._mask_and_probe(columns, columns)
         outside = torch.ones(self.layout.total, dtype=torch.bool, device=mask.device)
@@ -485,13 +467,15 @@ class VTWAM(nn.Module):
         context, context_valid = self.encode_context(batch["proprio"], batch.get("instruction_tokens", None))
         flow_time = sample_flow_time(batch_size, generator, device)
 
-        visual_frames = batch["wrist_rgb"] if config.predicts_future else batch["wrist_rgb"][:, :1]
-        visual_clean = self.encode_visual(visual_frames)
+        frames_used = {
+            "visual": config.num_visual_frames if config.predicts_future else 1,
+            "tactile": config.num_tactile_frames if config.predicts_future else 1,
+        }
+        visual_clean = self._clean_tokens(batch, "visual", frames_used["visual"])
         tokens, times, targets, valid = {}, {}, {}, {}
         # Noise order (tactile, action, visual) matches inference.
         if config.has_tactile:
-            tactile_frames = batch["tactile"] if config.predicts_future else batch["tactile"][:, :1]
-            tactile_clean = self.encode_tactile(tactile_frames)
+            tactile_clean = self._clean_tokens(batch, "tactile", frames_used["tactile"])
             self._add_flow_stream(
                 "tactile", tactile_clean, layout.n_first_tactile, flow_time, generator, tokens, times, targets
             )
@@ -523,9 +507,7 @@ class VTWAM(nn.Module):
         tokens = {m: tokens[m] for m in self.backbone.modalities}
         times = {m: times[m] for m in self.backbone.modalities}
         wants_stats = config.has_tactile
-        velocities = self.predict_velocity(
-            tokens, times, context, context_valid, with_attention_stats=wants_stats
-        )
+        velocities = self.predict_velocity(tokens, times, context, context_valid, with_attention_stats=wants_stats)
 
         zero = action.new_zeros(())
         loss_action = masked_mse(velocities["action"], targets["action"], action_valid)
@@ -535,17 +517,13 @@ class VTWAM(nn.Module):
             else zero
         )
         loss_tactile = (
-            masked_mse(
-                velocities["tactile"][:, layout.n_first_tactile :], targets["tactile"], valid["tactile"]
-            )
+            masked_mse(velocities["tactile"][:, layout.n_first_tactile :], targets["tactile"], valid["tactile"])
             if config.has_tactile and config.predicts_future
             else zero
         )
         if wants_stats:
             contact = (
-                batch["contact"].bool() & action_valid
-                if "contact" in batch.keys()
-                else torch.zeros_like(action_valid)
+                batch["contact"].bool() & action_valid if "contact" in batch.keys() else torch.zeros_like(action_valid)
             )
             loss_guidance = avtag_loss(velocities["p_v"], velocities["p_t"], contact)
         else:
@@ -569,6 +547,26 @@ class VTWAM(nn.Module):
             },
             batch_size=[],
         )
+
+    def _clean_tokens(self, batch: TensorDict, modality: str, frames: int) -> torch.Tensor:
+        """Clean tokens of the window's first ``frames`` frames of ``modality`` ("visual" or
+        "tactile"): the batch's pre-encoded ``<modality>_tokens`` (a latent table, see
+        ``vtwam_policy.latents``) where it has them, else the frozen tokenizer's encoding of
+        ``wrist_rgb`` / ``tactile``. (B, frames * P_m, D_m)."""
+        config = self.config
+        per_frame = config.visual_tokens_per_frame if modality == "visual" else config.tactile_tokens_per_frame
+        cached = f"{modality}_tokens"
+        if cached in batch.keys():
+            tokens = batch[cached]
+            width = self.visual_token_dim if modality == "visual" else self.tactile_token_dim
+            if tokens.ndim != 3 or tokens.shape[1] < frames * per_frame or tokens.shape[2] != width:
+                raise ValueError(
+                    f"batch[{cached!r}] has shape {tuple(tokens.shape)}, expected (B, >= {frames * per_frame}, {width})"
+                )
+            return tokens[:, : frames * per_frame].float()
+        if modality == "visual":
+            return self.encode_visual(batch["wrist_rgb"][:, :frames])
+        return self.encode_tactile(batch["tactile"][:, :frames])
 
     def _add_flow_stream(
         self,
@@ -645,9 +643,7 @@ class VTWAM(nn.Module):
             if config.predicts_future:
                 shape = (batch, layout.n_tactile - layout.n_first_tactile, self.tactile_token_dim)
                 noisy["tactile"] = torch.randn(shape, generator=generator, device=device)
-        noisy["action"] = torch.randn(
-            batch, layout.n_action, config.action_dim, generator=generator, device=device
-        )
+        noisy["action"] = torch.randn(batch, layout.n_action, config.action_dim, generator=generator, device=device)
         if mode == "joint" and config.predicts_future:
             shape = (batch, layout.n_visual - layout.n_first_visual, self.visual_token_dim)
             noisy["visual"] = torch.randn(shape, generator=generator, device=device)
@@ -723,9 +719,7 @@ class VTWAM(nn.Module):
         payload = {
             "format_version": CHECKPOINT_FORMAT_VERSION,
             "config": self.config.to_dict(),
-            "normalization": {
-                k: {p: v.tolist() for p, v in e.items()} for k, e in self.get_normalization().items()
-            },
+            "normalization": {k: {p: v.tolist() for p, v in e.items()} for k, e in self.get_normalization().items()},
         }
         _atomic_write(directory / CONFIG_FILE, lambda path: path.write_text(json.dumps(payload, indent=2)))
         return directory
@@ -769,8 +763,7 @@ class VTWAM(nn.Module):
         missing, unexpected = sorted(set(expected) - set(state)), sorted(set(state) - set(expected))
         if missing or unexpected:
             raise ValueError(
-                f"weights file {path} does not match the model: missing {missing[:5]}, "
-                f"unexpected {unexpected[:5]}"
+                f"weights file {path} does not match the model: missing {missing[:5]}, unexpected {unexpected[:5]}"
             )
         for key, value in state.items():
             if value.shape != expected[key].shape:
@@ -834,9 +827,7 @@ def compute_normalization(data: TensorDict | Iterable[TensorDict]) -> dict[str, 
 
     def accumulate(key: str, values: torch.Tensor) -> None:
         values = values.double()
-        entry = sums.setdefault(
-            key, [torch.zeros(values.shape[-1], dtype=torch.float64)] * 2 + [torch.zeros(())]
-        )
+        entry = sums.setdefault(key, [torch.zeros(values.shape[-1], dtype=torch.float64)] * 2 + [torch.zeros(())])
         entry[0] = entry[0] + values.sum(0)
         entry[1] = entry[1] + values.pow(2).sum(0)
         entry[2] = entry[2] + values.shape[0]
@@ -876,9 +867,7 @@ def make_synthetic_batch(config: VTWAMConfig, batch_size: int, seed: int = 0) ->
     )
     coarse = torch.rand(batch_size * visual_frames, 3, 8, 8, generator=generator)
     images = torch.nn.functional.interpolate(coarse, size=(size, size), mode="bilinear", align_corners=False)
-    wrist_rgb = (
-        (images * 255).to(torch.uint8).reshape(batch_size, visual_frames, 3, size, size).movedim(2, -1)
-    )
+    wrist_rgb = (images * 255).to(torch.uint8).reshape(batch_size, visual_frames, 3, size, size).movedim(2, -1)
     rows = torch.arange(height).float()[:, None]
     columns = torch.arange(width).float()[None, :]
     centre_row = torch.rand(batch_size, tactile_frames, 1, 1, 1, generator=generator) * height
@@ -886,10 +875,7 @@ def make_synthetic_batch(config: VTWAMConfig, batch_size: int, seed: int = 0) ->
     bump = torch.exp(-((rows - centre_row) ** 2 + (columns - centre_column) ** 2) / 8.0)
     depth = torch.rand(batch_size, tactile_frames, channels, 1, 1, generator=generator) * 1.5
     tactile = (bump * depth).float()
-    action = (
-        torch.tanh(torch.randn(batch_size, horizon, config.action_dim, generator=generator)).cumsum(1)
-        / horizon
-    )
+    action = torch.tanh(torch.randn(batch_size, horizon, config.action_dim, generator=generator)).cumsum(1) / horizon
     action_is_pad = torch.zeros(batch_size, horizon, dtype=torch.bool)
     action_is_pad[0, -3:] = True  # one window runs past its episode end
     contact = torch.rand(batch_size, horizon, generator=generator) > 0.5
@@ -897,9 +883,7 @@ def make_synthetic_batch(config: VTWAMConfig, batch_size: int, seed: int = 0) ->
     wrist_pad[0, -1:] = True
     tactile_pad = torch.zeros(batch_size, tactile_frames, dtype=torch.bool)
     tactile_pad[0, -1:] = True
-    instruction = tokenize_instruction(
-        config.default_instruction, config.instruction_length, config.instruction_vocab
-    )
+    instruction = tokenize_instruction(config.default_instruction, config.instruction_length, config.instruction_vocab)
     return TensorDict(
         {
             "wrist_rgb": wrist_rgb,

@@ -183,8 +183,12 @@ class TimeEmbedding:
     index: torch.Tensor
 
     def apply(self, module: nn.Module) -> torch.Tensor:
-        """``module`` applied per token: (B, N, out) from (K, out)."""
-        return module(self.table)[self.index]
+        """``module`` applied per token: (B, N, out) from (K, out).
+
+        ``index_select``, not advanced indexing: its backward is one ``index_add`` where
+        ``table[index]``'s is an accumulating ``index_put`` (~16 % of a CPU training step)."""
+        per_value = module(self.table)
+        return per_value.index_select(0, self.index.reshape(-1)).reshape(*self.index.shape, per_value.shape[-1])
 
 
 @dataclass
@@ -277,8 +281,7 @@ class MoTBackbone(nn.Module):
         context_mask = context_valid[:, None, None, :]
         cross = self.context_key_values(context) if isinstance(context, torch.Tensor) else context
         modulations = {
-            name: time_embeddings[name].apply(self.modulations[name]).chunk(6 * self.depth, dim=-1)
-            for name in names
+            name: time_embeddings[name].apply(self.modulations[name]).chunk(6 * self.depth, dim=-1) for name in names
         }
         hidden = dict(streams)
         recorded: list[tuple[torch.Tensor, torch.Tensor]] = []
@@ -303,16 +306,14 @@ class MoTBackbone(nn.Module):
             if probe is not None:
                 relative.append(
                     relative_attention(
-                        query[:, :, probe.action_rows],
+                        query.index_select(2, probe.action_rows),  # (index_select: see TimeEmbedding.apply)
                         key[:, :, probe.visual_columns],
                         key[:, :, probe.tactile_columns],
                     )
                 )
             attended = _merge_heads(F.scaled_dot_product_attention(query, key, value, attn_mask=mask))
             for name, piece in zip(names, attended.split(sizes, dim=1), strict=True):
-                gate_attention, shift_ffn, scale_ffn, gate_ffn = modulations[name][
-                    6 * index + 2 : 6 * index + 6
-                ]
+                gate_attention, shift_ffn, scale_ffn, gate_ffn = modulations[name][6 * index + 2 : 6 * index + 6]
                 hidden[name] = layer[name].finish(
                     hidden[name],
                     piece,

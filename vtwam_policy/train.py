@@ -1,7 +1,8 @@
 """Imitation training of VT-WAM and its baselines on a demonstration dataset.
 
 One entry point, :func:`train`: pretrain and freeze the tokenizers on the dataset's frames, then
-train the model's joint flow-matching loss with the paper's optimiser (AdamW, lr 1e-4, weight
+encode every stored frame once with them (:mod:`vtwam_policy.latents`), then train the model's
+joint flow-matching loss on the cached tokens with the paper's optimiser (AdamW, lr 1e-4, weight
 decay 1e-2, linear warmup over the first 5 % of the steps then cosine decay to zero, gradient
 clipping at norm 1.0; bf16 autocast on CUDA).
 
@@ -49,6 +50,7 @@ import torch.distributed as dist
 from torch import nn
 
 from vtwam_policy.config import VTWAMConfig, variant_flags
+from vtwam_policy.latents import encode_dataset_frames
 from vtwam_policy.model import VTWAM, _atomic_write, save_figure
 from vtwam_policy.tokenizers import pretrain_tactile_vae, pretrain_visual_vae
 
@@ -76,6 +78,8 @@ class TrainConfig:
 
     task: str = "WipeVase"
     variant: str = "vtwam"
+    preset: str = "tiny"  # model size, VTWAMConfig.preset (tiny, paper)
+    model_overrides: dict[str, Any] = dataclasses.field(default_factory=dict)  # VTWAMConfig fields
     data: str = "data/WipeVase"
     demos: int | None = None  # train on the first ``demos`` episodes of ``data``; None: all of them
     steps: int = 3000
@@ -95,6 +99,9 @@ class TrainConfig:
 
     def validate(self) -> None:
         variant_flags(self.variant)
+        if not isinstance(self.model_overrides, dict):
+            raise ValueError(f"model_overrides must be a dict of VTWAMConfig fields, got {self.model_overrides!r}")
+        self.model_config()  # a ValueError naming an unknown preset or a bad model field
         positive = ("steps", "batch_size", "checkpoint_every", "keep_checkpoints", "tokenizer_windows")
         for name in positive + (("demos",) if self.demos is not None else ()):
             value = getattr(self, name)
@@ -113,6 +120,12 @@ class TrainConfig:
         if not self.grad_clip > 0:
             raise ValueError(f"grad_clip must be positive, got {self.grad_clip!r}")
         torch.device(self.device)  # raises RuntimeError naming a malformed device string
+
+    def model_config(self, instruction: str | None = None) -> VTWAMConfig:
+        """The model this run trains: ``preset`` of ``variant`` with ``model_overrides`` (and the task's
+        ``instruction`` as the default instruction, where given)."""
+        extra = {"default_instruction": instruction} if instruction is not None else {}
+        return VTWAMConfig.preset(self.preset, self.variant, **(self.model_overrides | extra))
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -138,7 +151,9 @@ class TrainConfig:
 
 def make_optimizer(model: nn.Module, lr: float, weight_decay: float) -> torch.optim.AdamW:
     """AdamW over the trainable parameters (the frozen tokenizers are left out)."""
-    return torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=lr, weight_decay=weight_decay)
+    # foreach: one fused kernel per op over all tensors (PyTorch uses it by default on CUDA only).
+    parameters = [p for p in model.parameters() if p.requires_grad]
+    return torch.optim.AdamW(parameters, lr=lr, weight_decay=weight_decay, foreach=True)
 
 
 def warmup_cosine(step: int, total_steps: int, warmup_fraction: float) -> float:
@@ -314,11 +329,6 @@ def load_train_state(checkpoint: Path) -> dict[str, Any]:
 # ------------------------------------------------------------------------- run files
 
 
-def model_config_for(train_config: TrainConfig, instruction: str) -> VTWAMConfig:
-    """The tiny preset of the run's variant, with the task's instruction as default instruction."""
-    return VTWAMConfig.tiny(train_config.variant, default_instruction=instruction)
-
-
 def read_run_config(run_dir: str | os.PathLike) -> tuple[TrainConfig, VTWAMConfig, dict]:
     """Training config, model config and the whole payload of a run's ``config.json``."""
     path = Path(run_dir) / RUN_CONFIG_FILE
@@ -436,8 +446,8 @@ def train(
     if dataset is None:
         from vtwam_policy.data import DemoDataset
 
-        dataset = DemoDataset(config.data, VTWAMConfig.tiny(config.variant), max_episodes=config.demos)
-    model_config = model_config_for(config, dataset.metadata["instruction"])
+        dataset = DemoDataset(config.data, config.model_config(), max_episodes=config.demos)
+    model_config = config.model_config(dataset.metadata["instruction"])
     checkpoint = _prepare_run_dir(run_dir, config, model_config, dataset, context, resume)
 
     torch.manual_seed(config.seed)  # the same initial weights on every rank
@@ -463,7 +473,6 @@ def train(
         metrics["wall_s"] = time.perf_counter() - started
         _write_json(run_dir / TOKENIZER_METRICS_FILE, metrics)
     model.to(context.device)
-
     module: nn.Module = _LossForward(model)
     if context.enabled:
         # Rank 0's weights to every rank, frozen tokenizers and their buffers included (DDP's own
@@ -471,6 +480,11 @@ def train(
         for tensor in model.state_dict().values():
             dist.broadcast(tensor, src=0)
         module = nn.parallel.DistributedDataParallel(module, find_unused_parameters=True)
+    # The tokenizers are final from here on (pretrained, or loaded, and broadcast): encode every
+    # stored frame once instead of a window's frames at every step.
+    encode_started = time.perf_counter()
+    latents = encode_dataset_frames(model, dataset, context.device)
+    encode_wall = time.perf_counter() - encode_started
     optimizer = make_optimizer(model, config.lr, config.weight_decay)
     scheduler = make_scheduler(optimizer, config.steps, config.warmup_fraction)
     if state is not None:
@@ -499,16 +513,17 @@ def train(
     logger = _RunLogger(run_dir, context, start_step, config) if context.is_main else None
     autocast = torch.autocast("cuda", dtype=torch.bfloat16, enabled=context.device.type == "cuda")
     started, last_path = time.perf_counter(), checkpoint
+    trainable = [p for p in model.parameters() if p.requires_grad]
     module.train()
     try:
         for step in range(start_step + 1, config.steps + 1):
             step_started = time.perf_counter()
-            batch = dataset.windows(sampler.next_ids()).to(context.device)
+            batch = dataset.windows(sampler.next_ids(), latents).to(context.device)
             with autocast:
                 losses = module(batch, generator)
             optimizer.zero_grad(set_to_none=True)
             losses["loss"].backward()
-            grad_norm = nn.utils.clip_grad_norm_([p for p in model.parameters() if p.requires_grad], config.grad_clip)
+            grad_norm = nn.utils.clip_grad_norm_(trainable, config.grad_clip, foreach=True)
             optimizer.step()
             lr = scheduler.get_last_lr()[0]
             scheduler.step()
@@ -531,6 +546,7 @@ def train(
         "steps": config.steps,
         "resumed_from_step": start_step,
         "train_wall_s": wall,
+        "latent_encode_s": encode_wall,
         "model": model,
     }
     if context.is_main:

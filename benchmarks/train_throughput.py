@@ -1,0 +1,144 @@
+"""Training throughput of the imitation job: windows/s and where a step's time goes, on a real dataset.
+
+Runs the training step of ``vtwam_policy.train`` (batch from the dataset, the model's joint loss, backward,
+gradient clipping, AdamW) in two ways, alternated in rounds in one process so that the shared machine's load
+falls on both alike:
+
+- ``frames``: the window's frames are gathered and encoded by the frozen VAEs inside every step (the job
+  before the latent table);
+- ``latents``: the frames are encoded once (``vtwam_policy.latents.encode_dataset_frames``) and every step
+  gathers tokens (what ``train()`` does).
+
+Each step is cut into sample / encode / forward / backward / optimiser (clip + AdamW) with wall clocks.
+The report also gives the projected minutes of the default job's 3000 steps at the measured rate.
+
+    MUJOCO_GL=egl .venv/bin/python benchmarks/train_throughput.py [--data data/WipeVase] [--variant vtwam]
+        [--steps 40] [--rounds 3] [--batch-size 16] [--out benchmarks/results/train_throughput.json]
+
+``--data`` is collected (100 demonstrations, ~1 min) if absent.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import torch  # noqa: E402
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+from _report import emit_report, report_header  # noqa: E402
+
+from vtwam_policy import VTWAM, VTWAMConfig  # noqa: E402
+from vtwam_policy.data import DemoDataset, collect_demonstrations  # noqa: E402
+from vtwam_policy.latents import FrameLatents, encode_dataset_frames  # noqa: E402
+from vtwam_policy.train import TrainConfig, make_optimizer  # noqa: E402
+
+PHASES = ("sample", "encode", "forward", "backward", "optimizer")
+DEFAULT_STEPS = TrainConfig.steps
+
+
+def timed_steps(
+    model: VTWAM,
+    dataset: DemoDataset,
+    optimizer: torch.optim.Optimizer,
+    latents: FrameLatents | None,
+    steps: int,
+    batch_size: int,
+    generator: torch.Generator,
+) -> dict[str, list[float]]:
+    """``steps`` training steps; per phase the wall seconds of each step."""
+    trainable = [p for p in model.parameters() if p.requires_grad]
+    times: dict[str, list[float]] = {phase: [] for phase in PHASES}
+    for _ in range(steps):
+        started = time.perf_counter()
+        batch = dataset.windows(torch.randint(dataset.num_windows, (batch_size,), generator=generator), latents)
+        sampled = time.perf_counter()
+        if latents is None:  # what the loss would do inside, done here so that it is timed on its own
+            batch["visual_tokens"] = model.encode_visual(batch["wrist_rgb"])
+            if model.tactile_vae is not None:
+                batch["tactile_tokens"] = model.encode_tactile(batch["tactile"])
+        encoded = time.perf_counter()
+        losses = model.loss(batch, generator=generator)
+        forwarded = time.perf_counter()
+        optimizer.zero_grad(set_to_none=True)
+        losses["loss"].backward()
+        backwarded = time.perf_counter()
+        torch.nn.utils.clip_grad_norm_(trainable, 1.0, foreach=True)
+        optimizer.step()
+        finished = time.perf_counter()
+        for phase, seconds in zip(
+            PHASES,
+            (sampled - started, encoded - sampled, forwarded - encoded, backwarded - forwarded, finished - backwarded),
+            strict=True,
+        ):
+            times[phase].append(seconds)
+    return times
+
+
+def summarise(times: dict[str, list[float]], batch_size: int) -> dict:
+    """Median ms per phase, the step total, windows/s and the default job's projected training minutes."""
+    per_step = [sum(parts) for parts in zip(*times.values(), strict=True)]
+    step_ms = 1e3 * statistics.median(per_step)
+    return {
+        "steps": len(per_step),
+        "median_ms": {phase: round(1e3 * statistics.median(values), 2) for phase, values in times.items()},
+        "step_ms": round(step_ms, 1),
+        "windows_per_s": round(batch_size / (step_ms / 1e3), 1),
+        "default_job_training_min": round(DEFAULT_STEPS * step_ms / 1e3 / 60, 2),
+    }
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--data", default="data/WipeVase")
+    parser.add_argument("--variant", default="vtwam")
+    parser.add_argument("--steps", type=int, default=40, help="timed steps per way and round")
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--batch-size", type=int, default=TrainConfig.batch_size)
+    parser.add_argument("--threads", type=int, default=torch.get_num_threads())
+    parser.add_argument("--out", default=None)
+    args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    if not (Path(args.data) / "metadata.json").is_file():
+        collect_demonstrations("WipeVase", 100, args.data, workers=min(2, os.cpu_count() or 1))
+    report = report_header("train_throughput") | {"variant": args.variant, "batch_size": args.batch_size}
+    dataset = DemoDataset(args.data, VTWAMConfig.tiny(args.variant))
+    torch.manual_seed(0)
+    model = VTWAM(VTWAMConfig.tiny(args.variant, default_instruction=dataset.metadata["instruction"]))
+    model.set_normalization(dataset.stats)
+    started = time.perf_counter()
+    latents = encode_dataset_frames(model, dataset)
+    report["latent_table"] = {
+        "frames": latents.num_frames,
+        "encode_s": round(time.perf_counter() - started, 2),
+        "megabytes": round(latents.nbytes() / 2**20, 1),
+    }
+    model.train()
+    optimizer = make_optimizer(model, 1e-4, 1e-2)
+    generator = torch.Generator().manual_seed(0)
+    timed_steps(model, dataset, optimizer, latents, 5, args.batch_size, generator)  # warm-up
+    ways: dict[str, dict[str, list[float]]] = {"frames": {p: [] for p in PHASES}, "latents": {p: [] for p in PHASES}}
+    for _ in range(args.rounds):
+        for way, table in (("frames", None), ("latents", latents)):
+            times = timed_steps(model, dataset, optimizer, table, args.steps, args.batch_size, generator)
+            for phase in PHASES:
+                ways[way][phase] += times[phase]
+    report["threads"] = args.threads
+    report["ways"] = {way: summarise(times, args.batch_size) for way, times in ways.items()}
+    report["speedup_latents_vs_frames"] = round(
+        report["ways"]["frames"]["step_ms"] / report["ways"]["latents"]["step_ms"], 3
+    )
+    emit_report(report, args.out)
+    return report
+
+
+if __name__ == "__main__":
+    main()
