@@ -17,7 +17,6 @@ tensorboard/, eval.json, eval_video.gif).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -31,10 +30,10 @@ import torch.distributed as dist  # noqa: E402
 # Run from a checkout without installing: make the repository root importable.
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from vtwam_policy.config import PRESETS, VARIANTS  # noqa: E402
+from vtwam_policy.config import PRESETS, VARIANTS, parse_config_override  # noqa: E402
 from vtwam_policy.train import TrainConfig, read_metrics, read_run_config, setup_distributed, train  # noqa: E402
 
-DEFAULTS = {"demos": 100, "eval_trials": 20}
+DEFAULTS = {"eval_trials": 20}
 QUICK = {
     "demos": 5,
     "steps": 50,
@@ -49,15 +48,11 @@ TRAIN_FLAGS = ("task", "variant", "preset", "steps", "batch_size", "device", "se
 
 
 def parse_model_override(text: str) -> tuple[str, object]:
-    """``KEY=VALUE`` -> (key, value): VALUE read as JSON (numbers, lists, objects, true/false), else kept as
-    a string. For ``--model``; the key is checked against VTWAMConfig's fields by TrainConfig.validate."""
-    key, separator, value = text.partition("=")
-    if not separator or not key:
-        raise argparse.ArgumentTypeError(f"--model takes KEY=VALUE (a VTWAMConfig field), got {text!r}")
+    """argparse type of ``--model KEY=VALUE`` (:func:`~vtwam_policy.config.parse_config_override`)."""
     try:
-        return key, json.loads(value)
-    except json.JSONDecodeError:
-        return key, value
+        return parse_config_override(text)
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(f"--model: {error}") from error
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -159,33 +154,12 @@ def resolve_config(args: argparse.Namespace) -> tuple[TrainConfig, Path]:
 
 
 def ensure_dataset(config: TrainConfig, is_main: bool) -> None:
-    """Make sure ``config.data`` holds the demonstrations to train on: a complete folder with at least
-    ``config.demos`` episodes (any number if ``demos`` is None), else collect up to ``config.demos`` (100 by
-    default) there — an interrupted or smaller collection is resumed, not overwritten."""
-    from vtwam_policy.data import METADATA_FILE, collect_demonstrations
+    """Make sure ``config.data`` holds the demonstrations to train on (rank 0 collects what is missing,
+    :func:`~vtwam_policy.data.ensure_demonstrations`; the other ranks wait for it)."""
+    from vtwam_policy.data import ensure_demonstrations
 
-    metadata_path = Path(config.data) / METADATA_FILE
-    metadata = json.loads(metadata_path.read_text()) if metadata_path.is_file() else {}
-    if metadata.get("complete") and metadata.get("num_episodes", 0) >= (config.demos or 1):
-        return
-    demos = config.demos or DEFAULTS["demos"]
     if is_main:
-        from tqdm import tqdm
-
-        print(f"collecting {demos} demonstrations of {config.task} into {config.data}")
-        bar = tqdm(total=demos, unit="episode", desc=f"collect {config.task}", disable=not config.progress)
-
-        def progress(kept: int, failed: int, total: int) -> None:
-            bar.n = kept
-            bar.set_postfix(failed=failed, refresh=False)
-            bar.refresh()
-
-        try:
-            collect_demonstrations(
-                config.task, demos, config.data, workers=min(2, os.cpu_count() or 1), progress=progress
-            )
-        finally:
-            bar.close()
+        ensure_demonstrations(config.task, config.data, config.demos, config.progress)
     if dist.is_initialized():
         dist.barrier()
 

@@ -80,6 +80,19 @@ VARIANTS: dict[str, VariantFlags] = {
 }
 
 
+def parse_config_override(text: str) -> tuple[str, Any]:
+    """``KEY=VALUE`` -> ``(key, value)``, VALUE read as JSON (numbers, lists, objects, true/false) or else
+    kept as a string: one model-config override from a command line (``bc.py --model``). The key is
+    checked against the config's fields where the config is built (:meth:`VTWAMConfig.preset`)."""
+    key, separator, value = text.partition("=")
+    if not separator or not key:
+        raise ValueError(f"expected KEY=VALUE with KEY a VTWAMConfig field, got {text!r}")
+    try:
+        return key, json.loads(value)
+    except json.JSONDecodeError:
+        return key, value
+
+
 def variant_flags(variant: str) -> VariantFlags:
     """The flags of ``variant``; a ``ValueError`` naming the known variants for any other name."""
     flags = VARIANTS.get(variant) if isinstance(variant, str) else None

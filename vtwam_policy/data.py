@@ -84,6 +84,10 @@ EPISODE_KEYS: dict[str, tuple[tuple[int, ...], torch.dtype]] = {
 }
 
 
+#: demonstrations per task (the paper's protocol)
+DEFAULT_DEMONSTRATIONS = 100
+
+
 class DatasetError(ValueError):
     """A dataset file is missing, truncated, corrupted or of another format version."""
 
@@ -566,6 +570,34 @@ def collect_demonstrations(
     episodes_dir.mkdir(parents=True, exist_ok=True)
     with _collection_lock(out):
         return _collect(out, settings, previous, episodes, workers, max_attempts, progress)
+
+
+def ensure_demonstrations(
+    task: str, out: str | os.PathLike, episodes: int | None = None, progress: bool = True
+) -> None:
+    """Make sure ``out`` holds a complete collection of at least ``episodes`` demonstrations of ``task``
+    (any number when None); otherwise collect up to ``episodes`` (default 100, the paper's protocol) there,
+    two workers at most, with a progress bar. An interrupted or smaller collection is resumed, not
+    overwritten."""
+    metadata_path = Path(out) / METADATA_FILE
+    metadata = json.loads(metadata_path.read_text()) if metadata_path.is_file() else {}
+    if metadata.get("complete") and metadata.get("num_episodes", 0) >= (episodes or 1):
+        return
+    from tqdm import tqdm
+
+    episodes = episodes or DEFAULT_DEMONSTRATIONS
+    print(f"collecting {episodes} demonstrations of {task} into {out}")
+    bar = tqdm(total=episodes, unit="episode", desc=f"collect {task}", disable=not progress)
+
+    def report(kept: int, failed: int, total: int) -> None:
+        bar.n = kept
+        bar.set_postfix(failed=failed, refresh=False)
+        bar.refresh()
+
+    try:
+        collect_demonstrations(task, episodes, out, workers=min(2, os.cpu_count() or 1), progress=report)
+    finally:
+        bar.close()
 
 
 def _collect(

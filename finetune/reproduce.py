@@ -1,0 +1,502 @@
+"""Reproduce the paper's tables in simulation: one resumable sweep per table.
+
+    MUJOCO_GL=egl python finetune/reproduce.py table1 [--tasks WipeVase InsertPlug ...]
+        [--variants vtwam fastwam dp_tactile] [--seeds 0 1] [--trials 100] [--steps 3000]
+        [--preset tiny] [--model KEY=VALUE ...] [--runs runs/paper] [--results results/paper] [--summarise]
+
+``table1``: the paper's Table I, VT-WAM against Fast-WAM and DP + Tactile on the six tasks. Each cell
+(task, variant, training seed) collects the task's 100 expert demonstrations into ``data/<task>`` if they
+are absent, trains the variant with ``finetune/bc.py``'s defaults (resuming a killed run from its last
+checkpoint), and evaluates it on ``--trials`` test trials (seeds 100000, 100001, ...; the paper's protocol
+is their first 20). A finished cell is skipped; a killed sweep, rerun with the same command, goes on
+where it stopped. By default every cell has training seed 0, and WipeVase and InsertPlug also seed 1.
+
+Written after every cell (Markdown, JSON and plot of whatever cells are finished):
+
+    results/paper/table1/cells/<task>-<variant>-s<seed>.json   one cell: per-trial scores, mean, interval, ...
+    results/paper/table1.json                                  every cell + the table's means and intervals
+    results/paper/table1.md                                    laid out like the paper's Table I
+    results/paper/table1.png                                   the table as a bar plot beside the paper's
+
+Weights stay in ``runs/paper/table1/<cell>-<settings hash>/`` (not meant to be committed). Cells are
+kept per name: a sweep with other settings (``--steps``, ``--model``, ...) reruns and replaces them, so
+point a trial run's ``--results`` elsewhere.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import hashlib
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import vtwam_gym  # noqa: E402
+from vtwam_policy.config import PRESETS, VARIANTS, parse_config_override  # noqa: E402
+from vtwam_policy.data import ensure_demonstrations  # noqa: E402
+from vtwam_policy.evaluation import EVAL_SEED_BASE, evaluate_policy, write_eval  # noqa: E402
+from vtwam_policy.model import VTWAM, _atomic_write, save_figure  # noqa: E402
+from vtwam_policy.stats import (  # noqa: E402
+    bootstrap_mean_interval,
+    paired_task_draws,
+    percentile_interval,
+    wilson_interval,
+)
+from vtwam_policy.train import (  # noqa: E402
+    CHECKPOINTS_DIR,
+    LATEST_FILE,
+    RESUMABLE_CHANGES,
+    TOKENIZER_METRICS_FILE,
+    TrainConfig,
+    latest_checkpoint,
+    load_train_state,
+    read_metrics,
+    train,
+)
+
+PAPER_TRIALS = 20  # the paper's protocol: 20 trials per cell
+CELL_FORMAT_VERSION = 1
+#: the paper's Table I success rates (%), per method and task
+PAPER_TABLE1 = {
+    "dp_tactile": {
+        "WipeBoard": 30,
+        "WipeVase": 20,
+        "PeelCucumber": 25,
+        "InsertPlug": 5,
+        "SwipeCard": 35,
+        "InsertTube": 15,
+    },
+    "fastwam": {
+        "WipeBoard": 70,
+        "WipeVase": 55,
+        "PeelCucumber": 45,
+        "InsertPlug": 20,
+        "SwipeCard": 55,
+        "InsertTube": 25,
+    },
+    "vtwam": {"WipeBoard": 90, "WipeVase": 85, "PeelCucumber": 70, "InsertPlug": 60, "SwipeCard": 70, "InsertTube": 55},
+}
+METHOD_NAMES = {"dp_tactile": "DP + Tactile", "fastwam": "Fast-WAM", "vtwam": "VT-WAM"}
+#: the paper's column groups and order
+SURFACE_TASKS = ("WipeBoard", "WipeVase", "PeelCucumber")
+INSERTION_TASKS = ("InsertPlug", "SwipeCard", "InsertTube")
+TABLE1_VARIANTS = ("vtwam", "fastwam", "dp_tactile")
+SECOND_SEED_TASKS = ("WipeVase", "InsertPlug")  # training variance is measured on these
+
+
+@dataclasses.dataclass(frozen=True)
+class Cell:
+    task: str
+    variant: str
+    seed: int
+
+    @property
+    def name(self) -> str:
+        return f"{self.task}-{self.variant}-s{self.seed}"
+
+
+def table1_cells(tasks: list[str], variants: list[str], seeds: list[int] | None) -> list[Cell]:
+    """The cells to run, in the order they run: seed by seed, variant by variant, task by task (so that the
+    first finished cells already give VT-WAM on every task). ``seeds`` None: seed 0 everywhere and seed 1
+    on :data:`SECOND_SEED_TASKS`."""
+    cells = []
+    for seed in sorted(set(seeds if seeds is not None else (0, 1))):
+        for variant in variants:
+            for task in tasks:
+                if seeds is None and seed > 0 and task not in SECOND_SEED_TASKS:
+                    continue
+                cells.append(Cell(task, variant, seed))
+    return cells
+
+
+# ----------------------------------------------------------------------------------- one cell
+
+
+def cell_train_config(cell: Cell, args: argparse.Namespace) -> TrainConfig:
+    config = TrainConfig(
+        task=cell.task,
+        variant=cell.variant,
+        data=str(Path(args.data_root) / cell.task),
+        seed=cell.seed,
+        steps=args.steps,
+        preset=args.preset,
+        model_overrides=dict(args.model or []),
+        tactile_vae_steps=args.tokenizer_steps,
+        visual_vae_steps=args.tokenizer_steps,
+        progress=not args.no_progress,
+    )
+    config.validate()
+    return config
+
+
+def cell_settings(config: TrainConfig, trials: int) -> dict:
+    """What a finished cell must match to be kept: its training config (minus where it ran) and trials."""
+    kept = {k: v for k, v in config.to_dict().items() if k not in RESUMABLE_CHANGES}
+    return {"train": kept, "trials": trials}
+
+
+def cell_run_dir(cell: Cell, config: TrainConfig, args: argparse.Namespace) -> Path:
+    """``<runs>/table1/<cell>-<hash of the settings>``: a run is only ever resumed with its own settings."""
+    digest = hashlib.sha256(json.dumps(cell_settings(config, 0)["train"], sort_keys=True).encode()).hexdigest()
+    return Path(args.runs) / "table1" / f"{cell.name}-{digest[:8]}"
+
+
+def read_cell(path: Path) -> dict | None:
+    """A finished cell's JSON, or None if absent or unreadable (then the cell is run again)."""
+    try:
+        cell = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+    if cell.get("format_version") != CELL_FORMAT_VERSION or len(cell.get("scores", ())) != cell.get("trials"):
+        return None
+    return cell
+
+
+def trained_steps(run_dir: Path) -> int | None:
+    """Optimiser steps of the newest checkpoint of ``run_dir`` (0: the tokenizers only); None if it holds none."""
+    if not (run_dir / CHECKPOINTS_DIR / LATEST_FILE).is_file():
+        return None
+    return int(load_train_state(latest_checkpoint(run_dir))["step"])
+
+
+def run_cell(cell: Cell, args: argparse.Namespace, cell_path: Path) -> dict:
+    """Collect (if needed), train (or resume), evaluate one cell; write and return its JSON."""
+    config = cell_train_config(cell, args)
+    run_dir = cell_run_dir(cell, config, args)
+    ensure_demonstrations(cell.task, config.data, progress=config.progress)
+    done = trained_steps(run_dir)
+    if done is None or done < config.steps:
+        print(f"[{cell.name}] training from step {done or 0} to {config.steps} in {run_dir}", flush=True)
+        train(config, run_dir, resume=done is not None)
+    checkpoint = latest_checkpoint(run_dir)
+    model = VTWAM.load(checkpoint)
+    print(f"[{cell.name}] evaluating {args.trials} trials", flush=True)
+    result = evaluate_policy(model, cell.task, trials=args.trials, checkpoint=str(checkpoint), progress=config.progress)
+    write_eval(run_dir / "eval.json", result)
+    record = cell_record(cell, config, run_dir, result, args.trials)
+    _atomic_write(cell_path, lambda temporary: temporary.write_text(json.dumps(record, indent=2)))
+    return record
+
+
+def cell_record(cell: Cell, config: TrainConfig, run_dir: Path, result: dict, trials: int) -> dict:
+    scores = result["scores"]
+    rows = read_metrics(run_dir)
+    tail = rows[-max(1, len(rows) // 20) :]
+    tokenizers = json.loads((run_dir / TOKENIZER_METRICS_FILE).read_text())
+    paper = scores[:PAPER_TRIALS]
+    successes = sum(score >= 1.0 for score in scores)
+    return {
+        "format_version": CELL_FORMAT_VERSION,
+        "task": cell.task,
+        "variant": cell.variant,
+        "seed": cell.seed,
+        "trials": trials,
+        "trial_seeds": [EVAL_SEED_BASE, EVAL_SEED_BASE + trials - 1],
+        "scores": scores,
+        "mean": float(np.mean(scores)),
+        "ci95": bootstrap_mean_interval(scores),
+        "success_rate": successes / trials,
+        "success_ci95_wilson": wilson_interval(successes, trials),
+        "paper_protocol": {"trials": len(paper), "mean": float(np.mean(paper))},
+        "final_loss_a": float(np.mean([row["loss_a"] for row in tail])),
+        "tokenizer_wall_s": tokenizers.get("wall_s"),
+        # training compute summed over every resumed attempt (each step's wall time is logged)
+        "train_wall_s": float(sum(row["step_s"] for row in rows)),
+        "eval_wall_s": result["wall_s"],
+        "mode": result["mode"],
+        "checkpoint": result["checkpoint"],
+        "settings": cell_settings(config, trials),
+        "finished": time.strftime("%Y-%m-%d %H:%M:%S"),
+    }
+
+
+# ----------------------------------------------------------------------------------- the table
+
+
+def summarise_table1(cells: list[dict], results: Path) -> dict:
+    """Means and paired-bootstrap intervals per (task, variant), per variant over tasks, and VT-WAM's
+    differences from each baseline; then write table1.json, table1.md and table1.png."""
+    by_task: dict[str, dict[str, list[dict]]] = {}
+    for cell in cells:
+        by_task.setdefault(cell["task"], {}).setdefault(cell["variant"], []).append(cell)
+    runs = {
+        task: {variant: _runs_matrix(group) for variant, group in variants.items()}
+        for task, variants in by_task.items()
+    }
+    draws = paired_task_draws(runs)
+    entries = {}
+    for task, variants in by_task.items():
+        for variant, group in variants.items():
+            entries.setdefault(variant, {})[task] = {
+                "mean": float(runs[task][variant].mean()),
+                "ci95": percentile_interval(draws[task][variant]),
+                "paper_protocol_mean": float(np.mean([c["paper_protocol"]["mean"] for c in group])),
+                "seeds": [c["seed"] for c in group],
+                "seed_means": [c["mean"] for c in group],
+                "trials": int(runs[task][variant].shape[1]),
+                "paper": PAPER_TABLE1.get(variant, {}).get(task, None),
+            }
+    averages = {}
+    for variant, tasks in entries.items():
+        for label, group in (("surface", SURFACE_TASKS), ("insertion", INSERTION_TASKS), ("all", SURFACE_TASKS + INSERTION_TASKS)):
+            members = [t for t in group if t in tasks]
+            if len(members) == len(group) and members:
+                stacked = np.mean([draws[t][variant] for t in members], axis=0)
+                averages.setdefault(variant, {})[label] = {
+                    "mean": float(np.mean([tasks[t]["mean"] for t in members])),
+                    "ci95": percentile_interval(stacked),
+                    "tasks": members,
+                }
+    differences = {}
+    if "vtwam" in entries:
+        for baseline in entries:
+            if baseline == "vtwam":
+                continue
+            shared = [t for t in entries["vtwam"] if t in entries[baseline]]
+            if shared:
+                delta = np.mean([draws[t]["vtwam"] - draws[t][baseline] for t in shared], axis=0)
+                differences[f"vtwam-{baseline}"] = {
+                    "tasks": shared,
+                    "mean": float(
+                        np.mean([entries["vtwam"][t]["mean"] - entries[baseline][t]["mean"] for t in shared])
+                    ),
+                    "ci95": percentile_interval(delta),
+                    "probability_positive": float(np.mean(delta > 0)),
+                }
+    summary = {"entries": entries, "averages": averages, "differences": differences, "cells": cells}
+    results.mkdir(parents=True, exist_ok=True)
+    _atomic_write(results / "table1.json", lambda temporary: temporary.write_text(json.dumps(summary, indent=2)))
+    _atomic_write(results / "table1.md", lambda temporary: temporary.write_text(table1_markdown(summary)))
+    plot_table1(summary, results / "table1.png")
+    return summary
+
+
+def _runs_matrix(group: list[dict]) -> np.ndarray:
+    """Scores (training runs, trials) of one (task, variant): runs with fewer trials are cut to the fewest."""
+    trials = min(len(c["scores"]) for c in group)
+    return np.array([c["scores"][:trials] for c in sorted(group, key=lambda c: c["seed"])], dtype=float)
+
+
+def _format(entry: dict | None) -> str:
+    if entry is None:
+        return "–"
+    low, high = entry["ci95"]
+    return f"{100 * entry['mean']:.0f} [{100 * low:.0f}, {100 * high:.0f}]"
+
+
+def table1_markdown(summary: dict) -> str:
+    entries, averages = summary["entries"], summary["averages"]
+    columns = ["Method", "Wipe Board", "Wipe Vase", "Peel Cucumber", "Avg.", "Insert Plug", "Swipe Card"]
+    columns += ["Insert Tube", "Avg.", "Avg."]
+    header = "| " + " | ".join(columns) + " |\n|" + "---|" * len(columns) + "\n"
+    lines = [
+        "# Table I in simulation",
+        "",
+        "Mean score (%) over the test trials with its 95 % paired-bootstrap interval (trials resampled; "
+        "cells with two training seeds average both). `finetune/reproduce.py table1` wrote this file; "
+        "`table1.json` holds every trial.",
+        "",
+        header.rstrip("\n"),
+    ]
+    for variant in TABLE1_VARIANTS:
+        if variant not in entries:
+            continue
+        tasks, means = entries[variant], averages.get(variant, {})
+        row = [METHOD_NAMES[variant]]
+        row += [_format(tasks.get(t)) for t in SURFACE_TASKS] + [_format(means.get("surface"))]
+        row += [_format(tasks.get(t)) for t in INSERTION_TASKS] + [_format(means.get("insertion"))]
+        row += [_format(means.get("all")) if len(tasks) == 6 else "–"]
+        lines.append("| " + " | ".join(row) + " |")
+    lines += ["", "The paper's Table I (20 real trials per cell), for comparison:", "", header.rstrip("\n")]
+    for variant in TABLE1_VARIANTS:
+        paper = PAPER_TABLE1[variant]
+        surface = [paper[t] for t in SURFACE_TASKS]
+        insertion = [paper[t] for t in INSERTION_TASKS]
+        row = [METHOD_NAMES[variant]] + [str(v) for v in surface] + [f"{np.mean(surface):.2f}"]
+        row += [str(v) for v in insertion] + [f"{np.mean(insertion):.2f}", f"{np.mean(surface + insertion):.2f}"]
+        lines.append("| " + " | ".join(row) + " |")
+    lines += ["", "Paper protocol here (the first 20 of the test trials, mean score %):", "", header.rstrip("\n")]
+    for variant in TABLE1_VARIANTS:
+        if variant not in entries:
+            continue
+        tasks = entries[variant]
+        cell = [
+            f"{100 * tasks[t]['paper_protocol_mean']:.0f}" if t in tasks else "–"
+            for t in SURFACE_TASKS + INSERTION_TASKS
+        ]
+        lines.append("| " + " | ".join([METHOD_NAMES[variant]] + cell[:3] + [""] + cell[3:] + ["", ""]) + " |")
+    if summary["differences"]:
+        lines += ["", "VT-WAM minus each baseline, mean over the tasks both have (paired bootstrap):", ""]
+        for name, diff in summary["differences"].items():
+            low, high = diff["ci95"]
+            lines.append(
+                f"- {name}: {100 * diff['mean']:+.1f} points [{100 * low:+.1f}, {100 * high:+.1f}] over "
+                f"{len(diff['tasks'])} tasks; P(difference > 0) = {diff['probability_positive']:.3f}"
+            )
+    lines += [
+        "",
+        "Cells:",
+        "",
+        "| cell | trials | mean | 95 % interval | first 20 | final loss_a | train (min) | eval (min) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for cell in sorted(summary["cells"], key=lambda c: (c["task"], c["variant"], c["seed"])):
+        low, high = cell["ci95"]
+        lines.append(
+            f"| {cell['task']}-{cell['variant']}-s{cell['seed']} | {cell['trials']} | {cell['mean']:.3f} | "
+            f"[{low:.3f}, {high:.3f}] | {cell['paper_protocol']['mean']:.3f} | {cell['final_loss_a']:.4f} | "
+            f"{cell['train_wall_s'] / 60:.1f} | {cell['eval_wall_s'] / 60:.1f} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def plot_table1(summary: dict, path: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks = list(SURFACE_TASKS + INSERTION_TASKS)
+    figure, axis = plt.subplots(figsize=(10, 4))
+    width = 0.27
+    colours = {"vtwam": "#2f6fdf", "fastwam": "#f0a030", "dp_tactile": "#8a8a8a"}
+    for offset, variant in enumerate(TABLE1_VARIANTS):
+        entries = summary["entries"].get(variant, {})
+        positions = [i + (offset - 1) * width for i in range(len(tasks))]
+        means = [100 * entries[t]["mean"] if t in entries else np.nan for t in tasks]
+        errors = [
+            [100 * (entries[t]["mean"] - entries[t]["ci95"][0]) if t in entries else 0 for t in tasks],
+            [100 * (entries[t]["ci95"][1] - entries[t]["mean"]) if t in entries else 0 for t in tasks],
+        ]
+        axis.bar(
+            positions,
+            means,
+            width,
+            yerr=errors,
+            capsize=3,
+            color=colours[variant],
+            label=f"{METHOD_NAMES[variant]} (sim)",
+        )
+        axis.scatter(
+            positions,
+            [PAPER_TABLE1[variant][t] for t in tasks],
+            marker="_",
+            s=200,
+            color="black",
+            zorder=3,
+            label="paper (real)" if offset == 0 else None,
+        )
+    axis.set_xticks(range(len(tasks)), tasks)
+    axis.set_ylabel("mean score / success (%)")
+    axis.set_ylim(0, 105)
+    axis.set_title(
+        "Table I in simulation: bars 100 test trials with 95 % interval, black ticks the paper's 20 real trials"
+    )
+    axis.legend(loc="upper right", fontsize=8)
+    return save_figure(figure, path)
+
+
+# ----------------------------------------------------------------------------------- command line
+
+
+def _override(text: str) -> tuple[str, object]:
+    try:
+        return parse_config_override(text)
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(f"--model: {error}") from error
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("table", choices=["table1"], help="which of the paper's tables")
+    parser.add_argument("--tasks", nargs="+", default=list(SURFACE_TASKS + INSERTION_TASKS))
+    parser.add_argument("--variants", nargs="+", default=list(TABLE1_VARIANTS), choices=list(VARIANTS))
+    parser.add_argument(
+        "--seeds",
+        nargs="+",
+        type=int,
+        default=None,
+        help="training seeds of every cell (default: 0, and also 1 on WipeVase and InsertPlug)",
+    )
+    parser.add_argument("--trials", type=int, default=100, help="test trials per cell (default 100)")
+    parser.add_argument("--steps", type=int, default=TrainConfig.steps, help="optimiser steps per cell")
+    parser.add_argument("--preset", default="tiny", choices=list(PRESETS))
+    parser.add_argument(
+        "--model", type=_override, action="append", default=None, metavar="KEY=VALUE", help="as in bc.py"
+    )
+    parser.add_argument(
+        "--tokenizer-steps", type=int, default=TrainConfig.tactile_vae_steps, help="steps of each tokenizer VAE"
+    )
+    parser.add_argument("--data-root", default="data", help="datasets live in <data-root>/<task>")
+    parser.add_argument("--runs", default="runs/paper", help="run folders (weights) go under here")
+    parser.add_argument("--results", default="results/paper", help="tables and cell JSONs go under here")
+    parser.add_argument("--summarise", action="store_true", help="only rebuild the table from finished cells")
+    parser.add_argument("--no-progress", action="store_true")
+    args = parser.parse_args(argv)
+    for task in args.tasks:
+        try:
+            vtwam_gym.task_id(task)
+        except ValueError as error:
+            parser.error(str(error))
+    if args.trials < PAPER_TRIALS:
+        parser.error(f"--trials must be at least {PAPER_TRIALS} (the paper's protocol is the first 20)")
+    return args
+
+
+def main(argv: list[str] | None = None) -> dict:
+    args = parse_args(argv)
+    results = Path(args.results)
+    cells_dir = results / "table1" / "cells"
+    cells_dir.mkdir(parents=True, exist_ok=True)
+    plan = table1_cells(args.tasks, args.variants, args.seeds)
+    if not args.summarise:
+        for index, cell in enumerate(plan):
+            path = cells_dir / f"{cell.name}.json"
+            existing = read_cell(path)
+            if existing is not None and existing["settings"] == cell_settings(
+                cell_train_config(cell, args), args.trials
+            ):
+                print(f"[{cell.name}] done ({existing['mean']:.3f}), skipped", flush=True)
+                continue
+            started = time.perf_counter()
+            record = run_cell(cell, args, path)
+            print(
+                f"[{cell.name}] {index + 1}/{len(plan)}: mean {record['mean']:.3f} {record['ci95']} "
+                f"in {(time.perf_counter() - started) / 60:.1f} min",
+                flush=True,
+            )
+            summarise_table1(_finished_cells(cells_dir, args), results)
+    summary = summarise_table1(_finished_cells(cells_dir, args), results)
+    print(table1_markdown(summary))
+    return summary
+
+
+def _finished_cells(cells_dir: Path, args: argparse.Namespace) -> list[dict]:
+    """Every finished cell run with this command's settings (any task, variant and seed): a sweep over a
+    part of the table rebuilds the whole table, and cells of other settings (a smoke run) are left out."""
+    cells = []
+    for path in sorted(cells_dir.glob("*.json")):
+        cell = read_cell(path)
+        if cell is None or cell["task"] not in PAPER_TABLE1["vtwam"] or cell["variant"] not in VARIANTS:
+            continue
+        expected = cell_settings(
+            cell_train_config(Cell(cell["task"], cell["variant"], cell["seed"]), args), args.trials
+        )
+        if cell["settings"] == expected:
+            cells.append(cell)
+    return cells
+
+
+if __name__ == "__main__":
+    torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", torch.get_num_threads())))
+    main()
