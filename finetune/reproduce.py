@@ -248,7 +248,8 @@ def summarise_table1(cells: list[dict], results: Path) -> dict:
             }
     averages = {}
     for variant, tasks in entries.items():
-        for label, group in (("surface", SURFACE_TASKS), ("insertion", INSERTION_TASKS), ("all", SURFACE_TASKS + INSERTION_TASKS)):
+        groups = (("surface", SURFACE_TASKS), ("insertion", INSERTION_TASKS), ("all", SURFACE_TASKS + INSERTION_TASKS))
+        for label, group in groups:
             members = [t for t in group if t in tasks]
             if len(members) == len(group) and members:
                 stacked = np.mean([draws[t][variant] for t in members], axis=0)
