@@ -30,6 +30,7 @@ import dataclasses
 import hashlib
 import json
 import os
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -43,7 +44,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import vtwam_gym  # noqa: E402
 from vtwam_policy.config import PRESETS, VARIANTS, parse_config_override  # noqa: E402
-from vtwam_policy.data import ensure_demonstrations  # noqa: E402
+from vtwam_policy.data import LockedError, ensure_demonstrations, process_lock  # noqa: E402
 from vtwam_policy.evaluation import EVAL_SEED_BASE, evaluate_policy, write_eval  # noqa: E402
 from vtwam_policy.model import VTWAM, _atomic_write, save_figure  # noqa: E402
 from vtwam_policy.stats import (  # noqa: E402
@@ -65,6 +66,7 @@ from vtwam_policy.train import (  # noqa: E402
 )
 
 PAPER_TRIALS = 20  # the paper's protocol: 20 trials per cell
+LOCK_POLL_S = 30.0  # how often a worker looks again at cells another worker holds
 CELL_FORMAT_VERSION = 1
 #: the paper's Table I success rates (%), per method and task
 PAPER_TABLE1 = {
@@ -442,6 +444,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--runs", default="runs/paper", help="run folders (weights) go under here")
     parser.add_argument("--results", default="results/paper", help="tables and cell JSONs go under here")
     parser.add_argument("--summarise", action="store_true", help="only rebuild the table from finished cells")
+    parser.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        help="cells trained side by side, each with cores/workers threads (2 on 2 cores: ~1.4x the cells per hour)",
+    )
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
     for task in args.tasks:
@@ -449,19 +457,20 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
             vtwam_gym.task_id(task)
         except ValueError as error:
             parser.error(str(error))
+    if args.workers < 1:
+        parser.error(f"--workers must be positive, got {args.workers}")
     if args.trials < PAPER_TRIALS:
         parser.error(f"--trials must be at least {PAPER_TRIALS} (the paper's protocol is the first 20)")
     return args
 
 
-def main(argv: list[str] | None = None) -> dict:
-    args = parse_args(argv)
-    results = Path(args.results)
-    cells_dir = results / "table1" / "cells"
-    cells_dir.mkdir(parents=True, exist_ok=True)
-    plan = table1_cells(args.tasks, args.variants, args.seeds)
-    if not args.summarise:
-        for index, cell in enumerate(plan):
+def run_plan(plan: list[Cell], args: argparse.Namespace, cells_dir: Path, results: Path) -> None:
+    """Run every unfinished cell of ``plan``, in order. A cell another worker holds (its lock file under
+    ``--runs``) is passed over and looked at again once the others are done, until every cell is finished."""
+    waiting = list(plan)
+    while waiting:
+        passed_over = []
+        for cell in waiting:
             path = cells_dir / f"{cell.name}.json"
             existing = read_cell(path)
             if existing is not None and existing["settings"] == cell_settings(
@@ -469,17 +478,68 @@ def main(argv: list[str] | None = None) -> dict:
             ):
                 print(f"[{cell.name}] done ({existing['mean']:.3f}), skipped", flush=True)
                 continue
+            lock = Path(args.runs) / "table1" / f"{cell.name}.lock"
+            lock.parent.mkdir(parents=True, exist_ok=True)
             started = time.perf_counter()
-            record = run_cell(cell, args, path)
+            try:
+                with process_lock(lock, f"cell {cell.name}"):
+                    record = run_cell(cell, args, path)
+            except LockedError as error:
+                print(f"[{cell.name}] {error}; later", flush=True)
+                passed_over.append(cell)
+                continue
             print(
-                f"[{cell.name}] {index + 1}/{len(plan)}: mean {record['mean']:.3f} {record['ci95']} "
+                f"[{cell.name}] {plan.index(cell) + 1}/{len(plan)}: mean {record['mean']:.3f} {record['ci95']} "
                 f"in {(time.perf_counter() - started) / 60:.1f} min",
                 flush=True,
             )
             summarise_table1(_finished_cells(cells_dir, args), results)
+        if passed_over:
+            time.sleep(LOCK_POLL_S)
+        waiting = passed_over
+
+
+def run_workers(argv: list[str], workers: int) -> None:
+    """Run the same sweep in ``workers`` processes, each with an equal share of the cores' threads; the
+    per-cell locks make them take different cells."""
+    threads = max(1, (os.cpu_count() or 1) // workers)
+    command = [sys.executable, os.path.abspath(__file__), *argv, "--workers", "1"]
+    environment = os.environ | {"OMP_NUM_THREADS": str(threads)}
+    processes = []
+    for index in range(workers):
+        processes.append(subprocess.Popen(command, env=environment))
+        time.sleep(5 if index + 1 < workers else 0)  # the first takes the first cell's lock
+    failures = [process.wait() for process in processes]
+    if any(failures):
+        raise SystemExit(f"reproduce.py: a worker failed (exit codes {failures})")
+
+
+def main(argv: list[str] | None = None) -> dict:
+    argv = sys.argv[1:] if argv is None else argv
+    args = parse_args(argv)
+    results = Path(args.results)
+    cells_dir = results / "table1" / "cells"
+    cells_dir.mkdir(parents=True, exist_ok=True)
+    if not args.summarise:
+        if args.workers > 1:
+            run_workers(_without_workers(argv), args.workers)
+        else:
+            run_plan(table1_cells(args.tasks, args.variants, args.seeds), args, cells_dir, results)
     summary = summarise_table1(_finished_cells(cells_dir, args), results)
     print(table1_markdown(summary))
     return summary
+
+
+def _without_workers(argv: list[str]) -> list[str]:
+    out, skip = [], False
+    for item in argv:
+        if skip:
+            skip = False
+        elif item == "--workers":
+            skip = True
+        elif not item.startswith("--workers="):
+            out.append(item)
+    return out
 
 
 def _finished_cells(cells_dir: Path, args: argparse.Namespace) -> list[dict]:

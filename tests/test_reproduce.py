@@ -8,7 +8,9 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import subprocess
 import sys
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -164,10 +166,18 @@ def test_sweep_skips_finished_cells_and_re_evaluates_without_retraining(reproduc
         ]
 
     argv = command(steps=3)
+    # Another worker (a live process) holds the first cell: it is passed over, and taken once its owner is gone.
+    monkeypatch.setattr(reproduce, "LOCK_POLL_S", 0.2)
+    other_worker = subprocess.Popen(["sleep", "4"])
+    lock = tmp_path / "runs" / "table1" / "WipeVase-vtwam-s0.lock"
+    lock.parent.mkdir(parents=True)
+    lock.write_text(str(other_worker.pid))
+    threading.Timer(4.5, other_worker.wait).start()  # reap it, so that its pid is gone
     summary = reproduce.main(argv)
+    assert not lock.exists()
     assert [(name.rsplit("-", 1)[0], resume) for name, resume in trainings] == [
-        ("WipeVase-vtwam-s0", False),
         ("WipeVase-dp_tactile-s0", False),
+        ("WipeVase-vtwam-s0", False),
     ]
     assert set(summary["entries"]) == {"vtwam", "dp_tactile"}
     cells = tmp_path / "results" / "table1" / "cells"

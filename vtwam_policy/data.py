@@ -398,13 +398,16 @@ class _InProcessExecutor:
 LOCK_FILE = ".collect.lock"
 
 
-@contextlib.contextmanager
-def _collection_lock(out: Path):
-    """Hold ``out/.collect.lock`` (this process's id) for the duration of a collection.
+class LockedError(RuntimeError):
+    """Another live process holds the lock file (:func:`process_lock`)."""
 
-    A second collection into the same folder would delete the first one's half-written episodes; it is
-    refused.  A lock left by a process that no longer runs (killed) is taken over."""
-    path = out / LOCK_FILE
+
+@contextlib.contextmanager
+def process_lock(path: str | os.PathLike, what: str):
+    """Hold the lock file ``path`` (holding this process's id) while the block runs: a second process asking
+    for it meanwhile gets a :class:`LockedError` naming ``what`` and the owner. A lock left by a process that
+    no longer runs (killed) is taken over."""
+    path = Path(path)
     for _ in range(2):
         try:
             descriptor = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
@@ -414,18 +417,24 @@ def _collection_lock(out: Path):
             except (OSError, ValueError):
                 owner = 0
             if owner and _process_alive(owner):
-                raise RuntimeError(f"{out} is being collected by process {owner} (lock file {path})") from None
+                raise LockedError(f"{what} is being worked on by process {owner} (lock file {path})") from None
             path.unlink(missing_ok=True)  # stale: its owner is gone
             continue
         with os.fdopen(descriptor, "w") as handle:
             handle.write(str(os.getpid()))
         break
     else:
-        raise RuntimeError(f"could not take the collection lock {path}")
+        raise LockedError(f"could not take the lock {path}")
     try:
         yield
     finally:
         path.unlink(missing_ok=True)
+
+
+def _collection_lock(out: Path):
+    """``out/.collect.lock``: a second collection into the same folder would delete the first one's
+    half-written episodes; it is refused."""
+    return process_lock(out / LOCK_FILE, f"the collection in {out}")
 
 
 def _process_alive(pid: int) -> bool:
