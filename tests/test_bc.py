@@ -243,6 +243,10 @@ def test_chunk_executor_and_evaluation(dataset, tmp_path):
     assert result["per_trial"][0]["steps"] == 12 and result["per_trial"][0]["replans"] == 2
     with Image.open(video) as gif:
         assert gif.n_frames == 1 + 12 // 2 and gif.size[0] > 320  # the scene plus the tactile panels
+    assert "closest_lateral_error" not in result["per_trial"][0]  # a wiping task has no insertion measures
+    # An insertion trial keeps how close it came: the smallest lateral error it reached, and the deepest tip.
+    plug = evaluate_policy(model, "InsertPlug", trials=1, max_episode_steps=6, progress=False)["per_trial"][0]
+    assert 0.0 <= plug["closest_lateral_error"] < 0.1 and plug["deepest_insertion"] < 0.0  # still above the face
     path = write_eval(tmp_path / "eval.json", result)
     assert read_eval(path)["mean_score"] == result["mean_score"]
     with pytest.raises(ValueError, match="lacks"):

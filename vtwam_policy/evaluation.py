@@ -35,6 +35,14 @@ EVAL_SEED_BASE = 100_000
 VALIDATION_SEED_BASE = 200_000  # model selection (residual RL) uses these, never the reported test seeds
 EVAL_FILE = "eval.json"
 EVAL_KEYS = ("task", "variant", "mode", "trials", "seeds", "scores", "mean_score", "disturbance", "checkpoint")
+#: task measures whose best value over a trial its record keeps (how close a failed trial came):
+#: info key -> (record key, min or max)
+TRIAL_EXTREMES = {
+    "lateral_error": ("closest_lateral_error", min),  # insertion: pin / tube axis from the hole axis [m]
+    "insertion_depth": ("deepest_insertion", max),  # insertion: tip below the socket face [m]
+    "swipe_progress": ("best_swipe_progress", max),  # SwipeCard: fraction of the slot read
+    "depth_mm": ("deepest_peel_mm", max),  # PeelCucumber: blade depth [mm]
+}
 VIDEO_FRAME_STRIDE = 2  # render every 2nd control step: a 15 fps GIF of a 30 Hz episode
 
 
@@ -58,9 +66,11 @@ def run_trial(env, executor: ChunkExecutor, seed: int, record_video: bool = Fals
     executor.reset(seed)
     frames = [env.render()] if record_video else []
     steps, terminated, truncated = 0, False, False
+    extremes: dict[str, float] = {}
     while not (terminated or truncated):
         observation, _, terminated, truncated, info = env.step(executor(observation))
         steps += 1
+        _track_extremes(extremes, info)
         if record_video and steps % VIDEO_FRAME_STRIDE == 0:
             frames.append(env.render())
     record = {
@@ -71,8 +81,18 @@ def run_trial(env, executor: ChunkExecutor, seed: int, record_video: bool = Fals
         "replans": executor.replans,
         "tool_dropped": bool(info.get("tool_dropped", False)),
         "physics_unstable": bool(info.get("physics_unstable", False)),
+        **extremes,
     }
     return record, frames
+
+
+def _track_extremes(extremes: dict[str, float], info: dict) -> None:
+    """Fold one step's task measures into the trial's best values (:data:`TRIAL_EXTREMES`)."""
+    for key, (name, better) in TRIAL_EXTREMES.items():
+        value = info.get(key)
+        if value is not None:
+            value = float(value)
+            extremes[name] = value if name not in extremes else better(extremes[name], value)
 
 
 def evaluate_policy(
