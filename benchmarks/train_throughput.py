@@ -13,7 +13,8 @@ Each step is cut into sample / encode / forward / backward / optimiser (clip + A
 The report also gives the projected minutes of the default job's 3000 steps at the measured rate.
 
     MUJOCO_GL=egl .venv/bin/python benchmarks/train_throughput.py [--data data/WipeVase] [--variant vtwam]
-        [--steps 40] [--rounds 3] [--batch-size 16] [--out benchmarks/results/train_throughput.json]
+        [--steps 40] [--rounds 3] [--batch-size 16] [--threads N] [--model KEY=VALUE ...]
+        [--out benchmarks/results/train_throughput.json]
 
 ``--data`` is collected (100 demonstrations, ~1 min) if absent.
 """
@@ -25,7 +26,6 @@ import os
 import statistics
 import sys
 import time
-from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -37,7 +37,8 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from _report import emit_report, report_header  # noqa: E402
 
 from vtwam_policy import VTWAM, VTWAMConfig  # noqa: E402
-from vtwam_policy.data import DemoDataset, collect_demonstrations  # noqa: E402
+from vtwam_policy.config import parse_config_override  # noqa: E402
+from vtwam_policy.data import DemoDataset, ensure_demonstrations  # noqa: E402
 from vtwam_policy.latents import FrameLatents, encode_dataset_frames  # noqa: E402
 from vtwam_policy.train import TrainConfig, make_optimizer  # noqa: E402
 
@@ -104,15 +105,19 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--batch-size", type=int, default=TrainConfig.batch_size)
     parser.add_argument("--threads", type=int, default=torch.get_num_threads())
+    parser.add_argument(
+        "--model", action="append", default=[], metavar="KEY=VALUE", help="model config override, as in bc.py"
+    )
     parser.add_argument("--out", default=None)
     args = parser.parse_args(argv)
+    overrides = dict(parse_config_override(text) for text in args.model)
     torch.set_num_threads(args.threads)
-    if not (Path(args.data) / "metadata.json").is_file():
-        collect_demonstrations("WipeVase", 100, args.data, workers=min(2, os.cpu_count() or 1))
+    ensure_demonstrations("WipeVase", args.data, progress=False)  # 100 demonstrations if the folder has none
     report = report_header("train_throughput") | {"variant": args.variant, "batch_size": args.batch_size}
-    dataset = DemoDataset(args.data, VTWAMConfig.tiny(args.variant))
+    report["model_overrides"] = overrides
+    dataset = DemoDataset(args.data, VTWAMConfig.tiny(args.variant, **overrides))
     torch.manual_seed(0)
-    model = VTWAM(VTWAMConfig.tiny(args.variant, default_instruction=dataset.metadata["instruction"]))
+    model = VTWAM(VTWAMConfig.tiny(args.variant, default_instruction=dataset.metadata["instruction"], **overrides))
     model.set_normalization(dataset.stats)
     started = time.perf_counter()
     latents = encode_dataset_frames(model, dataset)

@@ -138,3 +138,22 @@ def test_island_cost_compares_both_settings_from_the_same_states():
     assert math.isclose(result["off_over_on"],
                         result["physics_ms_median_islands_off"] / result["physics_ms_median_islands_on"])
     assert result["end_states_bitwise_identical"] is True
+
+
+def test_train_throughput_times_both_ways_of_the_step_and_every_phase(tmp_path):
+    from vtwam_policy.data import collect_demonstrations
+
+    data = tmp_path / "WipeVase"
+    collect_demonstrations("WipeVase", 1, data, disturbed_fraction=0.0, workers=1)
+    benchmark = _load_benchmark("train_throughput")
+    report = benchmark.main(
+        ["--data", str(data), "--steps", "2", "--rounds", "1", "--batch-size", "2", "--model", "visual_patch=4"]
+    )
+    assert report["model_overrides"] == {"visual_patch": 4}
+    assert report["latent_table"]["frames"] == int(report["latent_table"]["frames"]) > 10
+    for way in ("frames", "latents"):
+        timings = report["ways"][way]
+        assert timings["steps"] == 2 and set(timings["median_ms"]) == set(benchmark.PHASES)
+        assert timings["median_ms"]["forward"] > 0 and timings["windows_per_s"] > 0
+    assert report["ways"]["frames"]["median_ms"]["encode"] > 0 == report["ways"]["latents"]["median_ms"]["encode"]
+    assert report["speedup_latents_vs_frames"] > 0
