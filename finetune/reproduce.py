@@ -44,7 +44,13 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import vtwam_gym  # noqa: E402
 from vtwam_policy.config import PRESETS, VARIANTS, parse_config_override  # noqa: E402
-from vtwam_policy.data import LockedError, ensure_demonstrations, process_lock  # noqa: E402
+from vtwam_policy.data import (  # noqa: E402
+    DEFAULT_DEMONSTRATIONS,
+    METADATA_FILE,
+    LockedError,
+    ensure_demonstrations,
+    process_lock,
+)
 from vtwam_policy.evaluation import EVAL_SEED_BASE, evaluate_policy, write_eval  # noqa: E402
 from vtwam_policy.model import VTWAM, _atomic_write, save_figure  # noqa: E402
 from vtwam_policy.stats import (  # noqa: E402
@@ -66,6 +72,7 @@ from vtwam_policy.train import (  # noqa: E402
 )
 
 PAPER_TRIALS = 20  # the paper's protocol: 20 trials per cell
+DEMONSTRATIONS = DEFAULT_DEMONSTRATIONS  # per task, the paper's protocol (the tests use fewer)
 LOCK_POLL_S = 30.0  # how often a worker looks again at cells another worker holds
 CELL_FORMAT_VERSION = 1
 #: the paper's Table I success rates (%), per method and task
@@ -175,7 +182,13 @@ def run_cell(cell: Cell, args: argparse.Namespace, cell_path: Path) -> dict:
     """Collect (if needed), train (or resume), evaluate one cell; write and return its JSON."""
     config = cell_train_config(cell, args)
     run_dir = cell_run_dir(cell, config, args)
-    ensure_demonstrations(cell.task, config.data, progress=config.progress)
+    ensure_demonstrations(cell.task, config.data, DEMONSTRATIONS, progress=config.progress)
+    held = json.loads((Path(config.data) / METADATA_FILE).read_text())["num_episodes"]
+    if held != DEMONSTRATIONS:  # the protocol: exactly the paper's 100 demonstrations per task
+        raise SystemExit(
+            f"{config.data} holds {held} demonstrations, Table I trains on {DEMONSTRATIONS}: "
+            "point --data-root at a folder with (or without) them"
+        )
     done = trained_steps(run_dir)
     if done is None or done < config.steps:
         print(f"[{cell.name}] training from step {done or 0} to {config.steps} in {run_dir}", flush=True)
@@ -212,7 +225,7 @@ def cell_record(cell: Cell, config: TrainConfig, run_dir: Path, result: dict, tr
         "paper_protocol": {"trials": len(paper), "mean": float(np.mean(paper))},
         "final_loss_a": float(np.mean([row["loss_a"] for row in tail])),
         "tokenizer_wall_s": tokenizers.get("wall_s"),
-        # training compute summed over every resumed attempt (each step's wall time is logged)
+        # the logged steps' wall time (after resumes, steps redone past a checkpoint count once)
         "train_wall_s": float(sum(row["step_s"] for row in rows)),
         "eval_wall_s": result["wall_s"],
         "mode": result["mode"],
@@ -274,7 +287,7 @@ def summarise_table1(cells: list[dict], results: Path) -> dict:
                         np.mean([entries["vtwam"][t]["mean"] - entries[baseline][t]["mean"] for t in shared])
                     ),
                     "ci95": percentile_interval(delta),
-                    "probability_positive": float(np.mean(delta > 0)),
+                    "share_of_draws_above_zero": float(np.mean(delta > 0)),
                 }
     summary = {"entries": entries, "averages": averages, "differences": differences, "cells": cells}
     results.mkdir(parents=True, exist_ok=True)
@@ -344,7 +357,7 @@ def table1_markdown(summary: dict) -> str:
             low, high = diff["ci95"]
             lines.append(
                 f"- {name}: {100 * diff['mean']:+.1f} points [{100 * low:+.1f}, {100 * high:+.1f}] over "
-                f"{len(diff['tasks'])} tasks; P(difference > 0) = {diff['probability_positive']:.3f}"
+                f"{len(diff['tasks'])} tasks; share of bootstrap draws above 0: {diff['share_of_draws_above_zero']:.3f}"
             )
     lines += [
         "",
@@ -472,17 +485,16 @@ def run_plan(plan: list[Cell], args: argparse.Namespace, cells_dir: Path, result
         passed_over = []
         for cell in waiting:
             path = cells_dir / f"{cell.name}.json"
-            existing = read_cell(path)
-            if existing is not None and existing["settings"] == cell_settings(
-                cell_train_config(cell, args), args.trials
-            ):
-                print(f"[{cell.name}] done ({existing['mean']:.3f}), skipped", flush=True)
+            if _is_finished(path, cell, args):
+                print(f"[{cell.name}] done ({read_cell(path)['mean']:.3f}), skipped", flush=True)
                 continue
             lock = Path(args.runs) / "table1" / f"{cell.name}.lock"
             lock.parent.mkdir(parents=True, exist_ok=True)
             started = time.perf_counter()
             try:
                 with process_lock(lock, f"cell {cell.name}"):
+                    if _is_finished(path, cell, args):  # another worker finished it meanwhile
+                        continue
                     record = run_cell(cell, args, path)
             except LockedError as error:
                 print(f"[{cell.name}] {error}; later", flush=True)
@@ -497,6 +509,11 @@ def run_plan(plan: list[Cell], args: argparse.Namespace, cells_dir: Path, result
         if passed_over:
             time.sleep(LOCK_POLL_S)
         waiting = passed_over
+
+
+def _is_finished(path: Path, cell: Cell, args: argparse.Namespace) -> bool:
+    existing = read_cell(path)
+    return existing is not None and existing["settings"] == cell_settings(cell_train_config(cell, args), args.trials)
 
 
 def run_workers(argv: list[str], workers: int) -> None:

@@ -392,7 +392,7 @@ def test_interrupted_collection_resumes(dataset_dir, tmp_path):
     shutil.copytree(kept_dir, half_written)
     (half_written / "data" / "wrist_rgb.memmap").unlink()
     before = {p.name: p.stat().st_mtime_ns for p in (kept_dir / "data").iterdir()}
-    # ... and, killed, the lock of a process that no longer runs.
+    # ... and, killed, the lock file of a process that no longer runs (its flock went with it).
     finished = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
     (out / data_module.LOCK_FILE).write_text(finished.stdout.strip())
 
@@ -462,9 +462,9 @@ def _complete_episodes(out: Path) -> list[str]:
 def test_a_second_collection_into_the_same_folder_is_refused(tmp_path):
     out = tmp_path / "busy"
     out.mkdir()
-    (out / data_module.LOCK_FILE).write_text(str(os.getpid()))  # a live collector holds the folder
-    with pytest.raises(RuntimeError, match=f"process {os.getpid()}"):
-        collect_demonstrations(TASK, 1, out, workers=1)
+    with data_module.process_lock(out / data_module.LOCK_FILE, "a collection"):  # a live collector holds it
+        with pytest.raises(RuntimeError, match=f"process {os.getpid()}"):
+            collect_demonstrations(TASK, 1, out, workers=1)
     assert not (out / "episodes").exists() or not any((out / "episodes").iterdir())
 
 

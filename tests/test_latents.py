@@ -66,9 +66,14 @@ def test_cached_tokens_equal_per_window_encoding(dataset, variant):
 def test_a_table_of_another_dataset_is_refused(dataset):
     model = _model("vtwam", dataset)
     latents = encode_dataset_frames(model, dataset)
-    shorter = FrameLatents(latents.visual[:-1], latents.tactile[:-1])
     with pytest.raises(ValueError, match="another dataset"):
-        dataset.windows(torch.tensor([0]), shorter)
+        dataset.windows(torch.tensor([0]), FrameLatents(latents.visual, latents.tactile, "0" * 64))
+    # One episode fewer: another fingerprint (and fewer frames), refused too.
+    first_only = DemoDataset(dataset.path, max_episodes=1)
+    assert first_only.fingerprint() != dataset.fingerprint()
+    with pytest.raises(ValueError, match="another dataset"):
+        first_only.windows(torch.tensor([0]), latents)
+    assert DemoDataset(dataset.path).fingerprint() == dataset.fingerprint()  # the same folder, reopened
 
 
 def test_tokens_of_the_wrong_width_are_refused(dataset):

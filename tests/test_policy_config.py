@@ -95,3 +95,21 @@ def test_a_new_variant_is_one_table_entry(monkeypatch):
     losses = model.loss(make_synthetic_batch(config, 2))
     assert losses["loss_avtag"].requires_grad  # in the total loss, not a detached diagnostic
     assert default_mode("asym_t0_avtag") == "visual_cache"
+
+
+def test_training_presets_and_overrides_reach_the_model_or_are_refused_by_name():
+    paper_backbone = TrainConfig(preset="paper", model_overrides={"visual_tokenizer": "small"})
+    paper_backbone.validate()
+    model = paper_backbone.model_config("wipe the vase")
+    assert model.depth == 30 and model.visual_expert.width == 3072 and model.default_instruction == "wipe the vase"
+    assert TrainConfig(model_overrides={"depth": 5}).model_config().depth == 5
+    refusals = {
+        "unknown model preset 'huge'": TrainConfig(preset="huge"),
+        "unknown VTWAMConfig fields": TrainConfig(model_overrides={"no_such_field": 1}),
+        "visual_patch": TrainConfig(model_overrides={"visual_patch": 3}),  # does not divide the latent side
+        "cannot set \\['variant'\\]": TrainConfig(model_overrides={"variant": "fastwam"}),
+        "Wan2.2 VAE": TrainConfig(preset="paper"),  # needs weights on disk, which train() cannot take yet
+    }
+    for message, config in refusals.items():
+        with pytest.raises(ValueError, match=message):
+            config.validate()

@@ -10,7 +10,7 @@ import importlib.util
 import json
 import subprocess
 import sys
-import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -150,6 +150,7 @@ def test_sweep_skips_finished_cells_and_re_evaluates_without_retraining(reproduc
         trainings.append((Path(run_dir).name, kwargs.get("resume")))  # <cell>-<settings hash>
         return real_train(config, run_dir, **kwargs)
 
+    monkeypatch.setattr(reproduce, "DEMONSTRATIONS", 1)
     monkeypatch.setattr(reproduce, "evaluate_policy", short_evaluation)
     monkeypatch.setattr(reproduce, "train", counted_train)
 
@@ -168,12 +169,16 @@ def test_sweep_skips_finished_cells_and_re_evaluates_without_retraining(reproduc
     argv = command(steps=3)
     # Another worker (a live process) holds the first cell: it is passed over, and taken once its owner is gone.
     monkeypatch.setattr(reproduce, "LOCK_POLL_S", 0.2)
-    other_worker = subprocess.Popen(["sleep", "4"])
     lock = tmp_path / "runs" / "table1" / "WipeVase-vtwam-s0.lock"
     lock.parent.mkdir(parents=True)
-    lock.write_text(str(other_worker.pid))
-    threading.Timer(4.5, other_worker.wait).start()  # reap it, so that its pid is gone
+    hold = "import sys, time\nfrom vtwam_policy.data import process_lock\n"
+    hold += "with process_lock(sys.argv[1], 'cell'):\n    time.sleep(4)"
+    other_worker = subprocess.Popen([sys.executable, "-c", hold, str(lock)])
+    deadline = time.monotonic() + 30
+    while not (lock.exists() and lock.read_text().strip()) and time.monotonic() < deadline:
+        time.sleep(0.05)  # its process id is written once it holds the lock
     summary = reproduce.main(argv)
+    other_worker.wait()
     assert not lock.exists()
     assert [(name.rsplit("-", 1)[0], resume) for name, resume in trainings] == [
         ("WipeVase-dp_tactile-s0", False),

@@ -35,6 +35,8 @@ from __future__ import annotations
 
 import atexit
 import contextlib
+import fcntl
+import hashlib
 import json
 import math
 import multiprocessing
@@ -404,47 +406,41 @@ class LockedError(RuntimeError):
 
 @contextlib.contextmanager
 def process_lock(path: str | os.PathLike, what: str):
-    """Hold the lock file ``path`` (holding this process's id) while the block runs: a second process asking
-    for it meanwhile gets a :class:`LockedError` naming ``what`` and the owner. A lock left by a process that
-    no longer runs (killed) is taken over."""
+    """Hold the lock file ``path`` while the block runs: a second process (or a second call in this one) asking
+    for it meanwhile gets a :class:`LockedError` naming ``what`` and the owner's process id.
+
+    An exclusive ``flock`` on the open file, which the kernel releases when its holder dies, so a killed
+    holder leaves no stale lock, and a file left behind by one is simply taken. After locking, the path must
+    still name the locked file (a holder that was just releasing may have unlinked it); otherwise retry."""
     path = Path(path)
-    for _ in range(2):
+    while True:
+        descriptor = os.open(path, os.O_CREAT | os.O_RDWR, 0o644)
         try:
-            descriptor = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
-        except FileExistsError:
-            try:
-                owner = int(path.read_text() or "0")
-            except (OSError, ValueError):
-                owner = 0
-            if owner and _process_alive(owner):
-                raise LockedError(f"{what} is being worked on by process {owner} (lock file {path})") from None
-            path.unlink(missing_ok=True)  # stale: its owner is gone
-            continue
-        with os.fdopen(descriptor, "w") as handle:
-            handle.write(str(os.getpid()))
-        break
-    else:
-        raise LockedError(f"could not take the lock {path}")
+            fcntl.flock(descriptor, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            owner = os.pread(descriptor, 32, 0).decode(errors="replace").strip() or "unknown"
+            os.close(descriptor)
+            raise LockedError(f"{what} is being worked on by process {owner} (lock file {path})") from None
+        try:
+            current = os.stat(path).st_ino == os.fstat(descriptor).st_ino
+        except FileNotFoundError:
+            current = False
+        if current:
+            break
+        os.close(descriptor)
+    os.ftruncate(descriptor, 0)
+    os.write(descriptor, str(os.getpid()).encode())
     try:
         yield
     finally:
-        path.unlink(missing_ok=True)
+        path.unlink(missing_ok=True)  # before the unlock, so that no one locks a file that is about to go
+        os.close(descriptor)
 
 
 def _collection_lock(out: Path):
     """``out/.collect.lock``: a second collection into the same folder would delete the first one's
     half-written episodes; it is refused."""
     return process_lock(out / LOCK_FILE, f"the collection in {out}")
-
-
-def _process_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
 
 
 def _settings(env_id: str, episodes: int, disturbed_fraction: float, keep_failed: bool, seed: int) -> dict:
@@ -869,6 +865,16 @@ class DemoDataset:
             raise ValueError(f"batch_size must be positive, got {batch_size}")
         return self.windows(torch.randint(self.num_windows, (batch_size,), generator=generator))
 
+    def fingerprint(self) -> str:
+        """SHA-256 over what the stored frames are: the env, every episode's seed, length and data-file
+        checksums (the frames' order included). Two datasets share it only if they hold the same frames."""
+        episodes = [
+            (record["seed"], record["length"], sorted(record.get("files", {}).items()))
+            for record in self.episode_records
+        ]
+        text = json.dumps([self.metadata["env_id"], episodes], sort_keys=True, default=str)
+        return hashlib.sha256(text.encode()).hexdigest()
+
     @property
     def num_frames(self) -> int:
         """Stored frames over all episodes (``T_e + 1`` per episode): the rows of a
@@ -925,10 +931,11 @@ class DemoDataset:
         self, latents: FrameLatents, visual_frames: torch.Tensor, tactile_frames: torch.Tensor
     ) -> dict[str, torch.Tensor]:
         """Tokens of global frame indices (B, K) -> {"visual_tokens", "tactile_tokens"} (B, K·P, D)."""
-        if latents.num_frames != self.num_frames:
+        if latents.dataset != self.fingerprint():
             raise ValueError(
-                f"the latent table holds {latents.num_frames} frames, this dataset {self.num_frames}: "
-                "it was encoded from another dataset"
+                f"the latent table was encoded from another dataset ({latents.num_frames} frames, "
+                f"fingerprint {latents.dataset[:12]}) than {self.path} ({self.num_frames} frames, "
+                f"fingerprint {self.fingerprint()[:12]})"
             )
         tokens = {"visual_tokens": latents.visual[visual_frames].flatten(1, 2)}
         if latents.tactile is not None:

@@ -28,10 +28,13 @@ class FrameLatents:
 
     visual: (F, P_v, D_v) float32, what :meth:`VTWAM.encode_visual` gives for one frame.
     tactile: (F, P_t, D_t) float32 (:meth:`VTWAM.encode_tactile`), or None for a model without touch.
+    dataset: the :meth:`~vtwam_policy.data.DemoDataset.fingerprint` of the dataset it was encoded from
+    (``DemoDataset.windows`` refuses a table of any other).
     """
 
     visual: torch.Tensor
     tactile: torch.Tensor | None
+    dataset: str
 
     @property
     def num_frames(self) -> int:
@@ -68,4 +71,4 @@ def encode_dataset_frames(model, dataset, device: torch.device | str = "cpu") ->
                 tactile.append(_encode_chunks(model.encode_tactile, steps["tactile"], device))
     finally:
         model.train(was_training)
-    return FrameLatents(torch.cat(visual), torch.cat(tactile) if tactile else None)
+    return FrameLatents(torch.cat(visual), torch.cat(tactile) if tactile else None, dataset.fingerprint())

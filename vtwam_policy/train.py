@@ -101,7 +101,17 @@ class TrainConfig:
         variant_flags(self.variant)
         if not isinstance(self.model_overrides, dict):
             raise ValueError(f"model_overrides must be a dict of VTWAMConfig fields, got {self.model_overrides!r}")
-        self.model_config()  # a ValueError naming an unknown preset or a bad model field
+        reserved = sorted({"variant", "default_instruction"} & set(self.model_overrides))
+        if reserved:
+            raise ValueError(
+                f"model_overrides cannot set {reserved}: the variant is TrainConfig.variant (--variant) and the "
+                "instruction is the dataset's"
+            )
+        if self.model_config().visual_tokenizer != "small":  # also a ValueError naming a bad preset or field
+            raise ValueError(
+                "training with the Wan2.2 VAE is not wired up yet (it needs a local weights path); "
+                "train the paper-sized backbone on the small VAE: --preset paper --model visual_tokenizer=small"
+            )
         positive = ("steps", "batch_size", "checkpoint_every", "keep_checkpoints", "tokenizer_windows")
         for name in positive + (("demos",) if self.demos is not None else ()):
             value = getattr(self, name)
