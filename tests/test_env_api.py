@@ -319,3 +319,47 @@ def test_proprio_follows_its_layout():
     mat = d.site_xmat[tcp].reshape(3, 3)
     np.testing.assert_array_equal(rotation_6d(mat), np.concatenate([mat[:, 0], mat[:, 1]]))  # two columns
     env.close()
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_hold_tool_drops_the_gripper_command_and_keeps_the_tool(task):
+    held = gym.make(task, camera=False, hold_tool=True)
+    plain = gym.make(task, camera=False)
+    assert held.action_space == gym.spaces.Box(-1.0, 1.0, (6,), np.float32)
+    assert plain.action_space.shape == (7,)  # the default stays the paper's
+    held.reset(seed=0)
+    with pytest.raises(ValueError, match="hold_tool"):
+        held.step(np.zeros(7, np.float32))
+    # The held tool is the 7-D space with the gripper closed (+1): the same seed steps bit for bit alike.
+    rng = np.random.default_rng(0)
+    held_obs, _ = held.reset(seed=3)
+    plain_obs, _ = plain.reset(seed=3)
+    for _ in range(15):
+        arm = rng.uniform(-1, 1, 6).astype(np.float32)
+        held_obs, held_reward, *_ = held.step(arm)
+        plain_obs, plain_reward, *_ = plain.step(np.append(arm, np.float32(1.0)))
+        assert held_reward == plain_reward
+        assert all(np.array_equal(held_obs[k], plain_obs[k]) for k in plain_obs)
+    # A uniformly random policy keeps the tool for the whole horizon (in the 7-D space it drops it in ~4 steps).
+    held.action_space.seed(1)
+    held.reset(seed=1)
+    steps = 0
+    while True:
+        _, _, terminated, truncated, info = held.step(held.action_space.sample())
+        steps += 1
+        if terminated or truncated:
+            break
+    assert steps == held.unwrapped.max_episode_steps and not info["tool_dropped"]
+    held.close()
+    plain.close()
+
+
+def test_experts_act_in_the_held_tool_space():
+    env = gym.make("VTWAM/WipeBoard-v0", camera=False, hold_tool=True)
+    expert = vtwam_gym.make_expert(env)
+    obs, _ = env.reset(seed=0)
+    for _ in range(30):
+        action = expert(obs)
+        assert action.shape == (6,) and action.dtype == np.float32
+        obs, *_ = env.step(action)
+    env.close()

@@ -60,6 +60,8 @@ DATA_ARRAYS = ("qpos", "qvel", "ctrl", "xpos", "xmat", "site_xpos", "site_xmat",
                "mocap_pos", "mocap_quat", "qfrc_applied", "xfrc_applied", "warning.number")
 TACTILE_SHAPE = (6, 35, 20)
 ACTION_DIM = 7
+ARM_ACTION_DIM = 6  # the action without its gripper command: the space of ``hold_tool=True``
+HELD_TOOL_GRIPPER = 1.0  # the gripper command of a held tool: closed, force-limited (what the experts send)
 GRIPPER_ACTUATOR = 7  # the fingers' position actuators: 7 and 8, after the arm's seven
 # The home orientation: approach axis pointing down, fingers closing along world y, the wrist camera on the
 # robot side of the gripper looking forward and down.
@@ -125,6 +127,7 @@ class VTWAMEnv(gym.Env):
         sensor_config: XenseConfig | None = None,
         robot_config: RobotConfig | None = None,
         render_size: tuple[int, int] = (320, 320),
+        hold_tool: bool = False,
         **options: Any,
     ) -> None:
         if options:
@@ -134,6 +137,7 @@ class VTWAMEnv(gym.Env):
         self.render_mode = render_mode
         self.camera = bool(camera)
         self.disturbance = bool(disturbance)
+        self.hold_tool = bool(hold_tool)
         self.render_size = tuple(int(x) for x in render_size)
         self.sensor_config = sensor_config or XenseConfig()
 
@@ -171,7 +175,7 @@ class VTWAMEnv(gym.Env):
         if self.camera:
             obs_spaces = {"wrist_rgb": spaces.Box(0, 255, (IMAGE_SIZE, IMAGE_SIZE, 3), np.uint8), **obs_spaces}
         self.observation_space = spaces.Dict(obs_spaces)
-        self.action_space = spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32)
+        self.action_space = spaces.Box(-1.0, 1.0, (ARM_ACTION_DIM if self.hold_tool else ACTION_DIM,), np.float32)
 
         self.plan = DisturbancePlan()
         self.step_count = 0
@@ -332,13 +336,16 @@ class VTWAMEnv(gym.Env):
             raise RuntimeError("step() called after the episode ended with physics_unstable; call reset()")
         ctrl = self.data_arrays.ctrl
         ctrl[:GRIPPER_ACTUATOR] = self.controller.command_action(action, self.data_arrays.site_xpos[self._tcp])
-        ctrl[GRIPPER_ACTUATOR:GRIPPER_ACTUATOR + 2] = self.gripper_target(action[6])
+        gripper = HELD_TOOL_GRIPPER if self.hold_tool else action[6]
+        ctrl[GRIPPER_ACTUATOR:GRIPPER_ACTUATOR + 2] = self.gripper_target(gripper)
 
     def _validate_action(self, action) -> np.ndarray:
-        """The action as float64 (7,), clipped to [-1, 1]; ValueError for a wrong shape or a NaN/inf entry."""
+        """The action as float64 (7,), or (6,) with ``hold_tool``, clipped to [-1, 1]; ValueError for a wrong
+        shape or a NaN/inf entry."""
         arr = np.asarray(action, dtype=np.float64)
-        if arr.shape != (ACTION_DIM,):
-            raise ValueError(f"action must have shape ({ACTION_DIM},), got {arr.shape}")
+        if arr.shape != self.action_space.shape:
+            held = " (hold_tool=True: the arm's 6 commands, no gripper)" if self.hold_tool else ""
+            raise ValueError(f"action must have shape {self.action_space.shape}{held}, got {arr.shape}")
         if not np.isfinite(arr).all():
             raise ValueError(f"action must be finite, got {arr.tolist()}")
         return arr.clip(-1.0, 1.0)

@@ -9,7 +9,7 @@ import mujoco
 import numpy as np
 
 from vtwam_gym.control import _axis_angle_to_mat, _rotation_error
-from vtwam_gym.env import DOWN
+from vtwam_gym.env import DOWN, HELD_TOOL_GRIPPER
 
 
 def shear_load(tactile: np.ndarray, taxel_shear_stiffness: float) -> np.ndarray:
@@ -36,14 +36,21 @@ def orientation_hold(env, target_mat: np.ndarray) -> np.ndarray:
     return np.clip(err / env.controller.limits.max_delta_rot, -1.0, 1.0)
 
 
-def action_toward(env, target_pos: np.ndarray, target_mat: np.ndarray, gripper: float = 1.0) -> np.ndarray:
-    """The action (7,) float32 that moves the *commanded* TCP pose toward a target pose.
+def action_toward(
+    env, target_pos: np.ndarray, target_mat: np.ndarray, gripper: float = HELD_TOOL_GRIPPER
+) -> np.ndarray:
+    """The action (7,) float32 that moves the *commanded* TCP pose toward a target pose; (6,) on an environment
+    made with ``hold_tool=True``, which holds the gripper closed itself (``gripper`` must then be closed, 1).
 
     Commands are relative to the controller's commanded pose (not the measured one), so an expert that
     lowers its target into a surface builds force in proportion, which is how force regulation acts.
     """
     delta = (np.asarray(target_pos, float) - env.controller.target_pos) / env.controller.limits.max_delta_pos
     rot = orientation_hold(env, target_mat)
+    if getattr(env, "hold_tool", False):
+        if gripper != HELD_TOOL_GRIPPER:
+            raise ValueError(f"a held tool's gripper stays closed ({HELD_TOOL_GRIPPER}); got {gripper}")
+        return np.concatenate([np.clip(delta, -1.0, 1.0), rot]).astype(np.float32)
     return np.concatenate([np.clip(delta, -1.0, 1.0), rot, [gripper]]).astype(np.float32)
 
 

@@ -16,7 +16,6 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-ACTION_DIM = 7
 #: per pad, in this order (left pad first, then right): see :func:`tactile_features`
 TACTILE_FEATURE_NAMES: tuple[str, ...] = tuple(
     f"{pad}_{name}"
@@ -104,7 +103,8 @@ class ResidualActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     Observation: the inner observation plus ``base_action`` (7,) (what the base policy will do now, before the
     residual) and ``tactile_features`` (14,) (:func:`tactile_features` of the current tactile frame).
-    Action: the residual, ``Box(-1, 1, (7,))``.  ``info`` gains ``base_action`` and ``applied_action``.
+    Action: the residual, ``Box(-1, 1, (7,))``; on an env made with ``hold_tool=True`` both are (6,).
+    ``info`` gains ``base_action`` and ``applied_action``.
     The base policy is queried exactly once per step, on the observation its action is applied to.
     """
 
@@ -125,8 +125,10 @@ class ResidualActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if not isinstance(inner, spaces.Dict) or "tactile" not in inner.spaces or "proprio" not in inner.spaces:
             raise ValueError("ResidualActionWrapper needs a Dict observation with 'tactile' and 'proprio'")
         self.base_policy, self.scale, self.privileged = base_policy, float(scale), bool(privileged)
+        # The inner env's action size: 7, or 6 with hold_tool=True (the base policy then acts in that space).
+        self._action_shape = tuple(env.action_space.shape)
         extra = {
-            "base_action": spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32),
+            "base_action": spaces.Box(-1.0, 1.0, self._action_shape, np.float32),
             "tactile_features": spaces.Box(-np.inf, np.inf, (TACTILE_FEATURE_DIM,), np.float32),
         }
         if self.privileged:
@@ -135,7 +137,7 @@ class ResidualActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             dim = _privileged_vector(env).shape[0]
             extra["privileged"] = spaces.Box(-np.inf, np.inf, (dim,), np.float32)
         self.observation_space = spaces.Dict({**inner.spaces, **extra})
-        self.action_space = spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32)
+        self.action_space = spaces.Box(-1.0, 1.0, self._action_shape, np.float32)
         self._seed_rng = np.random.default_rng()
         self._base_action: np.ndarray | None = None
 
@@ -151,8 +153,8 @@ class ResidualActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if self._base_action is None:
             raise RuntimeError("step() called before reset()")
         residual = np.asarray(residual, dtype=np.float64)
-        if residual.shape != (ACTION_DIM,):
-            raise ValueError(f"residual action must have shape ({ACTION_DIM},), got {residual.shape}")
+        if residual.shape != self._action_shape:
+            raise ValueError(f"residual action must have shape {self._action_shape}, got {residual.shape}")
         if not np.all(np.isfinite(residual)):
             raise ValueError(f"residual action must be finite, got {residual.tolist()}")
         base_action = self._base_action
@@ -162,14 +164,14 @@ class ResidualActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         return self._augment(observation), reward, terminated, truncated, info
 
     def apply_residual(self, base_action: np.ndarray, residual: np.ndarray) -> np.ndarray:
-        """``clip(base + scale * clip(residual, -1, 1), -1, 1)`` as float32 (7,)."""
+        """``clip(base + scale * clip(residual, -1, 1), -1, 1)`` as float32, the env's action shape."""
         correction = self.scale * np.clip(residual, -1.0, 1.0)
         return np.clip(np.asarray(base_action, np.float64) + correction, -1.0, 1.0).astype(np.float32)
 
     def _augment(self, observation: dict[str, np.ndarray]) -> dict[str, Any]:
         base_action = np.asarray(self.base_policy(observation), dtype=np.float32)
-        if base_action.shape != (ACTION_DIM,) or not np.all(np.isfinite(base_action)):
-            raise ValueError(f"base_policy must return a finite ({ACTION_DIM},) action, got {base_action!r}")
+        if base_action.shape != self._action_shape or not np.all(np.isfinite(base_action)):
+            raise ValueError(f"base_policy must return a finite {self._action_shape} action, got {base_action!r}")
         self._base_action = np.clip(base_action, -1.0, 1.0)
         augmented = {
             **observation,
