@@ -1,0 +1,88 @@
+"""Contact-force profile of a trained policy beside its task's expert and demonstrations (why a policy fails).
+
+    MUJOCO_GL=egl python finetune/diagnose.py --ckpt RUN --task WipeBoard [--trials 5] [--data data/WipeBoard]
+        [--out RUN/force_profile.json]
+
+Rolls the policy and the expert out on the same validation seeds (200000, ...; never the test seeds) and prints,
+per force band, the share of steps, the mean dz action and how far the commanded TCP leads the measured one along z
+(``vtwam_policy.diagnostics``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import gymnasium as gym  # noqa: E402
+
+import vtwam_gym  # noqa: E402
+from vtwam_policy.data import DemoDataset  # noqa: E402
+from vtwam_policy.diagnostics import dataset_force_profile, force_profile  # noqa: E402
+from vtwam_policy.evaluation import VALIDATION_SEED_BASE, evaluation_seeds  # noqa: E402
+from vtwam_policy.model import VTWAM, _atomic_write  # noqa: E402
+from vtwam_policy.rollout import ChunkExecutor  # noqa: E402
+from vtwam_policy.train import CHECKPOINTS_DIR, resolve_checkpoint  # noqa: E402
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--ckpt", required=True, help="run folder or checkpoint folder")
+    parser.add_argument("--task", required=True)
+    parser.add_argument("--trials", type=int, default=5, help="validation seeds 200000, 200001, ...")
+    parser.add_argument("--data", default=None, help="the demonstrations (default data/<task>; skipped if absent)")
+    parser.add_argument("--out", default=None, help="JSON path (default <run>/force_profile.json)")
+    args = parser.parse_args(argv)
+    try:
+        checkpoint = resolve_checkpoint(args.ckpt)
+        env_id = vtwam_gym.task_id(args.task)
+    except ValueError as error:
+        raise SystemExit(f"error: {error}") from error
+    seeds = evaluation_seeds(args.trials, VALIDATION_SEED_BASE)
+    model = VTWAM.load(checkpoint)
+    env = gym.make(env_id)
+    executor = ChunkExecutor(model, instruction=env.unwrapped.instruction)
+    report = {"task": vtwam_gym.task_name(env_id), "checkpoint": str(checkpoint), "seeds": seeds}
+    report["policy"] = force_profile(env, executor, seeds, reset_policy=executor.reset)
+    report["expert"] = force_profile(env, vtwam_gym.make_expert(env), seeds)
+    data = Path(args.data or f"data/{report['task']}")
+    if data.is_dir():
+        report["demonstrations"] = dataset_force_profile(DemoDataset(data, verify_checksums=False))
+    env.close()
+    run_dir = checkpoint.parent.parent if checkpoint.parent.name == CHECKPOINTS_DIR else checkpoint
+    out = Path(args.out) if args.out else run_dir / "force_profile.json"
+    print_profile(report)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    _atomic_write(out, lambda temporary: temporary.write_text(json.dumps(report, indent=2)))
+    print(f"wrote {out}")
+    return report
+
+
+def print_profile(report: dict) -> None:
+    sources = [name for name in ("policy", "expert", "demonstrations") if name in report]
+    print(f"{report['task']}: share of steps / mean dz action / mean z lead of the command (mm), per force band")
+    print("| force | " + " | ".join(sources) + " |")
+    print("|---|" + "---|" * len(sources))
+    for band in report["policy"]["bins"]:
+        cells = []
+        for name in sources:
+            entry = report[name]["bins"][band]
+            text = f"{entry['share']:.2f}"
+            if "mean_dz_action" in entry:
+                text += f" / {entry['mean_dz_action']:+.3f}"
+            if "mean_z_lead_mm" in entry:
+                text += f" / {entry['mean_z_lead_mm']:+.1f}"
+            cells.append(text)
+        print(f"| {band} | " + " | ".join(cells) + " |")
+    for name in ("policy", "expert"):
+        print(f"{name}: scores {report[name]['scores']}, lengths {report[name]['lengths']}")
+
+
+if __name__ == "__main__":
+    main()

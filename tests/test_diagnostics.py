@@ -1,0 +1,37 @@
+"""Contact-force profiles (vtwam_policy.diagnostics): steps land in the right force bands with their actions, and
+the expert's own rollout and its demonstrations spend their contact in the task's band."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import vtwam_gym
+from vtwam_policy.data import DemoDataset, collect_demonstrations
+from vtwam_policy.diagnostics import FORCE_EDGES, dataset_force_profile, force_profile, summarise_force_steps
+
+
+def test_steps_are_binned_by_force_with_their_mean_action():
+    forces = np.array([0.0, 0.05, 5.0, 5.0, 50.0])
+    dz = np.array([-1.0, -0.5, 0.2, 0.4, -0.9])
+    bins = summarise_force_steps(forces, dz, leads_mm=np.array([0, 0, -1, -3, -20]))
+    assert list(bins) == [f"[{lo:g}, {hi:g}) N" for lo, hi in zip(FORCE_EDGES[:-1], FORCE_EDGES[1:], strict=True)]
+    assert sum(entry["steps"] for entry in bins.values()) == 5
+    assert bins["[0, 0.1) N"]["mean_dz_action"] == pytest.approx(-0.75)
+    assert bins["[2, 9) N"] == {"steps": 2, "share": 0.4, "mean_dz_action": pytest.approx(0.3), "mean_z_lead_mm": -2.0}
+    assert bins["[40, inf) N"]["steps"] == 1 and "mean_dz_action" not in bins["[9, 20) N"]
+    with pytest.raises(ValueError, match="same shape"):
+        summarise_force_steps(forces, dz[:-1])
+
+
+def test_the_expert_and_its_demonstrations_press_inside_the_wiping_band(tmp_path):
+    env = gym.make("VTWAM/WipeBoard-v0", camera=False)
+    profile = force_profile(env, vtwam_gym.make_expert(env), seeds=[0])
+    env.close()
+    assert profile["scores"] == [1.0] and sum(entry["share"] for entry in profile["bins"].values()) == pytest.approx(1)
+    assert profile["bins"]["[2, 9) N"]["share"] > 0.5  # the WipeBoard band is 2-9 N
+    assert profile["bins"]["[40, inf) N"]["steps"] == 0
+    collect_demonstrations("WipeBoard", 1, tmp_path / "demos", disturbed_fraction=0.0, workers=1)
+    demos = dataset_force_profile(DemoDataset(tmp_path / "demos"))
+    assert demos["bins"]["[2, 9) N"]["share"] > 0.5

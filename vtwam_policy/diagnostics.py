@@ -1,0 +1,82 @@
+"""Why a contact policy fails: its contact-force profile beside the expert's and the demonstrations'.
+
+A policy can reach every part of a surface and still score nothing if it presses outside the task's force
+band. :func:`force_profile` rolls a policy out and bins every control step by the tool's normal force
+(``info["contact_force"]``, privileged, N): how many steps fall in each band, the mean commanded vertical
+action there, and how far the controller's commanded TCP leads the measured one along z (the servo
+"spring" that makes the force). Run on the expert, and read from a dataset with
+:func:`dataset_force_profile`, the same bins show whether the policy left the states its demonstrations
+cover.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable
+
+import numpy as np
+
+#: force bin edges [N]: free, light touch, the wiping band of WipeBoard (2-9 N), hard, very hard
+FORCE_EDGES = (0.0, 0.1, 2.0, 9.0, 20.0, 40.0, float("inf"))
+
+
+def _bin_label(low: float, high: float) -> str:
+    return f"[{low:g}, {high:g}) N"
+
+
+def summarise_force_steps(forces: np.ndarray, dz_actions: np.ndarray, leads_mm: np.ndarray | None = None) -> dict:
+    """Per force bin: steps, share of steps, mean dz action (and mean z lead [mm] of the command, if given)."""
+    forces, dz_actions = np.asarray(forces, float), np.asarray(dz_actions, float)
+    if forces.shape != dz_actions.shape:
+        raise ValueError(f"forces {forces.shape} and dz_actions {dz_actions.shape} must have the same shape")
+    bins = {}
+    for low, high in zip(FORCE_EDGES[:-1], FORCE_EDGES[1:], strict=True):
+        inside = (forces >= low) & (forces < high)
+        entry = {"steps": int(inside.sum()), "share": float(inside.mean()) if len(forces) else 0.0}
+        if inside.any():
+            entry["mean_dz_action"] = float(dz_actions[inside].mean())
+            if leads_mm is not None:
+                entry["mean_z_lead_mm"] = float(np.asarray(leads_mm, float)[inside].mean())
+        bins[_bin_label(low, high)] = entry
+    return bins
+
+
+def force_profile(
+    env, policy: Callable[[dict], np.ndarray], seeds: Iterable[int], reset_policy: Callable[[int], None] | None = None
+) -> dict:
+    """Roll ``policy`` (obs -> action) out from each seed on ``env`` (a VTWAM env, wrapped or not) and bin every
+    step by its contact force. ``reset_policy(seed)`` is called after each reset (a chunk executor's reset).
+    Returns the bins (:func:`summarise_force_steps`) plus per-episode scores and lengths."""
+    forces, dz, leads, scores, lengths = [], [], [], [], []
+    for seed in seeds:
+        observation, info = env.reset(seed=int(seed))
+        if reset_policy is not None:
+            reset_policy(int(seed))
+        steps = 0
+        while True:
+            action = policy(observation)
+            observation, _, terminated, truncated, info = env.step(action)
+            steps += 1
+            controller = env.unwrapped.controller
+            forces.append(float(info["contact_force"]))
+            dz.append(float(action[2]))
+            leads.append(1e3 * float(controller.target_pos[2] - observation["proprio"][2]))
+            if terminated or truncated:
+                break
+        scores.append(float(info["score"]))
+        lengths.append(steps)
+    return {
+        "bins": summarise_force_steps(np.array(forces), np.array(dz), np.array(leads)),
+        "scores": scores,
+        "lengths": lengths,
+    }
+
+
+def dataset_force_profile(dataset) -> dict:
+    """The same bins over every stored step of a :class:`~vtwam_policy.data.DemoDataset`: the force after each
+    action (``contact_force`` of the next frame) against that action's dz."""
+    forces, dz = [], []
+    for index in range(dataset.num_episodes):
+        episode = dataset.episode(index)
+        forces.append(episode["contact_force"].numpy()[1:])
+        dz.append(episode["action"].numpy()[:-1, 2])
+    return {"bins": summarise_force_steps(np.concatenate(forces), np.concatenate(dz))}
