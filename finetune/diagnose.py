@@ -5,7 +5,7 @@
 
 Rolls the policy and the expert out on the same validation seeds (200000, ...; never the test seeds) and prints,
 per force band, the share of steps, the mean dz action and how far the commanded TCP leads the measured one along z
-(``vtwam_policy.diagnostics``).
+(``vtwam_policy.diagnostics``), and whether the tactile tokenizer keeps the load the expert regulates on.
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ import gymnasium as gym  # noqa: E402
 
 import vtwam_gym  # noqa: E402
 from vtwam_policy.data import DemoDataset  # noqa: E402
-from vtwam_policy.diagnostics import dataset_force_profile, force_profile  # noqa: E402
+from vtwam_policy.diagnostics import dataset_force_profile, force_profile, tactile_load_fidelity  # noqa: E402
 from vtwam_policy.evaluation import VALIDATION_SEED_BASE, evaluation_seeds  # noqa: E402
 from vtwam_policy.model import VTWAM, _atomic_write  # noqa: E402
 from vtwam_policy.rollout import ChunkExecutor  # noqa: E402
@@ -53,7 +53,10 @@ def main(argv: list[str] | None = None) -> dict:
     report["expert"] = force_profile(env, vtwam_gym.make_expert(env), seeds)
     data = Path(args.data or f"data/{report['task']}")
     if data.is_dir():
-        report["demonstrations"] = dataset_force_profile(DemoDataset(data, verify_checksums=False))
+        dataset = DemoDataset(data, verify_checksums=False)
+        report["demonstrations"] = dataset_force_profile(dataset)
+        if model.tactile_vae is not None:
+            report["tactile_load_fidelity"] = tactile_load_fidelity(model, dataset)
     env.close()
     run_dir = checkpoint.parent.parent if checkpoint.parent.name == CHECKPOINTS_DIR else checkpoint
     out = Path(args.out) if args.out else run_dir / "force_profile.json"
@@ -82,6 +85,14 @@ def print_profile(report: dict) -> None:
         print(f"| {band} | " + " | ".join(cells) + " |")
     for name in ("policy", "expert"):
         print(f"{name}: scores {report[name]['scores']}, lengths {report[name]['lengths']}")
+    if "tactile_load_fidelity" in report:
+        fidelity = report["tactile_load_fidelity"]
+        print(
+            f"tactile tokenizer: the axial load of {fidelity['frames']} demonstration frames correlates "
+            f"{fidelity['correlation_with_force']['original']:.3f} with the contact force, their reconstruction "
+            f"{fidelity['correlation_with_force']['reconstructed']:.3f}; mean abs error per band (N) "
+            f"{ {band: round(error, 3) for band, error in fidelity['reconstruction_abs_error_n'].items()} }"
+        )
 
 
 if __name__ == "__main__":

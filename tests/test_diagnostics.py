@@ -9,7 +9,14 @@ import pytest
 
 import vtwam_gym
 from vtwam_policy.data import DemoDataset, collect_demonstrations
-from vtwam_policy.diagnostics import FORCE_EDGES, dataset_force_profile, force_profile, summarise_force_steps
+from vtwam_policy import VTWAM, VTWAMConfig
+from vtwam_policy.diagnostics import (
+    FORCE_EDGES,
+    dataset_force_profile,
+    force_profile,
+    summarise_force_steps,
+    tactile_load_fidelity,
+)
 
 
 def test_steps_are_binned_by_force_with_their_mean_action():
@@ -33,5 +40,14 @@ def test_the_expert_and_its_demonstrations_press_inside_the_wiping_band(tmp_path
     assert profile["bins"]["[2, 9) N"]["share"] > 0.5  # the WipeBoard band is 2-9 N
     assert profile["bins"]["[40, inf) N"]["steps"] == 0
     collect_demonstrations("WipeBoard", 1, tmp_path / "demos", disturbed_fraction=0.0, workers=1)
-    demos = dataset_force_profile(DemoDataset(tmp_path / "demos"))
+    dataset = DemoDataset(tmp_path / "demos")
+    demos = dataset_force_profile(dataset)
     assert demos["bins"]["[2, 9) N"]["share"] > 0.5
+    # The stored touch carries the eraser's load: the experts' axial load tracks the true contact force.
+    model = VTWAM(VTWAMConfig.tiny())
+    model.set_normalization(dataset.stats)
+    fidelity = tactile_load_fidelity(model, dataset)
+    assert fidelity["frames"] == dataset.num_frames and fidelity["correlation_with_force"]["original"] > 0.95
+    assert -1 <= fidelity["correlation_with_force"]["reconstructed"] <= 1  # (an untrained tokenizer here)
+    with pytest.raises(ValueError, match="no tactile tokenizer"):
+        tactile_load_fidelity(VTWAM(VTWAMConfig.tiny("fastwam")), dataset)

@@ -80,3 +80,43 @@ def dataset_force_profile(dataset) -> dict:
         forces.append(episode["contact_force"].numpy()[1:])
         dz.append(episode["action"].numpy()[:-1, 2])
     return {"bins": summarise_force_steps(np.concatenate(forces), np.concatenate(dz))}
+
+
+def tactile_load_fidelity(model, dataset, episodes: int = 10) -> dict:
+    """Does the frozen tactile tokenizer keep the load a held tool feels? On the first ``episodes`` episodes of
+    ``dataset``, the axial load (``vtwam_gym.experts.axial_load``: the pads' shear along the fingers, what the
+    experts regulate on; tared on each episode's first frame) of the stored tactile frames and of their
+    encode-decode reconstruction by ``model``, against the true contact force. Returns the correlations with
+    the force and the reconstruction's mean absolute error [N] per force bin."""
+    import torch
+
+    from vtwam_gym.experts import axial_load
+    from vtwam_gym.sensors.xense import XenseConfig
+
+    if model.tactile_vae is None:
+        raise ValueError(f"variant {model.config.variant!r} has no tactile tokenizer")
+    stiffness = XenseConfig().taxel_shear_stiffness
+    original, reconstructed, forces = [], [], []
+    for index in range(min(episodes, dataset.num_episodes)):
+        frames = dataset.episode(index)["tactile"]
+        with torch.no_grad():
+            decoded = model.decode_tactile(model.encode_tactile(frames[:, None]), 1)[:, 0].numpy()
+        loads = np.array([axial_load(frame, stiffness) for frame in frames.numpy()])
+        decoded_loads = np.array([axial_load(frame, stiffness) for frame in decoded])
+        original.append(loads - loads[0])
+        reconstructed.append(decoded_loads - decoded_loads[0])
+        forces.append(dataset.episode(index)["contact_force"].numpy())
+    original, reconstructed, forces = map(np.concatenate, (original, reconstructed, forces))
+    errors = {}
+    for low, high in zip(FORCE_EDGES[:-1], FORCE_EDGES[1:], strict=True):
+        inside = (forces >= low) & (forces < high)
+        if inside.any():
+            errors[_bin_label(low, high)] = float(np.abs(original[inside] - reconstructed[inside]).mean())
+    return {
+        "frames": int(len(forces)),
+        "correlation_with_force": {
+            "original": float(np.corrcoef(original, forces)[0, 1]),
+            "reconstructed": float(np.corrcoef(reconstructed, forces)[0, 1]),
+        },
+        "reconstruction_abs_error_n": errors,
+    }
