@@ -29,6 +29,7 @@ import argparse
 import dataclasses
 import hashlib
 import json
+import math
 import os
 import subprocess
 import sys
@@ -131,13 +132,26 @@ def table1_cells(tasks: list[str], variants: list[str], seeds: list[int] | None)
 # ----------------------------------------------------------------------------------- one cell
 
 
+def cell_steps(task: str, args: argparse.Namespace) -> int:
+    """Optimiser steps of a cell: ``--steps``, or with ``--epochs E`` enough batches for E passes over the task's
+    training windows (one per stored step; long tasks then train longer). ValueError while the task's data is
+    not collected yet."""
+    if args.epochs is None:
+        return args.steps
+    metadata_path = Path(args.data_root) / task / METADATA_FILE
+    if not metadata_path.is_file():
+        raise ValueError(f"--epochs needs the collected {metadata_path} to size the run")
+    windows = json.loads(metadata_path.read_text())["num_steps"]
+    return math.ceil(args.epochs * windows / TrainConfig.batch_size)
+
+
 def cell_train_config(cell: Cell, args: argparse.Namespace) -> TrainConfig:
     config = TrainConfig(
         task=cell.task,
         variant=cell.variant,
         data=str(Path(args.data_root) / cell.task),
         seed=cell.seed,
-        steps=args.steps,
+        steps=cell_steps(cell.task, args),
         preset=args.preset,
         model_overrides=dict(args.model or []),
         tactile_vae_steps=args.tokenizer_steps,
@@ -180,10 +194,11 @@ def trained_steps(run_dir: Path) -> int | None:
 
 def run_cell(cell: Cell, args: argparse.Namespace, cell_path: Path) -> dict:
     """Collect (if needed), train (or resume), evaluate one cell; write and return its JSON."""
+    data = Path(args.data_root) / cell.task
+    ensure_demonstrations(cell.task, data, DEMONSTRATIONS, progress=not args.no_progress)
     config = cell_train_config(cell, args)
     run_dir = cell_run_dir(cell, config, args)
-    ensure_demonstrations(cell.task, config.data, DEMONSTRATIONS, progress=config.progress)
-    held = json.loads((Path(config.data) / METADATA_FILE).read_text())["num_episodes"]
+    held = json.loads((data / METADATA_FILE).read_text())["num_episodes"]
     if held != DEMONSTRATIONS:  # the protocol: exactly the paper's 100 demonstrations per task
         raise SystemExit(
             f"{config.data} holds {held} demonstrations, Table I trains on {DEMONSTRATIONS}: "
@@ -446,6 +461,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     )
     parser.add_argument("--trials", type=int, default=100, help="test trials per cell (default 100)")
     parser.add_argument("--steps", type=int, default=TrainConfig.steps, help="optimiser steps per cell")
+    parser.add_argument(
+        "--epochs",
+        type=float,
+        default=None,
+        help="instead of --steps: passes over each task's training windows (5.8 = the default's on WipeVase)",
+    )
     parser.add_argument("--preset", default="tiny", choices=list(PRESETS))
     parser.add_argument(
         "--model", type=_override, action="append", default=None, metavar="KEY=VALUE", help="as in bc.py"
@@ -470,6 +491,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
             vtwam_gym.task_id(task)
         except ValueError as error:
             parser.error(str(error))
+    if args.epochs is not None and not args.epochs > 0:
+        parser.error(f"--epochs must be positive, got {args.epochs}")
     if args.workers < 1:
         parser.error(f"--workers must be positive, got {args.workers}")
     if args.trials < PAPER_TRIALS:
@@ -513,7 +536,12 @@ def run_plan(plan: list[Cell], args: argparse.Namespace, cells_dir: Path, result
 
 def _is_finished(path: Path, cell: Cell, args: argparse.Namespace) -> bool:
     existing = read_cell(path)
-    return existing is not None and existing["settings"] == cell_settings(cell_train_config(cell, args), args.trials)
+    if existing is None:
+        return False
+    try:
+        return existing["settings"] == cell_settings(cell_train_config(cell, args), args.trials)
+    except ValueError:  # (--epochs before the task's data exists)
+        return False
 
 
 def run_workers(argv: list[str], workers: int) -> None:
@@ -567,10 +595,7 @@ def _finished_cells(cells_dir: Path, args: argparse.Namespace) -> list[dict]:
         cell = read_cell(path)
         if cell is None or cell["task"] not in PAPER_TABLE1["vtwam"] or cell["variant"] not in VARIANTS:
             continue
-        expected = cell_settings(
-            cell_train_config(Cell(cell["task"], cell["variant"], cell["seed"]), args), args.trials
-        )
-        if cell["settings"] == expected:
+        if _is_finished(path, Cell(cell["task"], cell["variant"], cell["seed"]), args):
             cells.append(cell)
     return cells
 

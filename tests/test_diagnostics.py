@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 import vtwam_gym
-from vtwam_policy.data import DemoDataset, collect_demonstrations
 from vtwam_policy import VTWAM, VTWAMConfig
+from vtwam_policy.data import DemoDataset, collect_demonstrations
 from vtwam_policy.diagnostics import (
     FORCE_EDGES,
     dataset_force_profile,

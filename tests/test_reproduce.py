@@ -207,3 +207,9 @@ def test_sweep_skips_finished_cells_and_re_evaluates_without_retraining(reproduc
     assert [resume for _, resume in trainings[3:]] == [False, False]
     assert {name for name, _ in trainings[3:]}.isdisjoint({name for name, _ in trainings[:3]})
     assert all(cell["settings"]["train"]["steps"] == 4 for cell in summary["cells"])
+    # --epochs sizes each task's run by its data: one pass over the episode's windows in batches of 16.
+    windows = json.loads((tmp_path / "data" / "WipeVase" / "dataset.json").read_text())["num_steps"]
+    args = reproduce.parse_args([*command(steps=4), "--epochs", "0.5"])
+    assert reproduce.cell_steps("WipeVase", args) == -(-windows // 32)
+    with pytest.raises(ValueError, match="--epochs needs"):
+        reproduce.cell_steps("WipeBoard", args)  # no data collected for it
