@@ -4,6 +4,7 @@ another dataset is refused. And the index_select gathers give the gradients of p
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 
@@ -96,3 +97,17 @@ def test_time_embedding_gather_has_the_gradient_of_plain_indexing():
     (gathered_grad,) = torch.autograd.grad((gathered * weights).sum(), table)
     (reference_grad,) = torch.autograd.grad((reference * weights).sum(), table)
     torch.testing.assert_close(gathered_grad, reference_grad, rtol=1e-6, atol=1e-6)
+
+
+def test_tokenizer_reconstruction_sheet_stacks_frames_over_their_reconstructions(dataset):
+    import importlib.util
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[1] / "scripts" / "tokenizer_reconstructions.py"
+    spec = importlib.util.spec_from_file_location("tokenizer_reconstructions", script)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    model = _model("vtwam", dataset)
+    sheet = module.reconstruction_sheet(model, dataset, episodes=2, steps=[0, 10_000])  # 10 000: the last frame
+    assert sheet.shape == (256, 4 * 128, 3) and sheet.dtype == np.uint8
+    assert np.array_equal(sheet[:128, 128:256], dataset.episode(0)["wrist_rgb"][-1].numpy())
