@@ -37,7 +37,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from _report import emit_report, report_header  # noqa: E402
 
 from vtwam_policy import VTWAM, VTWAMConfig  # noqa: E402
-from vtwam_policy.config import parse_config_override  # noqa: E402
+from vtwam_policy.config import config_override_argument  # noqa: E402
 from vtwam_policy.data import DemoDataset, ensure_demonstrations  # noqa: E402
 from vtwam_policy.latents import FrameLatents, encode_dataset_frames  # noqa: E402
 from vtwam_policy.train import TrainConfig, make_optimizer  # noqa: E402
@@ -106,11 +106,16 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--batch-size", type=int, default=TrainConfig.batch_size)
     parser.add_argument("--threads", type=int, default=torch.get_num_threads())
     parser.add_argument(
-        "--model", action="append", default=[], metavar="KEY=VALUE", help="model config override, as in bc.py"
+        "--model",
+        type=config_override_argument,
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="model config override, as in bc.py",
     )
     parser.add_argument("--out", default=None)
     args = parser.parse_args(argv)
-    overrides = dict(parse_config_override(text) for text in args.model)
+    overrides = dict(args.model)
     torch.set_num_threads(args.threads)
     ensure_demonstrations("WipeVase", args.data, progress=False)  # 100 demonstrations if the folder has none
     report = report_header("train_throughput") | {"variant": args.variant, "batch_size": args.batch_size}

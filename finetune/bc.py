@@ -30,7 +30,7 @@ import torch.distributed as dist  # noqa: E402
 # Run from a checkout without installing: make the repository root importable.
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from vtwam_policy.config import PRESETS, VARIANTS, parse_config_override  # noqa: E402
+from vtwam_policy.config import PRESETS, VARIANTS, config_override_argument  # noqa: E402
 from vtwam_policy.train import TrainConfig, read_metrics, read_run_config, setup_distributed, train  # noqa: E402
 
 DEFAULTS = {"eval_trials": 20}
@@ -47,14 +47,6 @@ QUICK = {
 TRAIN_FLAGS = ("task", "variant", "preset", "steps", "batch_size", "device", "seed")  # flags onto TrainConfig
 
 
-def parse_model_override(text: str) -> tuple[str, object]:
-    """argparse type of ``--model KEY=VALUE`` (:func:`~vtwam_policy.config.parse_config_override`)."""
-    try:
-        return parse_config_override(text)
-    except ValueError as error:
-        raise argparse.ArgumentTypeError(f"--model: {error}") from error
-
-
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     # Every default is None, so that an explicitly given flag can be told apart (on --resume).
@@ -63,7 +55,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--preset", default=None, choices=list(PRESETS), help="model size (default tiny)")
     parser.add_argument(
         "--model",
-        type=parse_model_override,
+        type=config_override_argument,
         action="append",
         default=None,
         metavar="KEY=VALUE",

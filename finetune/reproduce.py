@@ -44,7 +44,7 @@ import torch  # noqa: E402
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import vtwam_gym  # noqa: E402
-from vtwam_policy.config import PRESETS, VARIANTS, parse_config_override  # noqa: E402
+from vtwam_policy.config import PRESETS, VARIANTS, config_override_argument  # noqa: E402
 from vtwam_policy.data import (  # noqa: E402
     DEFAULT_DEMONSTRATIONS,
     METADATA_FILE,
@@ -440,13 +440,6 @@ def plot_table1(summary: dict, path: Path) -> Path:
 # ----------------------------------------------------------------------------------- command line
 
 
-def _override(text: str) -> tuple[str, object]:
-    try:
-        return parse_config_override(text)
-    except ValueError as error:
-        raise argparse.ArgumentTypeError(f"--model: {error}") from error
-
-
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("table", choices=["table1"], help="which of the paper's tables")
@@ -469,7 +462,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     )
     parser.add_argument("--preset", default="tiny", choices=list(PRESETS))
     parser.add_argument(
-        "--model", type=_override, action="append", default=None, metavar="KEY=VALUE", help="as in bc.py"
+        "--model", type=config_override_argument, action="append", default=None, metavar="KEY=VALUE", help="as in bc.py"
     )
     parser.add_argument(
         "--tokenizer-steps", type=int, default=TrainConfig.tactile_vae_steps, help="steps of each tokenizer VAE"
@@ -548,7 +541,7 @@ def run_workers(argv: list[str], workers: int) -> None:
     """Run the same sweep in ``workers`` processes, each with an equal share of the cores' threads; the
     per-cell locks make them take different cells."""
     threads = max(1, (os.cpu_count() or 1) // workers)
-    command = [sys.executable, os.path.abspath(__file__), *argv, "--workers", "1"]
+    command = [sys.executable, os.path.abspath(__file__), *argv, "--workers", "1"]  # (the last --workers wins)
     environment = os.environ | {"OMP_NUM_THREADS": str(threads)}
     processes = []
     for index in range(workers):
@@ -567,24 +560,12 @@ def main(argv: list[str] | None = None) -> dict:
     cells_dir.mkdir(parents=True, exist_ok=True)
     if not args.summarise:
         if args.workers > 1:
-            run_workers(_without_workers(argv), args.workers)
+            run_workers(argv, args.workers)
         else:
             run_plan(table1_cells(args.tasks, args.variants, args.seeds), args, cells_dir, results)
     summary = summarise_table1(_finished_cells(cells_dir, args), results)
     print(table1_markdown(summary))
     return summary
-
-
-def _without_workers(argv: list[str]) -> list[str]:
-    out, skip = [], False
-    for item in argv:
-        if skip:
-            skip = False
-        elif item == "--workers":
-            skip = True
-        elif not item.startswith("--workers="):
-            out.append(item)
-    return out
 
 
 def _finished_cells(cells_dir: Path, args: argparse.Namespace) -> list[dict]:

@@ -93,6 +93,17 @@ def parse_config_override(text: str) -> tuple[str, Any]:
         return key, value
 
 
+def config_override_argument(text: str) -> tuple[str, Any]:
+    """The argparse ``type`` of a ``--model KEY=VALUE`` flag: :func:`parse_config_override`, its error
+    reported by argparse as the flag's."""
+    import argparse
+
+    try:
+        return parse_config_override(text)
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(str(error)) from error
+
+
 def variant_flags(variant: str) -> VariantFlags:
     """The flags of ``variant``; a ``ValueError`` naming the known variants for any other name."""
     flags = VARIANTS.get(variant) if isinstance(variant, str) else None
