@@ -3,7 +3,8 @@
 Usage::
 
     MUJOCO_GL=egl python finetune/collect.py --task WipeVase --episodes 100 --out data/WipeVase \
-        [--disturbed-fraction 0.3] [--workers 2] [--seed 0] [--keep-failed] [--max-attempts N]
+        [--disturbed-fraction 0.3] [--action-noise 0.3 --noise-correlation 0.8] [--workers 2] [--seed 0]
+        [--keep-failed] [--max-attempts N]
 
 Rerun with the same arguments after an interruption: complete episodes are kept, a half-written one is
 discarded, and collection continues where it stopped.  The storage format and the training-window
@@ -20,7 +21,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 from tqdm import tqdm  # noqa: E402
 
-from vtwam_policy.data import collect_demonstrations  # noqa: E402
+from vtwam_policy.data import ActionNoise, collect_demonstrations  # noqa: E402
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -34,6 +35,14 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         default=0.3,
         help="share of attempts run with the task's contact disturbances on, so the data shows recovery",
     )
+    parser.add_argument(
+        "--action-noise",
+        type=float,
+        default=0.0,
+        help="DART-style: std of the AR(1) noise added to the executed arm action (the stored label stays "
+        "the expert's; 0.3 = 1.5 mm a step)",
+    )
+    parser.add_argument("--noise-correlation", type=float, default=0.8, help="AR(1) coefficient of that noise")
     parser.add_argument("--workers", type=int, default=2, help="rollout processes (1: in this process)")
     parser.add_argument("--seed", type=int, default=0, help="env seed of attempt 0; attempt j uses seed + j")
     parser.add_argument("--keep-failed", action="store_true", help="keep episodes the expert did not finish")
@@ -61,6 +70,7 @@ def main(argv: list[str] | None = None) -> dict:
             seed=args.seed,
             max_attempts=args.max_attempts,
             progress=progress,
+            noise=ActionNoise(args.action_noise, args.noise_correlation if args.action_noise else 0.0),
         )
     finally:
         bar.close()

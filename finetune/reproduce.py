@@ -2,7 +2,8 @@
 
     MUJOCO_GL=egl python finetune/reproduce.py table1 [--tasks WipeVase InsertPlug ...]
         [--variants vtwam fastwam dp_tactile] [--seeds 0 1] [--trials 100] [--steps 3000]
-        [--preset tiny] [--model KEY=VALUE ...] [--runs runs/paper] [--results results/paper] [--summarise]
+        [--preset tiny] [--model KEY=VALUE ...] [--action-noise STD] [--runs runs/paper] [--results results/paper]
+        [--summarise] [--workers 2]
 
 ``table1``: the paper's Table I, VT-WAM against Fast-WAM and DP + Tactile on the six tasks. Each cell
 (task, variant, training seed) collects the task's 100 expert demonstrations into ``data/<task>`` if they
@@ -48,6 +49,7 @@ from vtwam_policy.config import PRESETS, VARIANTS, config_override_argument  # n
 from vtwam_policy.data import (  # noqa: E402
     DEFAULT_DEMONSTRATIONS,
     METADATA_FILE,
+    ActionNoise,
     LockedError,
     ensure_demonstrations,
     process_lock,
@@ -132,13 +134,25 @@ def table1_cells(tasks: list[str], variants: list[str], seeds: list[int] | None)
 # ----------------------------------------------------------------------------------- one cell
 
 
+def action_noise(args: argparse.Namespace) -> ActionNoise:
+    """The demonstrations' DART-style execution noise (none by default)."""
+    return ActionNoise(args.action_noise, args.noise_correlation if args.action_noise else 0.0)
+
+
+def cell_data_dir(task: str, args: argparse.Namespace) -> Path:
+    """``<data-root>/<task>``, or ``<data-root>/<task>-dart<std>-rho<correlation>`` for noisy demonstrations."""
+    noise = action_noise(args)
+    name = task if noise.std == 0 else f"{task}-dart{noise.std:g}-rho{noise.correlation:g}"
+    return Path(args.data_root) / name
+
+
 def cell_steps(task: str, args: argparse.Namespace) -> int:
     """Optimiser steps of a cell: ``--steps``, or with ``--epochs E`` enough batches for E passes over the task's
     training windows (one per stored step; long tasks then train longer). ValueError while the task's data is
     not collected yet."""
     if args.epochs is None:
         return args.steps
-    metadata_path = Path(args.data_root) / task / METADATA_FILE
+    metadata_path = cell_data_dir(task, args) / METADATA_FILE
     if not metadata_path.is_file():
         raise ValueError(f"--epochs needs the collected {metadata_path} to size the run")
     windows = json.loads(metadata_path.read_text())["num_steps"]
@@ -149,7 +163,7 @@ def cell_train_config(cell: Cell, args: argparse.Namespace) -> TrainConfig:
     config = TrainConfig(
         task=cell.task,
         variant=cell.variant,
-        data=str(Path(args.data_root) / cell.task),
+        data=str(cell_data_dir(cell.task, args)),
         seed=cell.seed,
         steps=cell_steps(cell.task, args),
         preset=args.preset,
@@ -194,8 +208,8 @@ def trained_steps(run_dir: Path) -> int | None:
 
 def run_cell(cell: Cell, args: argparse.Namespace, cell_path: Path) -> dict:
     """Collect (if needed), train (or resume), evaluate one cell; write and return its JSON."""
-    data = Path(args.data_root) / cell.task
-    ensure_demonstrations(cell.task, data, DEMONSTRATIONS, progress=not args.no_progress)
+    data = cell_data_dir(cell.task, args)
+    ensure_demonstrations(cell.task, data, DEMONSTRATIONS, progress=not args.no_progress, noise=action_noise(args))
     config = cell_train_config(cell, args)
     run_dir = cell_run_dir(cell, config, args)
     held = json.loads((data / METADATA_FILE).read_text())["num_episodes"]
@@ -468,6 +482,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         "--tokenizer-steps", type=int, default=TrainConfig.tactile_vae_steps, help="steps of each tokenizer VAE"
     )
     parser.add_argument("--data-root", default="data", help="datasets live in <data-root>/<task>")
+    parser.add_argument(
+        "--action-noise",
+        type=float,
+        default=0.0,
+        help="collect DART-style demonstrations (collect.py --action-noise) into <data-root>/<task>-dart<std>-rho<c>",
+    )
+    parser.add_argument("--noise-correlation", type=float, default=0.8, help="AR(1) coefficient of that noise")
     parser.add_argument("--runs", default="runs/paper", help="run folders (weights) go under here")
     parser.add_argument("--results", default="results/paper", help="tables and cell JSONs go under here")
     parser.add_argument("--summarise", action="store_true", help="only rebuild the table from finished cells")
@@ -486,6 +507,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
             parser.error(str(error))
     if args.epochs is not None and not args.epochs > 0:
         parser.error(f"--epochs must be positive, got {args.epochs}")
+    try:
+        action_noise(args)
+    except ValueError as error:
+        parser.error(str(error))
     if args.workers < 1:
         parser.error(f"--workers must be positive, got {args.workers}")
     if args.trials < PAPER_TRIALS:

@@ -22,11 +22,13 @@ from vtwam_policy import VTWAM, VTWAMConfig
 from vtwam_policy import data as data_module
 from vtwam_policy.data import (
     CONTACT_LOAD_THRESHOLD_N,
+    ActionNoise,
     DatasetError,
     DemoDataset,
     collect_demonstrations,
     compute_dataset_stats,
     contact_labels,
+    ensure_demonstrations,
     is_disturbed_attempt,
 )
 from vtwam_policy.model import make_synthetic_batch
@@ -109,8 +111,9 @@ def test_episodes_of_one_env_equal_each_in_a_new_env(dataset_dir, dataset):
     for index, record in enumerate(records):
         env = data_module._make_env(vtwam_gym.task_id(TASK))
         try:
-            fresh_record, fresh = data_module._rollout(env, vtwam_gym.make_expert(env), record["seed"],
-                                                       record["disturbed"])
+            fresh_record, fresh = data_module._rollout(
+                env, vtwam_gym.make_expert(env), record["seed"], record["disturbed"]
+            )
         finally:
             env.close()
         stored = dataset.episode(index)
@@ -410,9 +413,9 @@ def test_interrupted_collection_resumes(dataset_dir, tmp_path):
 def test_failed_episodes_are_discarded_and_counted(tmp_path, monkeypatch):
     real_rollout = data_module.run_expert_episode
 
-    def rollout_where_seed_1_fails(env_id, seed, disturbed):
+    def rollout_where_seed_1_fails(env_id, seed, disturbed, noise):
         # The outcome is set here, so that this bookkeeping test does not depend on the expert's skill.
-        record, steps = real_rollout(env_id, seed, disturbed)
+        record, steps = real_rollout(env_id, seed, disturbed, noise)
         record["is_success"] = seed != 1
         return record, steps
 
@@ -431,8 +434,8 @@ def test_failed_episodes_are_discarded_and_counted(tmp_path, monkeypatch):
 def test_keep_failed_keeps_them(tmp_path, monkeypatch):
     real_rollout = data_module.run_expert_episode
 
-    def rollout_that_fails(env_id, seed, disturbed):
-        record, steps = real_rollout(env_id, seed, disturbed)
+    def rollout_that_fails(env_id, seed, disturbed, noise):
+        record, steps = real_rollout(env_id, seed, disturbed, noise)
         record["is_success"] = False
         return record, steps
 
@@ -453,6 +456,69 @@ def test_bad_collection_arguments_are_refused(dataset_dir, tmp_path):
         collect_demonstrations("NoSuchTask", 1, tmp_path / "a")
     with pytest.raises(ValueError, match="other settings"):  # resuming into another collection
         collect_demonstrations(TASK, 3, _copy(dataset_dir, tmp_path), disturbed_fraction=0.5, keep_failed=True)
+
+
+# ----------------------------------------------------------------------------- DART-style execution noise
+
+
+def test_action_noise_is_a_stationary_ar1_process_on_the_arm_only():
+    noise = ActionNoise(std=0.3, correlation=0.8)
+    perturb = noise.sampler(seed=7)
+    action = np.zeros(7, dtype=np.float32)
+    action[6] = 1.0  # the gripper command
+    deviations = np.stack([perturb(action) - action for _ in range(20000)])
+    assert np.all(deviations[:, 6] == 0.0)  # a perturbed gripper would drop the tool
+    arm = deviations[:, :6]
+    assert np.allclose(arm.std(axis=0), 0.3, rtol=0.08)
+    lag1 = [np.corrcoef(arm[:-1, i], arm[1:, i])[0, 1] for i in range(6)]
+    assert np.allclose(lag1, 0.8, atol=0.03)
+    again = ActionNoise(std=0.3, correlation=0.8).sampler(seed=7)
+    assert np.array_equal(again(action) - action, deviations[0])  # seeded by the episode's seed
+    saturated = ActionNoise(std=0.3).sampler(seed=7)(np.full(7, 0.99, dtype=np.float32))
+    assert saturated.max() <= 1.0 and saturated.min() >= -1.0
+    assert ActionNoise().sampler(seed=7)(action) is action
+    for bad in ({"std": -0.1}, {"std": float("nan")}, {"correlation": 1.0}, {"correlation": -0.2}):
+        with pytest.raises(ValueError, match="action noise"):
+            ActionNoise(**bad)
+
+
+def test_noisy_demonstrations_store_the_expert_action_and_the_states_of_the_perturbed_one():
+    """Under execution noise the stored states are the ones the perturbed actions reach (replaying
+    ``perturb(stored action)`` from the same reset gives them bit for bit) while the stored labels are the
+    expert's own actions, which differ from the executed ones."""
+    noise = ActionNoise(std=0.3, correlation=0.8)
+    env = data_module._make_env(vtwam_gym.task_id(TASK))
+    try:
+        record, steps = data_module._rollout(env, vtwam_gym.make_expert(env), 11, False, noise)
+        assert record["action_noise_std"] == 0.3
+        length = record["length"]
+        labels = steps["action"][:length].numpy()
+        perturb = noise.sampler(11)
+        executed = np.stack([perturb(label) for label in labels])
+        assert np.abs(executed - labels)[:, :6].mean() > 0.1
+        obs, _ = env.reset(seed=11, options={"disturbance": False})
+        replayed = [obs["proprio"]]
+        for action in executed:
+            obs, *_ = env.step(action)
+            replayed.append(obs["proprio"])
+    finally:
+        env.close()
+    assert np.array_equal(np.stack(replayed).astype(np.float32), steps["proprio"].numpy())
+
+
+def test_a_folder_keeps_the_noise_it_was_collected_with(dataset_dir, tmp_path):
+    copy = _copy(dataset_dir, tmp_path)
+    with pytest.raises(ValueError, match="other settings"):
+        collect_demonstrations(TASK, 3, copy, disturbed_fraction=0.3, keep_failed=True, noise=ActionNoise(0.3, 0.8))
+    with pytest.raises(ValueError, match="action noise std 0.0"):
+        ensure_demonstrations(TASK, copy, 3, progress=False, noise=ActionNoise(0.3, 0.8))
+    # A folder written before the noise settings existed is a noise-free collection, and resumes as one.
+    metadata = json.loads((copy / "dataset.json").read_text())
+    for key in ("action_noise", "noise_correlation"):
+        del metadata["collection"][key]
+    (copy / "dataset.json").write_text(json.dumps(metadata))
+    summary = collect_demonstrations(TASK, 3, copy, disturbed_fraction=0.3, workers=1, keep_failed=True)
+    assert summary["resumed_from"]["kept"] == 3
 
 
 def _complete_episodes(out: Path) -> list[str]:

@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import atexit
 import contextlib
+import dataclasses
 import fcntl
 import hashlib
 import json
@@ -88,6 +89,10 @@ EPISODE_KEYS: dict[str, tuple[tuple[int, ...], torch.dtype]] = {
 
 #: demonstrations per task (the paper's protocol)
 DEFAULT_DEMONSTRATIONS = 100
+
+#: collection settings added after the first format-1 datasets, with the value those were collected with
+#: (a folder without the key is a collection with that value, so it still resumes)
+SETTING_DEFAULTS: dict[str, Any] = {"action_noise": 0.0, "noise_correlation": 0.0}
 
 
 class DatasetError(ValueError):
@@ -308,8 +313,54 @@ def close_envs() -> None:
 atexit.register(close_envs)  # (a worker process's environment, closed when the process exits)
 
 
-def run_expert_episode(env_id: str, seed: int, disturbed: bool) -> tuple[dict, TensorDict]:
-    """Roll out the task's expert for one episode, in this process's environment of the task.
+@dataclasses.dataclass(frozen=True)
+class ActionNoise:
+    """DART-style execution noise (Laskey et al., 2017): the collector executes the expert's action plus an
+    AR(1) Gaussian perturbation on the arm's six dimensions, and stores the expert's clean action as the
+    label. The expert is closed-loop, so the data then holds states off its nominal path (too deep, too
+    hard, beside the hole) together with the correction it makes there, which is what a policy that drifts
+    needs to imitate. The gripper command is never perturbed (a drop ends the episode).
+
+    ``std``: stationary standard deviation of the perturbation in action units ([-1, 1] spans ±5 mm and
+    ±0.05 rad per step, so 0.3 is 1.5 mm); 0 turns it off. ``correlation``: AR(1) coefficient ρ per
+    control step, ``ε_t = ρ ε_{t-1} + sqrt(1 - ρ²) · std · ξ_t`` (0: white noise; 0.8: ~5-step drifts).
+    """
+
+    std: float = 0.0
+    correlation: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.std) and self.std >= 0.0):
+            raise ValueError(f"action noise std must be a finite number >= 0, got {self.std!r}")
+        if not 0.0 <= self.correlation < 1.0:
+            raise ValueError(f"action noise correlation must be in [0, 1), got {self.correlation!r}")
+
+    def sampler(self, seed: int) -> Callable[[np.ndarray], np.ndarray]:
+        """A function ``executed = perturb(action)`` for one episode, seeded by the episode's env seed (the
+        same seed perturbs the same way). The identity when ``std`` is 0."""
+        if self.std == 0.0:
+            return lambda action: action
+        from vtwam_gym.env import ARM_ACTION_DIM
+
+        rng = np.random.default_rng([int(seed), 0xDA27])
+        innovation = self.std * math.sqrt(1.0 - self.correlation**2)
+        state = self.std * rng.standard_normal(ARM_ACTION_DIM)  # starts from the stationary distribution
+
+        def perturb(action: np.ndarray) -> np.ndarray:
+            nonlocal state
+            executed = action.copy()
+            executed[:ARM_ACTION_DIM] = np.clip(action[:ARM_ACTION_DIM] + state, -1.0, 1.0)
+            state = self.correlation * state + innovation * rng.standard_normal(ARM_ACTION_DIM)
+            return executed
+
+        return perturb
+
+
+def run_expert_episode(
+    env_id: str, seed: int, disturbed: bool, noise: ActionNoise = ActionNoise()
+) -> tuple[dict, TensorDict]:
+    """Roll out the task's expert for one episode, in this process's environment of the task, executing its
+    actions perturbed by ``noise`` (none by default) and recording its clean ones.
 
     Returns ``(record, steps)``: the record (seed, length T, final score, success, disturbance plan) and
     the episode TensorDict of batch size [T + 1] described in the module docstring.
@@ -317,19 +368,20 @@ def run_expert_episode(env_id: str, seed: int, disturbed: bool) -> tuple[dict, T
     import vtwam_gym
 
     env = _env(env_id)
-    return _rollout(env, vtwam_gym.make_expert(env, tactile_feedback=True), seed, disturbed)
+    return _rollout(env, vtwam_gym.make_expert(env, tactile_feedback=True), seed, disturbed, noise)
 
 
-def _rollout(env, expert, seed: int, disturbed: bool) -> tuple[dict, TensorDict]:
+def _rollout(env, expert, seed: int, disturbed: bool, noise: ActionNoise = ActionNoise()) -> tuple[dict, TensorDict]:
     obs, info = env.reset(seed=seed, options={"disturbance": disturbed})
+    perturb = noise.sampler(seed)
     rows: dict[str, list] = {"wrist_rgb": [], "tactile": [], "proprio": [], "action": []}
     contact_force, score = [info["contact_force"]], [info["score"]]
     while True:
         action = np.asarray(expert(obs), dtype=np.float32)
         for key in ("wrist_rgb", "tactile", "proprio"):
             rows[key].append(obs[key])
-        rows["action"].append(action)
-        obs, _, terminated, truncated, info = env.step(action)
+        rows["action"].append(action)  # the label: the expert's own action, also under execution noise
+        obs, _, terminated, truncated, info = env.step(perturb(action))
         contact_force.append(info["contact_force"])
         score.append(info["score"])
         if terminated or truncated:
@@ -365,16 +417,19 @@ def _rollout(env, expert, seed: int, disturbed: bool) -> tuple[dict, TensorDict]
         "tool_dropped": bool(info.get("tool_dropped", False)),
         "physics_unstable": bool(info.get("physics_unstable", False)),
         "truncated": bool(truncated),
+        "action_noise_std": noise.std,
         "contact_steps": int(steps["contact"][:length].sum()),
         "taxel_shear_stiffness_n_per_mm": float(stiffness),
     }
     return record, steps
 
 
-def _collect_attempt(env_id: str, episodes_dir: str, seed: int, disturbed: bool, keep_failed: bool) -> dict:
+def _collect_attempt(
+    env_id: str, episodes_dir: str, seed: int, disturbed: bool, keep_failed: bool, noise: ActionNoise
+) -> dict:
     """Worker job: one expert episode, written to disk if it is kept; returns its record."""
     start = time.perf_counter()
-    record, steps = run_expert_episode(env_id, seed, disturbed)
+    record, steps = run_expert_episode(env_id, seed, disturbed, noise)
     record["kept"] = bool(record["is_success"] or keep_failed)
     if record["kept"]:
         _write_episode(Path(episodes_dir), record, steps)
@@ -443,13 +498,17 @@ def _collection_lock(out: Path):
     return process_lock(out / LOCK_FILE, f"the collection in {out}")
 
 
-def _settings(env_id: str, episodes: int, disturbed_fraction: float, keep_failed: bool, seed: int) -> dict:
+def _settings(
+    env_id: str, episodes: int, disturbed_fraction: float, keep_failed: bool, seed: int, noise: ActionNoise
+) -> dict:
     return {
         "env_id": env_id,
         "episodes_requested": episodes,
         "disturbed_fraction": disturbed_fraction,
         "keep_failed": keep_failed,
         "base_seed": seed,
+        "action_noise": noise.std,
+        "noise_correlation": noise.correlation,
     }
 
 
@@ -461,7 +520,7 @@ def _check_resumable(out: Path, settings: dict) -> dict | None:
     previous = _read_json(path, "dataset metadata")
     if previous.get("format_version") != FORMAT_VERSION:
         raise DatasetError(f"{path} has format_version {previous.get('format_version')!r}; cannot resume into it")
-    old = previous.get("collection", {})
+    old = SETTING_DEFAULTS | previous.get("collection", {})
     changed = {k: (old.get(k), v) for k, v in settings.items() if k != "episodes_requested" and old.get(k) != v}
     if changed:
         raise ValueError(f"{out} holds a collection with other settings {changed} (old, new); use another --out")
@@ -543,6 +602,7 @@ def collect_demonstrations(
     seed: int = 0,
     max_attempts: int | None = None,
     progress: Callable[[int, int, int], None] | None = None,
+    noise: ActionNoise = ActionNoise(),
 ) -> dict:
     """Collect ``episodes`` kept expert demonstrations of ``task`` into the dataset folder ``out``.
 
@@ -555,7 +615,8 @@ def collect_demonstrations(
     second collection into the same ``out`` meanwhile.
     Rerun on the same ``out`` after an interruption, it keeps every complete episode, deletes
     half-written ones and skips seeds already tried.  ``progress(kept, failed, episodes)`` is called
-    once at the start and after every attempt.  When done it writes ``stats.json`` and the final
+    once at the start and after every attempt.  ``noise`` perturbs the executed actions (DART-style,
+    :class:`ActionNoise`; the stored actions stay the expert's).  When done it writes ``stats.json`` and the final
     ``dataset.json`` and returns a summary dict (counts, wall time, size on disk).
     """
     import vtwam_gym
@@ -569,7 +630,7 @@ def collect_demonstrations(
     max_attempts = 3 * episodes + 10 if max_attempts is None else max_attempts
     env_id = vtwam_gym.task_id(task)
     out = Path(out)
-    settings = _settings(env_id, episodes, disturbed_fraction, keep_failed, seed)
+    settings = _settings(env_id, episodes, disturbed_fraction, keep_failed, seed, noise)
     previous = _check_resumable(out, settings)
     episodes_dir = out / EPISODES_DIR
     episodes_dir.mkdir(parents=True, exist_ok=True)
@@ -578,14 +639,28 @@ def collect_demonstrations(
 
 
 def ensure_demonstrations(
-    task: str, out: str | os.PathLike, episodes: int | None = None, progress: bool = True
+    task: str,
+    out: str | os.PathLike,
+    episodes: int | None = None,
+    progress: bool = True,
+    noise: ActionNoise | None = None,
 ) -> None:
     """Make sure ``out`` holds a complete collection of at least ``episodes`` demonstrations of ``task``
     (any number when None); otherwise collect up to ``episodes`` (default 100, the paper's protocol) there,
     two workers at most, with a progress bar. An interrupted or smaller collection is resumed, not
-    overwritten."""
+    overwritten. ``noise``: the execution noise the folder must hold (ValueError if it holds another);
+    None accepts the folder's and collects a new one without noise."""
     metadata_path = Path(out) / METADATA_FILE
     metadata = json.loads(metadata_path.read_text()) if metadata_path.is_file() else {}
+    collection = SETTING_DEFAULTS | metadata.get("collection", {})
+    held = ActionNoise(collection["action_noise"], collection["noise_correlation"])
+    if noise is None:  # whatever the folder was collected with; a new folder without noise
+        noise = held
+    elif metadata and held != noise:
+        raise ValueError(
+            f"{out} holds demonstrations collected with action noise std {collection['action_noise']}, correlation "
+            f"{collection['noise_correlation']}; asked for {noise.std}, {noise.correlation}: use another folder"
+        )
     if metadata.get("complete") and metadata.get("num_episodes", 0) >= (episodes or 1):
         return
     from tqdm import tqdm
@@ -600,7 +675,7 @@ def ensure_demonstrations(
         bar.refresh()
 
     try:
-        collect_demonstrations(task, episodes, out, workers=min(2, os.cpu_count() or 1), progress=report)
+        collect_demonstrations(task, episodes, out, workers=min(2, os.cpu_count() or 1), progress=report, noise=noise)
     finally:
         bar.close()
 
@@ -617,6 +692,7 @@ def _collect(
     """The body of :func:`collect_demonstrations`, run while holding the folder's lock."""
     env_id, seed = settings["env_id"], settings["base_seed"]
     disturbed_fraction, keep_failed = settings["disturbed_fraction"], settings["keep_failed"]
+    noise = ActionNoise(settings["action_noise"], settings["noise_correlation"])
     episodes_dir = out / EPISODES_DIR
     kept = _scan_episodes(episodes_dir)
     failed = {int(r["seed"]): r for r in (previous or {}).get("failed_discarded", [])}
@@ -644,7 +720,7 @@ def _collect(
                 and (attempt := next(pending, None)) is not None
             ):
                 disturbed = is_disturbed_attempt(attempt, disturbed_fraction)
-                args = (env_id, str(episodes_dir), seed + attempt, disturbed, keep_failed)
+                args = (env_id, str(episodes_dir), seed + attempt, disturbed, keep_failed, noise)
                 in_flight.add(executor.submit(_collect_attempt, *args))
             if not in_flight:
                 break
