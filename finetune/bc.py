@@ -3,7 +3,7 @@
 With no arguments: WipeVase, 100 demonstrations (collected into data/WipeVase if absent), tokenizer
 pretraining, VT-WAM at the tiny preset, 20 nominal evaluation trials, a result table and a run folder
 (runs/bc/WipeVase-vtwam: config.json, metrics.jsonl, checkpoints/, tokenizers.json, loss_curve.png,
-tensorboard/, eval.json, eval_video.gif).
+tensorboard/, eval.json, eval_video.mp4).
 
     MUJOCO_GL=egl python finetune/bc.py [--task WipeVase] [--variant vtwam] [--demos 100] [--steps N]
         [--batch-size B] [--preset tiny|paper] [--model KEY=VALUE ...] [--device cpu|cuda] [--eval-trials 20]
@@ -200,7 +200,7 @@ def main(argv: list[str] | None = None) -> dict | None:
             mode=args.mode,
             disturbance=args.disturbance,
             checkpoint=summary["checkpoint"],
-            video_path=run_dir / "eval_video.gif",
+            video_path=run_dir / "eval_video.mp4",
             progress=config.progress,
         )
         name = "eval_disturbance.json" if args.disturbance else "eval.json"

@@ -5,7 +5,7 @@
 
 ``--ckpt`` is a run folder (its newest checkpoint is used) or a checkpoint folder. Writes ``eval.json``
 (``eval_disturbance.json`` with ``--disturbance``, ``eval_joint.json`` in joint mode) into the run folder
-unless ``--out`` says otherwise, and a GIF of trial 0 with both tactile panels. Seeds, execution and score:
+unless ``--out`` says otherwise, and an mp4 of trial 0 with both tactile panels. Seeds, execution and score:
 see ``vtwam_policy/evaluation.py``.
 """
 
@@ -55,7 +55,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     )
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--out", default=None, help="eval JSON path (default: in the run folder)")
-    parser.add_argument("--video", default=None, help="GIF path (default: beside the eval JSON)")
+    parser.add_argument("--video", default=None, help="video path, .mp4 or .gif (default: an mp4 beside the eval JSON)")
     parser.add_argument("--no-video", action="store_true")
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
@@ -76,7 +76,7 @@ def main(argv: list[str] | None = None) -> dict:
     suffix = ("_validation" if args.validation else "") + ("_disturbance" if args.disturbance else "")
     suffix += "_joint" if args.mode == "joint" else ""
     out = Path(args.out) if args.out else run_dir / f"eval{suffix}.json"
-    video = None if args.no_video else Path(args.video) if args.video else out.with_name(f"{out.stem}_video.gif")
+    video = None if args.no_video else Path(args.video) if args.video else out.with_name(f"{out.stem}_video.mp4")
     result = evaluate_policy(
         model,
         args.task,

@@ -19,7 +19,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from PIL import Image
 
 from vtwam_policy.data import DatasetError
 from vtwam_policy.evaluation import EVAL_KEYS, EVAL_SEED_BASE, evaluate_policy, read_eval, write_eval
@@ -34,6 +33,7 @@ from vtwam_policy.train import (
     train,
     warmup_cosine,
 )
+from vtwam_policy.video import read_video
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -236,13 +236,13 @@ def test_chunk_executor_and_evaluation(dataset, tmp_path):
     with pytest.raises(ValueError, match="execute_steps"):
         ChunkExecutor(model, execute_steps=17)
 
-    video = tmp_path / "trial.gif"
+    video = tmp_path / "trial.mp4"
     result = evaluate_policy(model, "WipeVase", trials=1, video_path=video, max_episode_steps=12, progress=False)
     assert set(EVAL_KEYS) <= set(result)
     assert result["seeds"] == [EVAL_SEED_BASE] and result["scores"][0] in (0.0, 0.5, 1.0)
     assert result["per_trial"][0]["steps"] == 12 and result["per_trial"][0]["replans"] == 2
-    with Image.open(video) as gif:
-        assert gif.n_frames == 1 + 12 // 2 and gif.size[0] > 320  # the scene plus the tactile panels
+    frames = read_video(video)
+    assert frames.shape[0] == 1 + 12 and frames.shape[2] > 320  # every step; the scene plus the tactile panels
     assert "closest_lateral_error" not in result["per_trial"][0]  # a wiping task has no insertion measures
     # An insertion trial keeps how close it came: the smallest lateral error it reached, and the deepest tip.
     plug = evaluate_policy(model, "InsertPlug", trials=1, max_episode_steps=6, progress=False)["per_trial"][0]
@@ -272,7 +272,7 @@ def test_bc_quick_end_to_end(tmp_path):
     result = read_eval(run / "eval.json")
     assert result["trials"] == 2 and result["variant"] == "vtwam" and result["task"] == "WipeVase"
     assert len(read_metrics(run)) == 50
-    assert (run / "eval_video.gif").is_file() and (run / "loss_curve.png").is_file()
+    assert (run / "eval_video.mp4").is_file() and (run / "loss_curve.png").is_file()
     assert "mean score" in completed.stdout
 
 

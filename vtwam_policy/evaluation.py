@@ -13,7 +13,7 @@
 - ``disturbance=True`` turns the environment's standard contact-disturbance set on.
 
 Every evaluation writes ``eval.json`` (DESIGN: ``task, variant, mode, trials, seeds, scores,
-mean_score, disturbance, checkpoint``, plus per-trial details) and can write an animated GIF of
+mean_score, disturbance, checkpoint``, plus per-trial details) and can write an mp4 video of
 one trial rendered with both tactile panels.
 """
 
@@ -30,6 +30,7 @@ import numpy as np
 from vtwam_policy.config import variant_flags
 from vtwam_policy.model import VTWAM, _atomic_write
 from vtwam_policy.rollout import DEFAULT_EXECUTE_STEPS, ChunkExecutor
+from vtwam_policy.video import write_video
 
 EVAL_SEED_BASE = 100_000
 VALIDATION_SEED_BASE = 200_000  # model selection (residual RL) uses these, never the reported test seeds
@@ -43,7 +44,7 @@ TRIAL_EXTREMES = {
     "swipe_progress": ("best_swipe_progress", max),  # SwipeCard: fraction of the slot read
     "depth_mm": ("deepest_peel_mm", max),  # PeelCucumber: blade depth [mm]
 }
-VIDEO_FRAME_STRIDE = 2  # render every 2nd control step: a 15 fps GIF of a 30 Hz episode
+VIDEO_FRAME_STRIDE = 1  # render every control step: a 30 fps video of the 30 Hz episode
 
 
 def default_mode(variant: str) -> str:
@@ -110,7 +111,8 @@ def evaluate_policy(
 ) -> dict[str, Any]:
     """Evaluate ``model`` on ``task`` by the protocol above; returns the ``eval.json`` payload.
 
-    ``mode``: default :func:`default_mode`. ``video_path``: write trial 0 as an animated GIF there.
+    ``mode``: default :func:`default_mode`. ``video_path``: write trial 0 there as a video (mp4, or GIF by
+    the suffix; :func:`write_video`).
     ``max_episode_steps`` shortens the episodes (for smoke tests only; results with it are not the
     paper's protocol). ``seed_base``: the first trial's seed, the test seeds by default;
     :data:`VALIDATION_SEED_BASE` for model selection.
@@ -133,7 +135,7 @@ def evaluate_policy(
             record, frames = run_trial(env, executor, seed, record_video=index == 0 and video_path is not None)
             records.append(record)
             if frames:
-                write_gif(frames, video_path, fps=env.metadata["render_fps"] / VIDEO_FRAME_STRIDE)
+                write_video(frames, video_path, fps=env.metadata["render_fps"] / VIDEO_FRAME_STRIDE)
     finally:
         env.close()
     scores = [r["score"] for r in records]
@@ -181,22 +183,3 @@ def read_eval(path: str | os.PathLike) -> dict[str, Any]:
     if len(result["scores"]) != result["trials"] or len(result["seeds"]) != result["trials"]:
         raise ValueError(f"evaluation file {path}: scores/seeds do not match trials={result['trials']}")
     return result
-
-
-def write_gif(frames: list[np.ndarray], path: str | os.PathLike, fps: float) -> Path:
-    """Frames (H, W, 3) uint8 -> an animated GIF (Pillow), written atomically."""
-    from PIL import Image
-
-    if not frames:
-        raise ValueError("no frames to write")
-    images = [Image.fromarray(np.asarray(frame, dtype=np.uint8)) for frame in frames]
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    duration_ms = int(round(1000 / fps))
-    _atomic_write(
-        path,
-        lambda temporary: images[0].save(
-            temporary, format="GIF", save_all=True, append_images=images[1:], duration=duration_ms, loop=0
-        ),
-    )
-    return path
