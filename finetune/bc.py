@@ -147,13 +147,22 @@ def resolve_config(args: argparse.Namespace) -> tuple[TrainConfig, Path]:
 
 def ensure_dataset(config: TrainConfig, is_main: bool) -> None:
     """Make sure ``config.data`` holds the demonstrations to train on (rank 0 collects what is missing,
-    :func:`~vtwam_policy.data.ensure_demonstrations`; the other ranks wait for it)."""
+    :func:`~vtwam_policy.data.ensure_demonstrations`; the other ranks wait for it). A LeRobotDataset folder
+    (``vtwam_policy.lerobot`` export) is imported once into ``<folder>-native``, and ``config.data`` then
+    names that folder."""
     from vtwam_policy.data import ensure_demonstrations
+    from vtwam_policy.lerobot import is_lerobot_folder, native_folder
 
+    lerobot = is_lerobot_folder(config.data)
     if is_main:
-        ensure_demonstrations(config.task, config.data, config.demos, config.progress)
+        if lerobot:
+            native_folder(config.data, progress=config.progress)
+        else:
+            ensure_demonstrations(config.task, config.data, config.demos, config.progress)
     if dist.is_initialized():
         dist.barrier()
+    if lerobot:
+        config.data = str(native_folder(config.data))  # (rank 0 made it above; here it is only found)
 
 
 def print_table(config: TrainConfig, result: dict | None, run_dir: Path, wall_s: float) -> None:
