@@ -354,7 +354,7 @@ def _episode_row(index: int, rows: int, first: int, instruction: str) -> dict[st
 def _info(features: dict, episodes: int, frames: int) -> dict:
     return {
         "codebase_version": CODEBASE_VERSION,
-        "robot_type": "franka_panda_sim",
+        "robot_type": "xarm7_sim",
         "total_episodes": episodes,
         "total_frames": frames,
         "total_tasks": 1,
