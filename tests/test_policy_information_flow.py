@@ -123,3 +123,44 @@ def test_sym_refuses_visual_cache_mode():
         model.predict_action_chunk(model.dummy_observation(1), mode="visual_cache")
     with pytest.raises(ValueError, match="mode"):
         model.predict_action_chunk(model.dummy_observation(1), mode="fast")
+
+
+def _action_change_when_the_socket_moves(spatial: bool) -> float:
+    """The largest change of the action velocities when the one distinct ("socket") token of a uniform anchor
+    frame moves from grid cell 5 to cell 40, with the learned position embeddings at zero."""
+    torch.manual_seed(0)
+    model = VTWAM(VTWAMConfig.tiny(spatial_positions=spatial)).eval()
+    with torch.no_grad():
+        for embedding in model.position_embeddings.values():
+            embedding.zero_()
+    tokens, times, context = random_inputs(model)
+    anchor = model.layout.n_first_visual
+    tokens["visual"][:, :anchor] = tokens["visual"][:, :1]
+    socket = 3 * torch.randn(tokens["visual"].shape[0], tokens["visual"].shape[2])
+    actions = []
+    for cell in (5, 40):
+        moved = {k: v.clone() for k, v in tokens.items()}
+        moved["visual"][:, cell] = socket
+        with torch.no_grad():
+            actions.append(model.predict_velocity(moved, times, *context)["action"])
+    return float((actions[0] - actions[1]).abs().max())
+
+
+def test_where_an_object_sits_in_the_image_reaches_the_action_only_through_grid_positions():
+    """Attention is blind to the order of its keys: without position codes, moving the socket's token to
+    another cell leaves the actions as they were (up to summation order); the fixed grid codes
+    (``spatial_positions``) make the action expert see where it is."""
+    blind, seeing = _action_change_when_the_socket_moves(False), _action_change_when_the_socket_moves(True)
+    assert blind < 1e-5
+    assert seeing > 1e-4 and seeing > 100 * blind
+
+
+def test_grid_position_codes_tell_every_cell_apart():
+    from vtwam_policy.model import grid_positions
+
+    codes = grid_positions(8, 8, 128)
+    assert codes.shape == (64, 128) and codes.abs().max() <= 1.0
+    distances = torch.cdist(codes, codes) + torch.eye(64) * 1e3
+    assert distances.min() > 0.5  # no two cells share a code
+    with pytest.raises(ValueError, match="divisible by 4"):
+        grid_positions(3, 3, 30)

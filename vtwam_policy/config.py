@@ -156,6 +156,9 @@ class VTWAMConfig:
     visual_vae_hidden: int = 32
     visual_downsample: int = 8  # image_size / latent side
     visual_patch: int = 2  # latent patch side -> one token (2: 64 tokens per 128 x 128 frame)
+    # fixed 2-D sine-cosine codes of each visual / tactile token's place in its frame, added to the learned
+    # position embeddings (model.grid_positions): without them the tiny model cannot tell where the socket is
+    spatial_positions: bool = False
     # tactile tokenizer
     tactile_latent_channels: int = 4
     tactile_vae_hidden: int = 32

@@ -149,6 +149,19 @@ class VTWAM(nn.Module):
         self.position_embeddings = nn.ParameterDict(
             {m: nn.Parameter(torch.randn(1, token_counts[m], widths[m]) * 0.02) for m in experts}
         )
+        if config.spatial_positions:  # fixed codes of where a token sits in its frame (not saved: derived)
+            side = config.visual_latent_side // patch
+            tactile_h, tactile_w = (
+                -(-n // p) for n, p in zip(config.tactile_latent_hw, config.tactile_patch, strict=True)
+            )
+            grids = {
+                "visual": (side, side, config.num_visual_frames),
+                "tactile": (tactile_h, tactile_w, config.num_tactile_frames),
+            }
+            for name, (rows, cols, frames) in grids.items():
+                if name in experts:
+                    codes = grid_positions(rows, cols, widths[name]).repeat(frames, 1).unsqueeze(0)
+                    self.register_buffer(f"grid_positions_{name}", codes, persistent=False)
         self.output_heads = nn.ModuleDict(
             {m: _OutputHead(widths[m], token_dims[m], config.time_embed_dim) for m in experts}
         )
@@ -337,6 +350,9 @@ class VTWAM(nn.Module):
         for name, value in tokens.items():
             start = starts.get(name, 0)
             positions = self.position_embeddings[name][:, start : start + value.shape[1]]
+            grid = getattr(self, f"grid_positions_{name}", None)
+            if grid is not None:
+                positions = positions + grid[:, start : start + value.shape[1]]
             streams[name] = self.input_projections[name](value) + positions
         names = list(tokens)
         flat = torch.cat([times[name].reshape(-1) for name in names])
@@ -789,6 +805,24 @@ def read_checkpoint_config(directory: str | os.PathLike) -> VTWAMConfig:
         return VTWAMConfig.from_dict(payload["config"])
     except (json.JSONDecodeError, KeyError, TypeError, ValueError, AttributeError) as error:
         raise ValueError(f"invalid checkpoint config file {path}: {error}") from error
+
+
+def grid_positions(rows: int, cols: int, width: int) -> torch.Tensor:
+    """Fixed 2-D sine-cosine position codes (rows * cols, width) of a row-major token grid, as MAE and DiT
+    use: the first half of the channels encodes the row, the second half the column, each as sin / cos
+    pairs at frequencies 1 / 10000^(k / (width / 4)). Values in [-1, 1] (rms 1/sqrt(2)), so a token's place
+    in the frame is as loud as its content from the first step on; learned embeddings start at 0.02 and,
+    in 3000 steps of the tiny preset, stay there (rms 0.023), which leaves attention nearly blind to
+    where in the image a token is."""
+    if width % 4:
+        raise ValueError(f"grid position codes need a width divisible by 4, got {width}")
+    quarter = width // 4
+    frequencies = 1.0 / 10000.0 ** (torch.arange(quarter, dtype=torch.float32) / quarter)
+    row, col = torch.meshgrid(
+        torch.arange(rows, dtype=torch.float32), torch.arange(cols, dtype=torch.float32), indexing="ij"
+    )
+    angles = [axis.reshape(-1, 1) * frequencies for axis in (row, col)]
+    return torch.cat([torch.sin(angles[0]), torch.cos(angles[0]), torch.sin(angles[1]), torch.cos(angles[1])], dim=1)
 
 
 def _atomic_write(path: Path, write) -> None:
