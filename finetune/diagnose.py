@@ -5,7 +5,9 @@
 
 Rolls the policy and the expert out on the same validation seeds (200000, ...; never the test seeds) and prints,
 per force band, the share of steps, the mean dz action and how far the commanded TCP leads the measured one along z
-(``vtwam_policy.diagnostics``), and whether the tactile tokenizer keeps the load the expert regulates on.
+(``vtwam_policy.diagnostics``), whether the tactile tokenizer keeps the load the expert regulates on, and whether
+the policy's first action chunk follows where things are in the image (against the demonstrations' first chunks,
+and with another episode's image swapped in).
 """
 
 from __future__ import annotations
@@ -24,7 +26,12 @@ import gymnasium as gym  # noqa: E402
 
 import vtwam_gym  # noqa: E402
 from vtwam_policy.data import DemoDataset  # noqa: E402
-from vtwam_policy.diagnostics import dataset_force_profile, force_profile, tactile_load_fidelity  # noqa: E402
+from vtwam_policy.diagnostics import (  # noqa: E402
+    dataset_force_profile,
+    first_chunk_localisation,
+    force_profile,
+    tactile_load_fidelity,
+)
 from vtwam_policy.evaluation import VALIDATION_SEED_BASE, evaluation_seeds  # noqa: E402
 from vtwam_policy.model import VTWAM, _atomic_write  # noqa: E402
 from vtwam_policy.rollout import ChunkExecutor  # noqa: E402
@@ -57,6 +64,7 @@ def main(argv: list[str] | None = None) -> dict:
         report["demonstrations"] = dataset_force_profile(dataset)
         if model.tactile_vae is not None:
             report["tactile_load_fidelity"] = tactile_load_fidelity(model, dataset)
+        report["first_chunk_localisation"] = first_chunk_localisation(model, dataset)
     env.close()
     run_dir = checkpoint.parent.parent if checkpoint.parent.name == CHECKPOINTS_DIR else checkpoint
     out = Path(args.out) if args.out else run_dir / "force_profile.json"
@@ -93,6 +101,15 @@ def print_profile(report: dict) -> None:
             f"{fidelity['correlation_with_force']['reconstructed']:.3f}; mean abs error per band (N) "
             f"{ {band: round(error, 3) for band, error in fidelity['reconstruction_abs_error_n'].items()} }"
         )
+    if "first_chunk_localisation" in report:
+        local = report["first_chunk_localisation"]
+        for axis in "xy":
+            entry = local[axis]
+            print(
+                f"first chunk, {axis}: demonstrations spread {entry['demonstration_std_mm']:.1f} mm, policy "
+                f"{entry['policy_std_mm']:.1f} mm; correlation {entry['correlation']}, with another episode's "
+                f"image {entry['correlation_swapped_image']}"
+            )
 
 
 if __name__ == "__main__":

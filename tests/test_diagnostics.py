@@ -6,6 +6,7 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 import pytest
+import torch
 
 import vtwam_gym
 from vtwam_policy import VTWAM, VTWAMConfig
@@ -13,6 +14,7 @@ from vtwam_policy.data import DemoDataset, collect_demonstrations
 from vtwam_policy.diagnostics import (
     FORCE_EDGES,
     dataset_force_profile,
+    first_chunk_localisation,
     force_profile,
     summarise_force_steps,
     tactile_load_fidelity,
@@ -51,3 +53,45 @@ def test_the_expert_and_its_demonstrations_press_inside_the_wiping_band(tmp_path
     assert -1 <= fidelity["correlation_with_force"]["reconstructed"] <= 1  # (an untrained tokenizer here)
     with pytest.raises(ValueError, match="no tactile tokenizer"):
         tactile_load_fidelity(VTWAM(VTWAMConfig.tiny("fastwam")), dataset)
+
+
+class _ImageDataset:
+    """Episodes whose first expert actions move toward a bright column of the wrist image (x) and a fixed y."""
+
+    metadata = {"instruction": "insert the plug"}
+    num_episodes = 20
+
+    def episode(self, index: int) -> dict:
+        column = 8 + 5 * index
+        image = torch.zeros(1, 128, 128, 3, dtype=torch.uint8)
+        image[0, :, column : column + 4] = 255
+        action = torch.zeros(16, 7)
+        action[:, 0] = (column - 64) / 64  # toward the bright column, in action units
+        action[:, 1] = 0.3
+        return {
+            "wrist_rgb": image,
+            "tactile": torch.zeros(1, 6, 35, 20),
+            "proprio": torch.zeros(1, 17),
+            "action": action,
+        }
+
+
+class _ColumnReadingPolicy:
+    """A stand-in policy that finds the bright column in its image and moves toward it, with y fixed."""
+
+    config = VTWAMConfig.tiny()
+
+    def predict_action_chunk(self, observation, generator=None):
+        image = observation["wrist_rgb"][0].float().mean(dim=(0, 2))
+        column = float(image.argmax()) - 64
+        action = torch.zeros(1, 16, 7)
+        action[..., 0], action[..., 1] = column / 64, 0.3
+        return {"action": action}
+
+
+def test_first_chunk_localisation_tells_a_policy_that_reads_the_image():
+    report = first_chunk_localisation(_ColumnReadingPolicy(), _ImageDataset(), episodes=10)
+    assert report["x"]["correlation"] > 0.99 and report["x"]["policy_std_mm"] > 20  # it follows the image...
+    assert report["x"]["correlation_swapped_image"] < 0.5  # ...and another episode's image leads it elsewhere
+    assert report["y"]["demonstration_std_mm"] == 0 and report["y"]["correlation"] is None  # nothing to follow
+    assert report["median_error_mm"] < 10

@@ -120,3 +120,60 @@ def tactile_load_fidelity(model, dataset, episodes: int = 10) -> dict:
         },
         "reconstruction_abs_error_n": errors,
     }
+
+
+def first_chunk_localisation(model, dataset, episodes: int = 25, horizon: int | None = None, seed: int = 0) -> dict:
+    """Does the policy read *where* things are from the image? For every ``dataset.num_episodes // episodes``-th
+    demonstration, the policy's first action chunk (visual-cache mode, from the episode's first observation)
+    against the expert's first actions, as the commanded xy displacement over the chunk [mm] (action xy × the
+    controller's 5 mm per step). Also the same prediction with the wrist image of another episode swapped in
+    (same proprio and touch): a policy that localises from the image follows the image it is given.
+
+    Returns per axis (x, y): the spread (std over episodes) of the demonstrations' and the policy's
+    displacement, the correlation of the policy's with the demonstrations', and that correlation with the
+    swapped image; plus the median error |policy - demonstration| [mm]."""
+    import torch
+
+    from vtwam_gym.control import ControllerLimits
+    from vtwam_policy.rollout import observation_to_tensordict
+    from vtwam_policy.tokenizers import tokenize_instruction
+
+    config = model.config
+    horizon = horizon or config.action_horizon
+    scale_mm = 1000.0 * ControllerLimits().max_delta_pos
+    tokens = tokenize_instruction(dataset.metadata["instruction"], config.instruction_length, config.instruction_vocab)
+    picks = list(range(0, dataset.num_episodes, max(1, dataset.num_episodes // episodes)))[:episodes]
+    rows: dict[str, list] = {"demonstration": [], "policy": [], "policy_swapped_image": []}
+    for number, index in enumerate(picks):
+        steps = dataset.episode(index)
+        other = dataset.episode(picks[(number + len(picks) // 2) % len(picks)])
+        observation = {key: steps[key][0].numpy() for key in ("wrist_rgb", "tactile", "proprio")}
+        swapped = dict(observation, wrist_rgb=other["wrist_rgb"][0].numpy())
+        for name, inputs in (("policy", observation), ("policy_swapped_image", swapped)):
+            with torch.no_grad():
+                chunk = model.predict_action_chunk(
+                    observation_to_tensordict(inputs, tokens, "cpu"), generator=torch.Generator().manual_seed(seed)
+                )
+            rows[name].append(chunk["action"][0, :horizon, :2].sum(0).numpy() * scale_mm)
+        rows["demonstration"].append(steps["action"][:horizon, :2].numpy().sum(0) * scale_mm)
+    demo, policy, swapped = (np.array(rows[k]) for k in ("demonstration", "policy", "policy_swapped_image"))
+    report = {
+        "episodes": picks,
+        "horizon": horizon,
+        "median_error_mm": float(np.median(np.linalg.norm(policy - demo, axis=1))),
+    }
+    for axis, name in enumerate("xy"):
+        report[name] = {
+            "demonstration_std_mm": float(demo[:, axis].std()),
+            "policy_std_mm": float(policy[:, axis].std()),
+            "correlation": _correlation(policy[:, axis], demo[:, axis]),
+            "correlation_swapped_image": _correlation(swapped[:, axis], demo[:, axis]),
+        }
+    return report
+
+
+def _correlation(a: np.ndarray, b: np.ndarray) -> float | None:
+    """Pearson correlation, None where either side does not vary (nothing to follow, or nothing followed)."""
+    if a.std() < 1e-9 or b.std() < 1e-9:
+        return None
+    return float(np.corrcoef(a, b)[0, 1])
