@@ -50,7 +50,9 @@ from vtwam_policy.data import (  # noqa: E402
     DEFAULT_DEMONSTRATIONS,
     METADATA_FILE,
     ActionNoise,
+    DemoDataset,
     LockedError,
+    collect_demonstrations,
     ensure_demonstrations,
     process_lock,
 )
@@ -62,6 +64,7 @@ from vtwam_policy.stats import (  # noqa: E402
     percentile_interval,
     wilson_interval,
 )
+from vtwam_policy.tactile_eval import tactile_prediction_quality  # noqa: E402
 from vtwam_policy.train import (  # noqa: E402
     CHECKPOINTS_DIR,
     LATEST_FILE,
@@ -456,7 +459,11 @@ def plot_table1(summary: dict, path: Path) -> Path:
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("table", choices=["table1"], help="which of the paper's tables")
+    parser.add_argument(
+        "table",
+        choices=["table1", "table3"],
+        help="table1: train and evaluate the cells; table3: tactile prediction quality of the finished cells",
+    )
     parser.add_argument("--tasks", nargs="+", default=list(SURFACE_TASKS + INSERTION_TASKS))
     parser.add_argument("--variants", nargs="+", default=list(TABLE1_VARIANTS), choices=list(VARIANTS))
     parser.add_argument(
@@ -577,10 +584,108 @@ def run_workers(argv: list[str], workers: int) -> None:
         raise SystemExit(f"reproduce.py: a worker failed (exit codes {failures})")
 
 
+# ----------------------------------------------------------------------------------- Table III
+
+HELDOUT_EPISODES = 10  # held-out demonstrations per task for Table III
+HELDOUT_SEED = 300_000  # their env seeds: never trained on, apart from the test (100000+) and validation (200000+)
+
+
+def predicts_touch(variant: str) -> bool:
+    flags = VARIANTS[variant]
+    return flags.has_tactile_expert and flags.predicts_future
+
+
+def run_table3(args: argparse.Namespace, results: Path) -> dict:
+    """Table III: the tactile prediction quality (``vtwam_policy.tactile_eval``) of every finished cell of a
+    touch-predicting variant whose weights are still on disk, on ``HELDOUT_EPISODES`` held-out demonstrations per
+    task (collected into ``<data-root>/heldout/<task>`` if absent). A cell already measured on the same checkpoint
+    is skipped. Writes ``table3/cells/<cell>.json``, ``table3.json`` and ``table3.md``."""
+    cells_dir = results / "table3" / "cells"
+    cells_dir.mkdir(parents=True, exist_ok=True)
+    for cell in _finished_cells(results / "table1" / "cells", args):
+        if not predicts_touch(cell["variant"]) or cell["task"] not in args.tasks:
+            continue
+        name, checkpoint = f"{cell['task']}-{cell['variant']}-s{cell['seed']}", Path(cell["checkpoint"])
+        path = cells_dir / f"{name}.json"
+        previous = json.loads(path.read_text()) if path.is_file() else {}
+        if previous.get("checkpoint") == str(checkpoint):
+            continue
+        if not checkpoint.is_dir():
+            print(f"[{name}] weights {checkpoint} are gone; retrain the cell to measure it", flush=True)
+            continue
+        data = Path(args.data_root) / "heldout" / cell["task"]
+        collect_demonstrations(cell["task"], HELDOUT_EPISODES, data, seed=HELDOUT_SEED, workers=1)
+        model = VTWAM.load(checkpoint)
+        report = tactile_prediction_quality(model, DemoDataset(data, model.config))
+        record = {
+            "task": cell["task"],
+            "variant": cell["variant"],
+            "seed": cell["seed"],
+            "checkpoint": str(checkpoint),
+            "heldout": {"folder": str(data), "episodes": HELDOUT_EPISODES, "first_seed": HELDOUT_SEED},
+            **report,
+        }
+        _atomic_write(path, lambda temporary, record=record: temporary.write_text(json.dumps(record, indent=2)))
+        print(
+            f"[{name}] l2 {report['model']['l2']:.4f} (copy {report['copy_current']['l2']:.4f}), cosine "
+            f"{report['model']['cosine']:.3f} (copy {report['copy_current']['cosine']:.3f})",
+            flush=True,
+        )
+    records = [json.loads(p.read_text()) for p in sorted(cells_dir.glob("*.json"))]
+    _atomic_write(results / "table3.json", lambda temporary: temporary.write_text(json.dumps(records, indent=2)))
+    _atomic_write(results / "table3.md", lambda temporary: temporary.write_text(table3_markdown(records)))
+    return {"cells": records}
+
+
+def table3_markdown(records: list[dict]) -> str:
+    def pair(entry: dict, metric: str) -> str:
+        low, high = entry[f"{metric}_ci95"]
+        return (
+            f"{entry[metric]:.4f} [{low:.4f}, {high:.4f}]"
+            if metric == "l2"
+            else f"{entry[metric]:.3f} [{low:.3f}, {high:.3f}]"
+        )
+
+    lines = [
+        "# Table III in simulation: tactile prediction quality",
+        "",
+        f"Joint inference mode, every 8th window of {HELDOUT_EPISODES} held-out demonstrations per task (seeds from "
+        f"{HELDOUT_SEED}, never trained on); future frames t + 4, 8, 12, 16. Both metrics on the contact deformation "
+        "(the field minus the episode's contact-free first frame): l2 = RMS error over every taxel and component "
+        "[mm] (lower is better), cosine = mean cosine between predicted and true 3-D taxel vectors where the true "
+        "deformation exceeds 0.01 mm (higher is better); 95 % bootstrap intervals over windows. Copy = "
+        "copy-the-current-frame (the floor); tokenizer = the model's tactile VAE reconstructing the true future "
+        "frames (the ceiling of a prediction in its latent space). `finetune/reproduce.py table3` wrote this file.",
+        "",
+        "| cell | windows | model l2 ↓ | copy l2 | tokenizer l2 | model cosine ↑ | copy cosine | tokenizer cosine |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in records:
+        model, copy, tokenizer = r["model"], r["copy_current"], r["tokenizer_reconstruction"]
+        lines.append(
+            f"| {r['task']}-{r['variant']}-s{r['seed']} | {r['windows']} | {pair(model, 'l2')} | {pair(copy, 'l2')} | "
+            f"{pair(tokenizer, 'l2')} | {pair(model, 'cosine')} | {pair(copy, 'cosine')} | "
+            f"{pair(tokenizer, 'cosine')} |"
+        )
+    lines += ["", "Per future offset (model / copy), l2 [mm] and cosine:", ""]
+    for r in records:
+        per = [
+            f"t+{k}: {r['model']['l2_per_offset'][str(k)]:.4f} / {r['copy_current']['l2_per_offset'][str(k)]:.4f}, "
+            f"{r['model']['cosine_per_offset'][str(k)]:.3f} / {r['copy_current']['cosine_per_offset'][str(k)]:.3f}"
+            for k in r["offsets"]
+        ]
+        lines.append(f"- {r['task']}-{r['variant']}-s{r['seed']}: " + "; ".join(per))
+    return "\n".join(lines) + "\n"
+
+
 def main(argv: list[str] | None = None) -> dict:
     argv = sys.argv[1:] if argv is None else argv
     args = parse_args(argv)
     results = Path(args.results)
+    if args.table == "table3":
+        summary = run_table3(args, results)
+        print((results / "table3.md").read_text())
+        return summary
     cells_dir = results / "table1" / "cells"
     cells_dir.mkdir(parents=True, exist_ok=True)
     if not args.summarise:
