@@ -482,28 +482,36 @@ def test_action_noise_is_a_stationary_ar1_process_on_the_arm_only():
             ActionNoise(**bad)
 
 
-def test_noisy_demonstrations_store_the_expert_action_and_the_states_of_the_perturbed_one():
-    """Under execution noise the stored states are the ones the perturbed actions reach (replaying
-    ``perturb(stored action)`` from the same reset gives them bit for bit) while the stored labels are the
-    expert's own actions, which differ from the executed ones."""
+def test_noisy_demonstrations_label_the_experts_intent_on_the_states_of_the_perturbed_execution():
+    """Under execution noise the stored states are the ones the perturbed actions reach, and the label is the
+    expert's intended step: its action plus the last step's perturbation, which its action undoes (the
+    commanded pose it corrects is not observed). The intent is smoother than the raw actions, which carry that
+    correction as step-to-step noise."""
     noise = ActionNoise(std=0.3, correlation=0.8)
     env = data_module._make_env(vtwam_gym.task_id(TASK))
     try:
         record, steps = data_module._rollout(env, vtwam_gym.make_expert(env), 11, False, noise)
         assert record["action_noise_std"] == 0.3
-        length = record["length"]
-        labels = steps["action"][:length].numpy()
-        perturb = noise.sampler(11)
-        executed = np.stack([perturb(label) for label in labels])
-        assert np.abs(executed - labels)[:, :6].mean() > 0.1
+        expert, perturb = vtwam_gym.make_expert(env), noise.sampler(11)
         obs, _ = env.reset(seed=11, options={"disturbance": False})
-        replayed = [obs["proprio"]]
-        for action in executed:
-            obs, *_ = env.step(action)
-            replayed.append(obs["proprio"])
+        states, raw, intents, offset = [obs["proprio"]], [], [], np.zeros(7, dtype=np.float32)
+        for _ in range(record["length"]):
+            action = np.asarray(expert(obs), dtype=np.float32)
+            raw.append(action)
+            intents.append(np.clip(action + offset, -1.0, 1.0))
+            executed = perturb(action)
+            offset = executed - action
+            obs, *_ = env.step(executed)
+            states.append(obs["proprio"])
     finally:
         env.close()
-    assert np.array_equal(np.stack(replayed).astype(np.float32), steps["proprio"].numpy())
+    assert np.array_equal(np.stack(states).astype(np.float32), steps["proprio"].numpy())
+    labels = steps["action"][: record["length"]].numpy()
+    assert np.array_equal(labels, np.stack(intents))
+    roughness = {
+        name: np.abs(np.diff(a[:, :3], axis=0)).mean() for name, a in (("raw", np.stack(raw)), ("label", labels))
+    }
+    assert roughness["label"] < 0.5 * roughness["raw"], roughness
 
 
 def test_a_folder_keeps_the_noise_it_was_collected_with(dataset_dir, tmp_path):

@@ -9,7 +9,6 @@ import shutil
 from pathlib import Path
 
 import av
-import gymnasium as gym
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
@@ -87,19 +86,22 @@ def test_export_has_lerobot_v3_layout_and_schema(exported, native):
 
 
 def test_rewards_are_the_environments_and_done_marks_the_end(exported, native):
-    """``next.reward`` equals the rewards the environment gives the same executed actions from the same seed."""
+    """``next.reward`` (replayed with the camera off) equals the rewards of the collection itself, rerun with the
+    camera on as it was collected."""
+    from vtwam_policy import data as data_module
+
     table = pq.read_table(exported / "data" / "chunk-000" / "file-000.parquet")
     dataset = DemoDataset(native)
-    record, steps = dataset.episode_records[1], dataset.episode(1)
+    record = dataset.episode_records[1]
     assert record["disturbed"]
-    env = gym.make(vtwam_gym.task_id(TASK), camera=False)
-    env.reset(seed=record["seed"], options={"disturbance": True})
-    perturb = ActionNoise(0.3, 0.8).sampler(record["seed"])
-    rewards = [env.step(perturb(a))[1] for a in steps["action"][: record["length"]].numpy()]
+    env = data_module._make_env(vtwam_gym.task_id(TASK))
+    rewards: list[float] = []
+    data_module._rollout(env, vtwam_gym.make_expert(env), record["seed"], True, ActionNoise(0.3, 0.8), rewards=rewards)
     env.close()
     first = dataset.episode_records[0]["length"] + 1
     exported_rewards = table["next.reward"].to_numpy()[first : first + record["length"]]
-    assert np.array_equal(exported_rewards, np.asarray(rewards, dtype=np.float32))
+    assert len(rewards) == record["length"] and np.array_equal(exported_rewards, np.asarray(rewards, dtype=np.float32))
+    assert np.abs(exported_rewards).sum() > 0
     done = table["next.done"].to_numpy()[first : first + record["length"] + 1]
     assert not done[:-2].any() and done[-2:].all()
 

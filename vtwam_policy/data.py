@@ -316,10 +316,17 @@ atexit.register(close_envs)  # (a worker process's environment, closed when the 
 @dataclasses.dataclass(frozen=True)
 class ActionNoise:
     """DART-style execution noise (Laskey et al., 2017): the collector executes the expert's action plus an
-    AR(1) Gaussian perturbation on the arm's six dimensions, and stores the expert's clean action as the
-    label. The expert is closed-loop, so the data then holds states off its nominal path (too deep, too
-    hard, beside the hole) together with the correction it makes there, which is what a policy that drifts
-    needs to imitate. The gripper command is never perturbed (a drop ends the episode).
+    AR(1) Gaussian perturbation on the arm's six dimensions. The expert is closed-loop, so the data then holds
+    states off its nominal path (too deep, too hard, beside the hole) together with the expert's response there,
+    which is what a policy that drifts needs to imitate. The gripper command is never perturbed (a drop ends
+    the episode).
+
+    The label is the expert's *intended* step, ``clip(a_t + δ_{t-1})``, not its raw action ``a_t``: actions
+    move the controller's commanded pose, so after a perturbation ``δ_{t-1}`` the expert's next action also
+    undoes it (``a_t = intent_t - δ_{t-1}``), and the commanded pose is not in the observation, so that part
+    is noise a policy cannot predict. Labelled with raw actions, 100 WipeBoard demonstrations under std 0.3
+    trained to a final action loss of 1.20 (0.18 without noise) and a policy that scored 0.000 on 40
+    validation trials.
 
     ``std``: stationary standard deviation of the perturbation in action units ([-1, 1] spans ±5 mm and
     ±0.05 rad per step, so 0.3 is 1.5 mm); 0 turns it off. ``correlation``: AR(1) coefficient ρ per
@@ -360,7 +367,7 @@ def run_expert_episode(
     env_id: str, seed: int, disturbed: bool, noise: ActionNoise = ActionNoise()
 ) -> tuple[dict, TensorDict]:
     """Roll out the task's expert for one episode, in this process's environment of the task, executing its
-    actions perturbed by ``noise`` (none by default) and recording its clean ones.
+    actions perturbed by ``noise`` (none by default) and recording its intended ones (:class:`ActionNoise`).
 
     Returns ``(record, steps)``: the record (seed, length T, final score, success, disturbance plan) and
     the episode TensorDict of batch size [T + 1] described in the module docstring.
@@ -371,22 +378,33 @@ def run_expert_episode(
     return _rollout(env, vtwam_gym.make_expert(env, tactile_feedback=True), seed, disturbed, noise)
 
 
-def _rollout(env, expert, seed: int, disturbed: bool, noise: ActionNoise = ActionNoise()) -> tuple[dict, TensorDict]:
+def _rollout(
+    env, expert, seed: int, disturbed: bool, noise: ActionNoise = ActionNoise(), rewards: list | None = None
+) -> tuple[dict, TensorDict]:
+    """The collection's control loop for one episode (see :func:`run_expert_episode`). An environment made with
+    ``camera=False`` gives episodes without ``wrist_rgb``; ``rewards``, if given, receives every step's reward
+    (the stored format keeps none)."""
     obs, info = env.reset(seed=seed, options={"disturbance": disturbed})
     perturb = noise.sampler(seed)
-    rows: dict[str, list] = {"wrist_rgb": [], "tactile": [], "proprio": [], "action": []}
+    frame_keys = [key for key in ("wrist_rgb", "tactile", "proprio") if key in obs]
+    rows: dict[str, list] = {key: [] for key in (*frame_keys, "action")}
     contact_force, score = [info["contact_force"]], [info["score"]]
+    offset = None  # executed minus expert action of the last step (ActionNoise: the label is the intent)
     while True:
         action = np.asarray(expert(obs), dtype=np.float32)
-        for key in ("wrist_rgb", "tactile", "proprio"):
+        for key in frame_keys:
             rows[key].append(obs[key])
-        rows["action"].append(action)  # the label: the expert's own action, also under execution noise
-        obs, _, terminated, truncated, info = env.step(perturb(action))
+        rows["action"].append(action if offset is None else np.clip(action + offset, -1.0, 1.0))
+        executed = perturb(action)
+        offset = executed - action if noise.std else None
+        obs, reward, terminated, truncated, info = env.step(executed)
+        if rewards is not None:
+            rewards.append(float(reward))
         contact_force.append(info["contact_force"])
         score.append(info["score"])
         if terminated or truncated:
             break
-    for key in ("wrist_rgb", "tactile", "proprio"):
+    for key in frame_keys:
         rows[key].append(obs[key])
     rows["action"].append(np.zeros_like(rows["action"][0]))
     length = len(rows["action"]) - 1
@@ -396,7 +414,7 @@ def _rollout(env, expert, seed: int, disturbed: bool, noise: ActionNoise = Actio
     action_is_pad[-1] = True
     steps = TensorDict(
         {
-            "wrist_rgb": torch.from_numpy(np.stack(rows["wrist_rgb"])),
+            **({"wrist_rgb": torch.from_numpy(np.stack(rows["wrist_rgb"]))} if "wrist_rgb" in rows else {}),
             "tactile": torch.from_numpy(tactile),
             "proprio": torch.from_numpy(np.stack(rows["proprio"]).astype(np.float32)),
             "action": torch.from_numpy(np.clip(np.stack(rows["action"]), -1.0, 1.0)),

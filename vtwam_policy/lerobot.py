@@ -26,10 +26,10 @@ ended the episode (``next.done``); the last frame is the final observation, with
 What is lossy, and by how much: the wrist video (AV1 or H.264 at ``crf``; mean absolute error ~1–2 of 255
 levels at the default), and the tactile field, rounded to ``tactile_mantissa_bits`` bits of float32 mantissa
 (10 by default: a relative error ≤ 2^-11, ≤ 0.5 µm on these fields) so that it compresses; everything else
-round-trips bit for bit. The native format does not store rewards, so the export replays every episode
-(camera off) from its seed with its recorded actions (and its collection's execution noise) and takes the
-environment's rewards, refusing the export if the replay does not reproduce the stored proprio and touch
-exactly.
+round-trips bit for bit. The native format does not store rewards, so the export replays every episode's
+collection (the expert from the episode's seed, with the collection's execution noise, camera off) and takes the
+environment's rewards, refusing the export if the replay does not reproduce the stored proprio, touch and action
+labels exactly.
 """
 
 from __future__ import annotations
@@ -59,6 +59,7 @@ from vtwam_policy.data import (
     DemoDataset,
     _atomic_write_json,
     _episode_dirname,
+    _rollout,
     _stats_to_json,
     _write_episode,
     compute_dataset_stats,
@@ -213,28 +214,26 @@ class _PixelStats:
 
 
 def replay_rewards(env, record: dict, steps: TensorDict, noise: ActionNoise) -> np.ndarray:
-    """The environment's reward of every step of a stored episode, by replaying it from its seed: (T,) float32.
+    """The environment's reward of every step of a stored episode, by replaying its collection
+    (``vtwam_policy.data._rollout``: the task's expert from the episode's seed, its actions perturbed by the
+    collection's ``noise``) in ``env`` (``camera=False`` is enough). (T,) float32.
 
-    ``env``: the task's environment (``camera=False`` is enough). The executed actions are the stored expert
-    actions perturbed by the collection's ``noise``, as they were collected. DatasetError if the replay's
-    proprio or touch differ from the stored ones at any step (another library version, another task).
+    DatasetError if the replay's proprio, touch or action labels differ from the stored ones anywhere (another
+    version of the environment or the expert, another task): its rewards would be another episode's.
     """
-    length = record["length"]
-    obs, _ = env.reset(seed=record["seed"], options={"disturbance": record["disturbed"]})
-    perturb = noise.sampler(record["seed"])
-    actions = steps["action"][:length].numpy()
-    proprio, tactile = steps["proprio"].numpy(), steps["tactile"].numpy()
-    rewards = np.zeros(length, dtype=np.float32)
-    for t in range(length):
-        if not (
-            np.array_equal(obs["proprio"].astype(np.float32), proprio[t]) and np.array_equal(obs["tactile"], tactile[t])
-        ):
+    from vtwam_gym import make_expert
+
+    rewards: list[float] = []
+    _, replayed = _rollout(
+        env, make_expert(env, tactile_feedback=True), record["seed"], record["disturbed"], noise, rewards=rewards
+    )
+    for key in ("proprio", "tactile", "action"):
+        if replayed[key].shape != steps[key].shape or not torch.equal(replayed[key], steps[key]):
             raise DatasetError(
-                f"episode seed {record['seed']}: replaying its actions does not reproduce its observation at step "
-                f"{t}; it was collected by another version of the environment, so its rewards cannot be recovered"
+                f"episode seed {record['seed']}: replaying its collection does not reproduce its {key}; it was "
+                "collected by another version of the environment or expert, so its rewards cannot be recovered"
             )
-        obs, rewards[t], *_ = env.step(perturb(actions[t]))
-    return rewards
+    return np.asarray(rewards, dtype=np.float32)
 
 
 # ------------------------------------------------------------------------------------------- export
