@@ -39,8 +39,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         "--action-noise",
         type=float,
         default=0.0,
-        help="DART-style: std of the AR(1) noise added to the executed arm action (the stored label stays "
-        "the expert's; 0.3 = 1.5 mm a step)",
+        help="DART-style: std of the AR(1) noise added to the executed arm action (the stored label is the "
+        "expert's intended step; 0.3 = 1.5 mm a step)",
     )
     parser.add_argument("--noise-correlation", type=float, default=0.8, help="AR(1) coefficient of that noise")
     parser.add_argument("--workers", type=int, default=2, help="rollout processes (1: in this process)")
@@ -70,7 +70,7 @@ def main(argv: list[str] | None = None) -> dict:
             seed=args.seed,
             max_attempts=args.max_attempts,
             progress=progress,
-            noise=ActionNoise(args.action_noise, args.noise_correlation if args.action_noise else 0.0),
+            noise=ActionNoise(args.action_noise, args.noise_correlation),
         )
     finally:
         bar.close()

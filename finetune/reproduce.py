@@ -64,7 +64,7 @@ from vtwam_policy.stats import (  # noqa: E402
     percentile_interval,
     wilson_interval,
 )
-from vtwam_policy.tactile_eval import tactile_prediction_quality  # noqa: E402
+from vtwam_policy.tactile_eval import predicts_touch, tactile_prediction_quality  # noqa: E402
 from vtwam_policy.train import (  # noqa: E402
     CHECKPOINTS_DIR,
     LATEST_FILE,
@@ -139,7 +139,7 @@ def table1_cells(tasks: list[str], variants: list[str], seeds: list[int] | None)
 
 def action_noise(args: argparse.Namespace) -> ActionNoise:
     """The demonstrations' DART-style execution noise (none by default)."""
-    return ActionNoise(args.action_noise, args.noise_correlation if args.action_noise else 0.0)
+    return ActionNoise(args.action_noise, args.noise_correlation)
 
 
 def cell_data_dir(task: str, args: argparse.Namespace) -> Path:
@@ -588,11 +588,6 @@ def run_workers(argv: list[str], workers: int) -> None:
 
 HELDOUT_EPISODES = 10  # held-out demonstrations per task for Table III
 HELDOUT_SEED = 300_000  # their env seeds: never trained on, apart from the test (100000+) and validation (200000+)
-
-
-def predicts_touch(variant: str) -> bool:
-    flags = VARIANTS[variant]
-    return flags.has_tactile_expert and flags.predicts_future
 
 
 def run_table3(args: argparse.Namespace, results: Path) -> dict:

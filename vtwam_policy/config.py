@@ -273,8 +273,15 @@ class VTWAMConfig:
         return self.image_size // self.visual_downsample
 
     @property
+    def visual_token_grid(self) -> tuple[int, int]:
+        """(rows, columns) of one frame's visual tokens: the latent side over the patch, both ways."""
+        side = self.visual_latent_side // self.visual_patch
+        return side, side
+
+    @property
     def visual_tokens_per_frame(self) -> int:
-        return (self.visual_latent_side // self.visual_patch) ** 2
+        rows, cols = self.visual_token_grid
+        return rows * cols
 
     @property
     def tactile_latent_hw(self) -> tuple[int, int]:
@@ -285,10 +292,16 @@ class VTWAMConfig:
         return height, width
 
     @property
-    def tactile_tokens_per_frame(self) -> int:
+    def tactile_token_grid(self) -> tuple[int, int]:
+        """(rows, columns) of one frame's tactile tokens: the latent grid over the patch, padded up."""
         height, width = self.tactile_latent_hw
         patch_h, patch_w = self.tactile_patch
-        return -(-height // patch_h) * -(-width // patch_w)
+        return -(-height // patch_h), -(-width // patch_w)
+
+    @property
+    def tactile_tokens_per_frame(self) -> int:
+        rows, cols = self.tactile_token_grid
+        return rows * cols
 
     # --------------------------------------------------------------- validation
     def validate(self) -> None:

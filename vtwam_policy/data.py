@@ -184,25 +184,36 @@ def disk_usage_bytes(path: str | os.PathLike) -> int:
 # ------------------------------------------------------------------------------ episode files
 
 
+@contextlib.contextmanager
+def atomic_folder(final: Path):
+    """Yield a new temporary folder beside ``final`` (named ``TEMP_PREFIX…``, so a scan can tell it from a
+    finished one); rename it to ``final`` when the block ends, remove it when the block raises."""
+    temporary = final.parent / f"{TEMP_PREFIX}{final.name}.{os.getpid()}"
+    shutil.rmtree(temporary, ignore_errors=True)
+    temporary.mkdir(parents=True)
+    try:
+        yield temporary
+    except BaseException:
+        shutil.rmtree(temporary, ignore_errors=True)
+        raise
+    os.rename(temporary, final)
+
+
 def _write_episode(episodes_dir: Path, record: dict, steps: TensorDict) -> Path:
     """Write one episode under a temporary folder, checksum it, then rename it into place."""
     final = episodes_dir / _episode_dirname(record["seed"])
-    temporary = episodes_dir / f"{TEMP_PREFIX}{final.name}.{os.getpid()}"
-    if temporary.exists():
-        shutil.rmtree(temporary)
-    temporary.mkdir(parents=True)
-    steps.memmap(temporary / EPISODE_DATA, num_threads=0)
-    files = {}
-    for key in steps.keys():
-        data_file = temporary / EPISODE_DATA / f"{key}.memmap"
-        files[key] = {
-            "shape": list(steps[key].shape),
-            "dtype": str(steps[key].dtype).removeprefix("torch."),
-            "bytes": data_file.stat().st_size,
-            "crc32": _crc32_file(data_file),
-        }
-    _atomic_write_json(temporary / EPISODE_RECORD, {**record, "format_version": FORMAT_VERSION, "files": files})
-    os.rename(temporary, final)
+    with atomic_folder(final) as temporary:
+        steps.memmap(temporary / EPISODE_DATA, num_threads=0)
+        files = {}
+        for key in steps.keys():
+            data_file = temporary / EPISODE_DATA / f"{key}.memmap"
+            files[key] = {
+                "shape": list(steps[key].shape),
+                "dtype": str(steps[key].dtype).removeprefix("torch."),
+                "bytes": data_file.stat().st_size,
+                "crc32": _crc32_file(data_file),
+            }
+        _atomic_write_json(temporary / EPISODE_RECORD, {**record, "format_version": FORMAT_VERSION, "files": files})
     return final
 
 
@@ -341,6 +352,15 @@ class ActionNoise:
             raise ValueError(f"action noise std must be a finite number >= 0, got {self.std!r}")
         if not 0.0 <= self.correlation < 1.0:
             raise ValueError(f"action noise correlation must be in [0, 1), got {self.correlation!r}")
+        if self.std == 0.0:  # no noise has no correlation: every noise-free collection has the same settings
+            object.__setattr__(self, "correlation", 0.0)
+
+    @classmethod
+    def of_collection(cls, collection: Mapping[str, Any]) -> ActionNoise:
+        """The noise a dataset's ``collection`` settings (``dataset.json``) record; none for folders written
+        before the setting existed (:data:`SETTING_DEFAULTS`)."""
+        settings = SETTING_DEFAULTS | dict(collection)
+        return cls(settings["action_noise"], settings["noise_correlation"])
 
     def sampler(self, seed: int) -> Callable[[np.ndarray], np.ndarray]:
         """A function ``executed = perturb(action)`` for one episode, seeded by the episode's env seed (the
@@ -634,8 +654,8 @@ def collect_demonstrations(
     Rerun on the same ``out`` after an interruption, it keeps every complete episode, deletes
     half-written ones and skips seeds already tried.  ``progress(kept, failed, episodes)`` is called
     once at the start and after every attempt.  ``noise`` perturbs the executed actions (DART-style,
-    :class:`ActionNoise`; the stored actions stay the expert's).  When done it writes ``stats.json`` and the final
-    ``dataset.json`` and returns a summary dict (counts, wall time, size on disk).
+    :class:`ActionNoise`; the stored actions are the expert's intended steps).  When done it writes
+    ``stats.json`` and the final ``dataset.json`` and returns a summary dict (counts, wall time, size on disk).
     """
     import vtwam_gym
 
@@ -670,14 +690,13 @@ def ensure_demonstrations(
     None accepts the folder's and collects a new one without noise."""
     metadata_path = Path(out) / METADATA_FILE
     metadata = json.loads(metadata_path.read_text()) if metadata_path.is_file() else {}
-    collection = SETTING_DEFAULTS | metadata.get("collection", {})
-    held = ActionNoise(collection["action_noise"], collection["noise_correlation"])
+    held = ActionNoise.of_collection(metadata.get("collection", {}))
     if noise is None:  # whatever the folder was collected with; a new folder without noise
         noise = held
     elif metadata and held != noise:
         raise ValueError(
-            f"{out} holds demonstrations collected with action noise std {collection['action_noise']}, correlation "
-            f"{collection['noise_correlation']}; asked for {noise.std}, {noise.correlation}: use another folder"
+            f"{out} holds demonstrations collected with action noise std {held.std}, correlation "
+            f"{held.correlation}; asked for {noise.std}, {noise.correlation}: use another folder"
         )
     if metadata.get("complete") and metadata.get("num_episodes", 0) >= (episodes or 1):
         return
@@ -710,7 +729,7 @@ def _collect(
     """The body of :func:`collect_demonstrations`, run while holding the folder's lock."""
     env_id, seed = settings["env_id"], settings["base_seed"]
     disturbed_fraction, keep_failed = settings["disturbed_fraction"], settings["keep_failed"]
-    noise = ActionNoise(settings["action_noise"], settings["noise_correlation"])
+    noise = ActionNoise.of_collection(settings)
     episodes_dir = out / EPISODES_DIR
     kept = _scan_episodes(episodes_dir)
     failed = {int(r["seed"]): r for r in (previous or {}).get("failed_discarded", [])}
@@ -754,10 +773,9 @@ def _collect(
         if workers == 1:
             close_envs()
 
-    stats = compute_dataset_stats(
-        [_map_episode(episodes_dir / _episode_dirname(s), kept[s]["length"]) for s in sorted(kept)]
+    write_dataset_stats(
+        out, [_map_episode(episodes_dir / _episode_dirname(s), kept[s]["length"]) for s in sorted(kept)]
     )
-    _atomic_write_json(out / STATS_FILE, {"format_version": FORMAT_VERSION, "stats": _stats_to_json(stats)})
     wall = time.perf_counter() - start
     metadata = _write_metadata(out, settings, kept, failed, complete=True)
     return {
@@ -790,6 +808,12 @@ def compute_dataset_stats(episodes: list[TensorDict]) -> dict[str, dict[str, tor
         )
 
     return compute_normalization(rows(steps) for steps in episodes)
+
+
+def write_dataset_stats(out: Path, episodes: list[TensorDict]) -> None:
+    """``out/stats.json``: :func:`compute_dataset_stats` of ``episodes``, written atomically."""
+    stats = compute_dataset_stats(episodes)
+    _atomic_write_json(out / STATS_FILE, {"format_version": FORMAT_VERSION, "stats": _stats_to_json(stats)})
 
 
 def _stats_to_json(stats: Mapping[str, Mapping[str, torch.Tensor]]) -> dict:

@@ -35,10 +35,10 @@ labels exactly.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
-import shutil
 import time
 from pathlib import Path
 from typing import Any
@@ -51,18 +51,15 @@ from vtwam_policy.data import (
     EPISODE_KEYS,
     EPISODES_DIR,
     METADATA_FILE,
-    SETTING_DEFAULTS,
-    STATS_FILE,
-    TEMP_PREFIX,
     ActionNoise,
     DatasetError,
     DemoDataset,
     _atomic_write_json,
     _episode_dirname,
     _rollout,
-    _stats_to_json,
     _write_episode,
-    compute_dataset_stats,
+    atomic_folder,
+    write_dataset_stats,
 )
 from vtwam_policy.video import Mp4Writer, iter_video
 
@@ -261,13 +258,8 @@ def export_lerobot(
         raise FileExistsError(f"{out} exists; export into a new folder")
     dataset = DemoDataset(src)
     metadata = dataset.metadata
-    collection = SETTING_DEFAULTS | metadata.get("collection", {})
-    noise = ActionNoise(collection["action_noise"], collection["noise_correlation"])
-    temporary = out.parent / f"{TEMP_PREFIX}{out.name}.{os.getpid()}"
-    shutil.rmtree(temporary, ignore_errors=True)
-    temporary.mkdir(parents=True)
-    env = gym.make(metadata["env_id"], camera=False)
-    try:
+    noise = ActionNoise.of_collection(metadata.get("collection", {}))
+    with contextlib.closing(gym.make(metadata["env_id"], camera=False)) as env, atomic_folder(out) as temporary:
         height, width = EPISODE_KEYS["wrist_rgb"][0][:2]
         columns: dict[str, list[np.ndarray]] = {
             name: [] for name in _features(height, width, codec) if name != VIDEO_KEY
@@ -297,12 +289,6 @@ def export_lerobot(
         info["vtwam"] = {"exported_from": str(src), "tactile_mantissa_bits": tactile_mantissa_bits, "crf": crf}
         _atomic_write_json(temporary / "meta" / "info.json", info)
         _atomic_write_json(temporary / NATIVE_METADATA, metadata)
-    except BaseException:
-        shutil.rmtree(temporary, ignore_errors=True)
-        raise
-    finally:
-        env.close()
-    os.rename(temporary, out)
     sizes = {part: _folder_bytes(out / part) for part in ("data", "videos", "meta")}
     return {
         "out": str(out),
@@ -452,13 +438,16 @@ def read_info(root: str | os.PathLike) -> dict:
         raise DatasetError(f"{path} is missing or not JSON ({error})") from error
     if not str(info.get("codebase_version", "")).startswith("v3."):
         raise DatasetError(f"{path}: codebase_version {info.get('codebase_version')!r}; this reads LeRobot v3.x")
+
+    def kind(feature: dict) -> tuple:
+        return feature.get("dtype"), feature.get("shape")
+
     features = info.get("features", {})
     expected = _features(*EPISODE_KEYS["wrist_rgb"][0][:2], codec="av1")
     wrong = {
-        name: (features.get(name, {}).get("dtype"), features.get(name, {}).get("shape"))
+        name: kind(features.get(name, {}))
         for name, feature in expected.items()
-        if (features.get(name, {}).get("dtype"), features.get(name, {}).get("shape"))
-        != (feature["dtype"], feature["shape"])
+        if kind(features.get(name, {})) != kind(feature)
     }
     if wrong:
         raise DatasetError(f"{path}: features missing or of another dtype/shape than vtwam's: {wrong}")
@@ -475,6 +464,7 @@ def read_info(root: str | os.PathLike) -> dict:
 def import_lerobot(src: str | os.PathLike, out: str | os.PathLike, progress: bool = True) -> dict:
     """Import a LeRobot folder written by :func:`export_lerobot` into a native dataset folder ``out`` (which
     must not exist; written beside it and renamed into place). Returns a summary."""
+    import pyarrow as pa
     import pyarrow.parquet as pq
     from tqdm import tqdm
 
@@ -488,10 +478,7 @@ def import_lerobot(src: str | os.PathLike, out: str | os.PathLike, progress: boo
     data_files = sorted((src / "data").glob("*/*.parquet"))
     if not data_files:
         raise DatasetError(f"{src / 'data'} holds no parquet files")
-    tables = [pq.read_table(path) for path in data_files]
-    import pyarrow as pa
-
-    table = pa.concat_tables(tables)
+    table = pa.concat_tables([pq.read_table(path) for path in data_files])
     if table.num_rows != info["total_frames"]:
         raise DatasetError(f"{src}: the data holds {table.num_rows} frames, info.json says {info['total_frames']}")
     episodes = pq.read_table(src / EPISODES_PATH).to_pylist()
@@ -501,10 +488,8 @@ def import_lerobot(src: str | os.PathLike, out: str | os.PathLike, progress: boo
         key: _column_values(table[name], features[name]["shape"], features[name]["dtype"])
         for key, name in FEATURE_NAMES.items()
     }
-    temporary = out.parent / f"{TEMP_PREFIX}{out.name}.{os.getpid()}"
-    shutil.rmtree(temporary, ignore_errors=True)
-    (temporary / EPISODES_DIR).mkdir(parents=True)
-    try:
+    with atomic_folder(out) as temporary:
+        (temporary / EPISODES_DIR).mkdir()
         frames = _video_frames(src, info)
         written = []
         for episode, entry in tqdm(
@@ -527,18 +512,11 @@ def import_lerobot(src: str | os.PathLike, out: str | os.PathLike, progress: boo
             record = {k: v for k, v in entry.items() if k != "dir"}
             _write_episode(temporary / EPISODES_DIR, record, steps)
             written.append(steps)
-        stats = compute_dataset_stats(written)
-        _atomic_write_json(
-            temporary / STATS_FILE, {"format_version": metadata["format_version"], "stats": _stats_to_json(stats)}
-        )
+        write_dataset_stats(temporary, written)
         metadata["imported_from_lerobot"] = {"folder": str(src), "info_sha256": _info_digest(src)}
         for entry in metadata["episodes"]:
             entry["dir"] = f"{EPISODES_DIR}/{_episode_dirname(entry['seed'])}"
         _atomic_write_json(temporary / METADATA_FILE, metadata)
-    except BaseException:
-        shutil.rmtree(temporary, ignore_errors=True)
-        raise
-    os.rename(temporary, out)
     DemoDataset(out)  # validate what was written
     return {"out": str(out), "episodes": len(episodes), "frames": table.num_rows, "wall_s": time.perf_counter() - start}
 

@@ -150,15 +150,11 @@ class VTWAM(nn.Module):
             {m: nn.Parameter(torch.randn(1, token_counts[m], widths[m]) * 0.02) for m in experts}
         )
         if config.spatial_positions:  # fixed codes of where a token sits in its frame (not saved: derived)
-            side = config.visual_latent_side // patch
-            tactile_h, tactile_w = (
-                -(-n // p) for n, p in zip(config.tactile_latent_hw, config.tactile_patch, strict=True)
-            )
             grids = {
-                "visual": (side, side, config.num_visual_frames),
-                "tactile": (tactile_h, tactile_w, config.num_tactile_frames),
+                "visual": (config.visual_token_grid, config.num_visual_frames),
+                "tactile": (config.tactile_token_grid, config.num_tactile_frames),
             }
-            for name, (rows, cols, frames) in grids.items():
+            for name, ((rows, cols), frames) in grids.items():
                 if name in experts:
                     codes = grid_positions(rows, cols, widths[name]).repeat(frames, 1).unsqueeze(0)
                     self.register_buffer(f"grid_positions_{name}", codes, persistent=False)

@@ -22,9 +22,18 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+from tensordict import TensorDict
+
+from vtwam_policy.config import variant_flags
 
 #: a taxel counts as deformed by contact where its true |Δ| exceeds this [mm]
 ACTIVE_MM = 0.01
+
+
+def predicts_touch(variant: str) -> bool:
+    """Whether ``variant`` predicts future touch (has a tactile expert and denoises the future)."""
+    flags = variant_flags(variant)
+    return flags.has_tactile_expert and flags.predicts_future
 
 
 def _taxel_vectors(fields: torch.Tensor) -> torch.Tensor:
@@ -57,7 +66,7 @@ def tactile_prediction_quality(model, dataset, stride: int = 8, batch_size: int 
     from vtwam_policy.tokenizers import tokenize_instruction
 
     config = model.config
-    if not config.predicts_future or not config.has_tactile:
+    if not predicts_touch(config.variant):
         raise ValueError(f"variant {config.variant!r} does not predict touch")
     tokens = tokenize_instruction(dataset.metadata["instruction"], config.instruction_length, config.instruction_vocab)
     index = dataset.window_index()  # (episode, step) of every window
@@ -69,14 +78,20 @@ def tactile_prediction_quality(model, dataset, stride: int = 8, batch_size: int 
     for chunk in picks.split(batch_size):
         batch = dataset.windows(chunk)
         first_frames = torch.stack([dataset.episode(int(e))["tactile"][0] for e in index[chunk, 0]])
-        observation = batch.select("wrist_rgb", "tactile", "proprio").clone()
-        observation["wrist_rgb"], observation["tactile"] = batch["wrist_rgb"][:, 0], batch["tactile"][:, 0]
-        observation["instruction_tokens"] = tokens.expand(len(chunk), -1)
-        with torch.no_grad():
-            predicted = model.predict_action_chunk(observation, mode="joint", generator=generator)["tactile"]
+        observation = TensorDict(
+            {
+                "wrist_rgb": batch["wrist_rgb"][:, 0],
+                "tactile": batch["tactile"][:, 0],
+                "proprio": batch["proprio"],
+                "instruction_tokens": tokens.expand(len(chunk), -1),
+            },
+            batch_size=[len(chunk)],
+        )
         true, valid = batch["tactile"][:, 1:], ~batch["tactile_is_pad"][:, 1:]
         current = batch["tactile"][:, :1].expand_as(true)
-        with torch.no_grad():  # the best any prediction in the tokenizer's latent space can do
+        with torch.no_grad():
+            predicted = model.predict_action_chunk(observation, mode="joint", generator=generator)["tactile"]
+            # the best any prediction in the tokenizer's latent space can do
             reconstructed = model.decode_tactile(model.encode_tactile(true), true.shape[1])
         for name, guess in (
             ("model", predicted),

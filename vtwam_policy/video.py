@@ -105,8 +105,9 @@ class Mp4Writer:
         return self
 
     def _open_stream(self, height: int, width: int) -> None:
-        self._time_base = Fraction(self.fps).limit_denominator(1001) ** -1
-        stream = self._container.add_stream(CODECS[self.codec], rate=Fraction(self.fps).limit_denominator(1001))
+        rate = Fraction(self.fps).limit_denominator(1001)
+        self._time_base = 1 / rate
+        stream = self._container.add_stream(CODECS[self.codec], rate=rate)
         stream.width, stream.height = width + width % 2, height + height % 2
         stream.pix_fmt = PIX_FMT
         stream.time_base = self._time_base
