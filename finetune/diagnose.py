@@ -7,7 +7,8 @@ Rolls the policy and the expert out on the same validation seeds (200000, ...; n
 per force band, the share of steps, the mean dz action and how far the commanded TCP leads the measured one along z
 (``vtwam_policy.diagnostics``), whether the tactile tokenizer keeps the load the expert regulates on, and whether
 the policy's first action chunk follows where things are in the image (against the demonstrations' first chunks,
-and with another episode's image swapped in).
+and with another episode's image swapped in), and whether a linear map of the anchor frame's latents could
+(held-out R² of the next chunk's xy move).
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ import gymnasium as gym  # noqa: E402
 import vtwam_gym  # noqa: E402
 from vtwam_policy.data import DemoDataset  # noqa: E402
 from vtwam_policy.diagnostics import (  # noqa: E402
+    anchor_linear_probe,
     dataset_force_profile,
     first_chunk_localisation,
     force_profile,
@@ -65,6 +67,7 @@ def main(argv: list[str] | None = None) -> dict:
         if model.tactile_vae is not None:
             report["tactile_load_fidelity"] = tactile_load_fidelity(model, dataset)
         report["first_chunk_localisation"] = first_chunk_localisation(model, dataset)
+        report["anchor_linear_probe"] = anchor_linear_probe(model, dataset)
     env.close()
     run_dir = checkpoint.parent.parent if checkpoint.parent.name == CHECKPOINTS_DIR else checkpoint
     out = Path(args.out) if args.out else run_dir / "force_profile.json"
@@ -109,6 +112,15 @@ def print_profile(report: dict) -> None:
                 f"first chunk, {axis}: demonstrations spread {entry['demonstration_std_mm']:.1f} mm, policy "
                 f"{entry['policy_std_mm']:.1f} mm; correlation {entry['correlation']}, with another episode's "
                 f"image {entry['correlation_swapped_image']}"
+            )
+    if "anchor_linear_probe" in report:
+        probe = report["anchor_linear_probe"]
+        for axis in "xy":
+            entry = probe[axis]
+            print(
+                f"linear probe of the anchor latents, {axis}: held-out R² {entry['r2']:.3f} over "
+                f"{probe['frames']} frames, {entry['r2_first_frames']:.3f} on first frames "
+                f"(targets spread {entry['target_std_mm']:.1f} mm)"
             )
 
 

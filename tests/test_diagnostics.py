@@ -13,6 +13,7 @@ from vtwam_policy import VTWAM, VTWAMConfig
 from vtwam_policy.data import DemoDataset, collect_demonstrations
 from vtwam_policy.diagnostics import (
     FORCE_EDGES,
+    anchor_linear_probe,
     dataset_force_profile,
     first_chunk_localisation,
     force_profile,
@@ -95,3 +96,31 @@ def test_first_chunk_localisation_tells_a_policy_that_reads_the_image():
     assert report["x"]["correlation_swapped_image"] < 0.5  # ...and another episode's image leads it elsewhere
     assert report["y"]["demonstration_std_mm"] == 0 and report["y"]["correlation"] is None  # nothing to follow
     assert report["median_error_mm"] < 10
+
+
+class _BlurredColumnEncoder:
+    """A stand-in tokenizer: the image's column profile, blurred over ~8 px (so a linear map can interpolate)."""
+
+    config = VTWAMConfig.tiny()
+
+    def encode_visual(self, frames: torch.Tensor) -> torch.Tensor:
+        profile = frames.float().mean(dim=(-1, -3)).flatten(0, 1)  # (N, 128) column brightness
+        kernel = torch.exp(-0.5 * (torch.arange(-12, 13.0) / 4) ** 2)
+        blurred = torch.nn.functional.conv1d(profile[:, None], kernel[None, None], padding=12)
+        return blurred.reshape(frames.shape[0], -1, 16)
+
+
+class _NoisyYDataset(_ImageDataset):
+    """As :class:`_ImageDataset`, but y moves by a per-episode amount the image says nothing about."""
+
+    def episode(self, index: int) -> dict:
+        episode = super().episode(index)
+        episode["action"][:, 1] = float(torch.randn((), generator=torch.Generator().manual_seed(index))) * 0.2
+        return episode
+
+
+def test_anchor_linear_probe_reads_what_the_image_holds_and_not_what_it_does_not():
+    report = anchor_linear_probe(_BlurredColumnEncoder(), _NoisyYDataset(), steps=(0,))
+    assert report["frames"] == 20
+    assert report["x"]["r2"] > 0.9 and report["x"]["r2_first_frames"] == report["x"]["r2"]  # one frame each
+    assert report["y"]["target_std_mm"] > 5 and report["y"]["r2"] < 0.3  # held-out episodes: nothing to read

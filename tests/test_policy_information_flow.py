@@ -7,9 +7,9 @@ import torch
 from vtwam_policy import VTWAM, VTWAMConfig
 
 
-def make_model(variant: str) -> VTWAM:
+def make_model(variant: str, anchor_readout: bool = False) -> VTWAM:
     torch.manual_seed(0)
-    return VTWAM(VTWAMConfig.tiny(variant)).eval()
+    return VTWAM(VTWAMConfig.tiny(variant, anchor_readout=anchor_readout)).eval()
 
 
 def random_inputs(model: VTWAM, batch: int = 2, seed: int = 0):
@@ -24,7 +24,8 @@ def random_inputs(model: VTWAM, batch: int = 2, seed: int = 0):
         tokens[name] = torch.randn(batch, counts[name], dims[name], generator=generator)
         times[name] = torch.full((batch, counts[name]), 0.6)
         times[name][:, : clean[name]] = 0.0
-    context = model.encode_context(torch.randn(batch, 17, generator=generator))
+    anchor = tokens["visual"][:, : layout.n_first_visual]
+    context = model.encode_context(torch.randn(batch, 17, generator=generator), anchor_tokens=anchor)
     return tokens, times, context
 
 
@@ -38,9 +39,10 @@ def velocities_after(model, tokens, times, context, stream, start, stop=None):
     return before, after
 
 
+@pytest.mark.parametrize("anchor_readout", [False, True])
 @pytest.mark.parametrize("variant", ["vtwam", "asym_t0", "fastwam"])
-def test_future_vision_does_not_reach_touch_or_action(variant):
-    model = make_model(variant)
+def test_future_vision_does_not_reach_touch_or_action(variant, anchor_readout):
+    model = make_model(variant, anchor_readout)
     tokens, times, context = random_inputs(model)
     before, after = velocities_after(model, tokens, times, context, "visual", model.layout.n_first_visual)
     assert torch.equal(before["action"], after["action"])
@@ -91,9 +93,10 @@ def observation(model: VTWAM, batch: int = 2, seed: int = 1):
     return obs
 
 
+@pytest.mark.parametrize("anchor_readout", [False, True])
 @pytest.mark.parametrize("variant", ["vtwam", "asym_t0", "fastwam", "dp_tactile"])
-def test_visual_cache_and_joint_modes_agree(variant):
-    model = make_model(variant)
+def test_visual_cache_and_joint_modes_agree(variant, anchor_readout):
+    model = make_model(variant, anchor_readout)
     obs = observation(model)
     cached = model.predict_action_chunk(obs, mode="visual_cache", generator=torch.Generator().manual_seed(7))
     joint = model.predict_action_chunk(obs, mode="joint", generator=torch.Generator().manual_seed(7))
@@ -129,7 +132,7 @@ def _action_change_when_the_socket_moves(spatial: bool) -> float:
     """The largest change of the action velocities when the one distinct ("socket") token of a uniform anchor
     frame moves from grid cell 5 to cell 40, with the learned position embeddings at zero."""
     torch.manual_seed(0)
-    model = VTWAM(VTWAMConfig.tiny(spatial_positions=spatial)).eval()
+    model = VTWAM(VTWAMConfig.tiny(spatial_positions=spatial, anchor_readout=False)).eval()
     with torch.no_grad():
         for embedding in model.position_embeddings.values():
             embedding.zero_()
@@ -164,3 +167,37 @@ def test_grid_position_codes_tell_every_cell_apart():
     assert distances.min() > 0.5  # no two cells share a code
     with pytest.raises(ValueError, match="divisible by 4"):
         grid_positions(3, 3, 30)
+
+
+def test_anchor_readout_sees_where_the_socket_is_without_any_position_code():
+    """The anchor readout reads the flattened anchor frame, so it is position-aware by construction: with the
+    learned position embeddings at zero and no grid codes, moving the one distinct token of a uniform anchor
+    frame changes its context token, and through the cross-attention the actions."""
+    torch.manual_seed(0)
+    model = VTWAM(VTWAMConfig.tiny(anchor_readout=True)).eval()
+    with torch.no_grad():
+        for embedding in model.position_embeddings.values():
+            embedding.zero_()
+    tokens, times, _ = random_inputs(model)
+    anchor = model.layout.n_first_visual
+    tokens["visual"][:, :anchor] = tokens["visual"][:, :1]
+    socket = 3 * torch.randn(tokens["visual"].shape[0], tokens["visual"].shape[2])
+    proprio = torch.zeros(tokens["visual"].shape[0], 17)
+    actions, readouts = [], []
+    for cell in (5, 40):
+        moved = {k: v.clone() for k, v in tokens.items()}
+        moved["visual"][:, cell] = socket
+        with torch.no_grad():
+            context = model.encode_context(proprio, anchor_tokens=moved["visual"][:, :anchor])
+            readouts.append(context[0][:, -1])
+            actions.append(model.predict_velocity(moved, times, *context)["action"])
+    assert (readouts[0] - readouts[1]).abs().max() > 1e-3
+    assert (actions[0] - actions[1]).abs().max() > 1e-4
+
+
+def test_anchor_readout_needs_the_anchor_tokens():
+    model = VTWAM(VTWAMConfig.tiny(anchor_readout=True)).eval()
+    with pytest.raises(ValueError, match="anchor_readout needs the anchor frame's visual tokens"):
+        model.encode_context(torch.zeros(2, 17))
+    with pytest.raises(ValueError, match=r"\(2, 64, 16\)"):
+        model.encode_context(torch.zeros(2, 17), anchor_tokens=torch.zeros(2, 63, 16))

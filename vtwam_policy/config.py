@@ -159,6 +159,11 @@ class VTWAMConfig:
     # fixed 2-D sine-cosine codes of each visual / tactile token's place in its frame, added to the learned
     # position embeddings (model.grid_positions): without them the tiny model cannot tell where the socket is
     spatial_positions: bool = False
+    # a context token read from the whole anchor frame (its latents flattened, through a 2-layer MLP), beside
+    # instruction and proprio in every expert's cross-attention: a position-aware global readout of the
+    # current image. The tiny model's attention pooling does not learn to localise the socket from 100
+    # demonstrations, although a linear map of the same latents does (results/paper/README.md)
+    anchor_readout: bool = False
     # tactile tokenizer
     tactile_latent_channels: int = 4
     tactile_vae_hidden: int = 32

@@ -172,6 +172,62 @@ def first_chunk_localisation(model, dataset, episodes: int = 25, horizon: int | 
     return report
 
 
+def anchor_linear_probe(
+    model, dataset, steps: Iterable[int] = range(0, 60, 4), folds: int = 5, ridge: float = 0.01
+) -> dict:
+    """Is where the expert goes next *in* the anchor frame's latents, for a linear reader? The expert's commanded
+    xy displacement over the next action chunk [mm] against the model's visual tokens of the frame at each of
+    ``steps`` of every demonstration, by ridge regression on centred features (weight ``ridge``, relative to the
+    features' mean variance),
+    cross-validated over ``folds`` groups of whole episodes (no episode in both sides of a fold).
+
+    Returns per axis (x, y) the held-out R² over all those frames and over the first frames only, plus the
+    spread of the targets. A high R² beside a policy whose first chunk does not follow the image
+    (:func:`first_chunk_localisation`) says the tokenizer keeps the information and the policy fails to read it."""
+    import torch
+
+    from vtwam_gym.control import ControllerLimits
+
+    horizon = model.config.action_horizon
+    scale_mm = 1000.0 * ControllerLimits().max_delta_pos
+    features, targets, groups, first = [], [], [], []
+    for index in range(dataset.num_episodes):
+        episode = dataset.episode(index)
+        actions = episode["action"]
+        picked = [step for step in steps if step + horizon <= actions.shape[0]]
+        if not picked:
+            continue
+        with torch.no_grad():
+            tokens = model.encode_visual(episode["wrist_rgb"][picked][:, None])
+        features.append(tokens.flatten(1).numpy())
+        targets += [actions[step : step + horizon, :2].sum(0).numpy() * scale_mm for step in picked]
+        groups += [index % folds] * len(picked)
+        first += [step == picked[0] for step in picked]
+    x, y = np.concatenate(features).astype(np.float64), np.array(targets, dtype=np.float64)
+    groups, first = np.array(groups), np.array(first)
+    predicted = np.zeros_like(y)
+    for fold in range(folds):
+        held_out = groups == fold
+        mean = x[~held_out].mean(0)
+        train, test = x[~held_out] - mean, x[held_out] - mean
+        offset = y[~held_out].mean(0)
+        penalty = ridge * len(train) * train.var(0).mean()
+        weights = np.linalg.solve(train.T @ train + penalty * np.eye(x.shape[1]), train.T @ (y[~held_out] - offset))
+        predicted[held_out] = test @ weights + offset
+    report = {"frames": int(len(y)), "episodes": int(dataset.num_episodes), "steps": list(steps), "ridge": ridge}
+    for axis, name in enumerate("xy"):
+        report[name] = {
+            "target_std_mm": float(y[:, axis].std()),
+            "r2": _r_squared(predicted[:, axis], y[:, axis]),
+            "r2_first_frames": _r_squared(predicted[first, axis], y[first, axis]),
+        }
+    return report
+
+
+def _r_squared(predicted: np.ndarray, target: np.ndarray) -> float:
+    return float(1.0 - ((predicted - target) ** 2).sum() / max(((target - target.mean()) ** 2).sum(), 1e-12))
+
+
 def _correlation(a: np.ndarray, b: np.ndarray) -> float | None:
     """Pearson correlation, None where either side does not vary (nothing to follow, or nothing followed)."""
     if a.std() < 1e-9 or b.std() < 1e-9:

@@ -175,6 +175,15 @@ class VTWAM(nn.Module):
             nn.SiLU(),
             nn.Linear(config.context_width, config.context_width),
         )
+        self.anchor_readout = (
+            nn.Sequential(
+                nn.Linear(self.layout.n_first_visual * self.visual_token_dim, config.context_width),
+                nn.SiLU(),
+                nn.Linear(config.context_width, config.context_width),
+            )
+            if config.anchor_readout
+            else None
+        )
         self.backbone = MoTBackbone(
             experts,
             config.depth,
@@ -311,12 +320,17 @@ class VTWAM(nn.Module):
         return action * self.action_std + self.action_mean
 
     def encode_context(
-        self, proprio: torch.Tensor, instruction_tokens: torch.Tensor | None = None
+        self,
+        proprio: torch.Tensor,
+        instruction_tokens: torch.Tensor | None = None,
+        anchor_tokens: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Conditioning for every expert's cross-attention: ``[instruction words; proprio]``.
+        """Conditioning for every expert's cross-attention: ``[instruction words; proprio]``, and with
+        ``config.anchor_readout`` a third kind of token read from the whole anchor frame.
 
-        proprio: (B, 17) raw; instruction_tokens: (B, L) int64 or None (the config's default).
-        Returns context (B, L + 1, context_width) and its validity mask (B, L + 1) bool."""
+        proprio: (B, 17) raw; instruction_tokens: (B, L) int64 or None (the config's default);
+        anchor_tokens: the anchor frame's visual tokens (B, P_v, D_v), required with ``anchor_readout``.
+        Returns context (B, L + 1 [+ 1], context_width) and its validity mask (B, L + 1 [+ 1]) bool."""
         batch = proprio.shape[0]
         if instruction_tokens is None:
             instruction_tokens = self.default_instruction_tokens.expand(batch, -1)
@@ -326,10 +340,16 @@ class VTWAM(nn.Module):
                 f"got {tuple(instruction_tokens.shape)}"
             )
         words = self.instruction_embedding(instruction_tokens) + self.instruction_positions
-        proprio_token = self.proprio_projection((proprio.float() - self.proprio_mean) / self.proprio_std)
-        context = torch.cat([words, proprio_token.unsqueeze(1)], dim=1)
-        valid = torch.cat([instruction_tokens != 0, torch.ones(batch, 1, dtype=torch.bool, device=proprio.device)], 1)
-        return context, valid
+        pieces = [words, self.proprio_projection((proprio.float() - self.proprio_mean) / self.proprio_std)[:, None]]
+        if self.anchor_readout is not None:
+            expected = (batch, self.layout.n_first_visual, self.visual_token_dim)
+            if anchor_tokens is None or tuple(anchor_tokens.shape) != expected:
+                got = None if anchor_tokens is None else tuple(anchor_tokens.shape)
+                raise ValueError(f"anchor_readout needs the anchor frame's visual tokens {expected}, got {got}")
+            pieces.append(self.anchor_readout(anchor_tokens.float().flatten(1))[:, None])
+        context = torch.cat(pieces, dim=1)
+        always = torch.ones(batch, context.shape[1] - words.shape[1], dtype=torch.bool, device=proprio.device)
+        return context, torch.cat([instruction_tokens != 0, always], 1)
 
     # --------------------------------------------------------------------------- denoiser
     def _embed(
@@ -476,14 +496,15 @@ class VTWAM(nn.Module):
         config, layout = self.config, self.layout
         action = batch["action"].float()
         batch_size, device = action.shape[0], action.device
-        context, context_valid = self.encode_context(batch["proprio"], batch.get("instruction_tokens", None))
-        flow_time = sample_flow_time(batch_size, generator, device)
-
         frames_used = {
             "visual": config.num_visual_frames if config.predicts_future else 1,
             "tactile": config.num_tactile_frames if config.predicts_future else 1,
         }
         visual_clean = self._clean_tokens(batch, "visual", frames_used["visual"])
+        context, context_valid = self.encode_context(
+            batch["proprio"], batch.get("instruction_tokens", None), visual_clean[:, : layout.n_first_visual]
+        )
+        flow_time = sample_flow_time(batch_size, generator, device)
         tokens, times, targets, valid = {}, {}, {}, {}
         # Noise order (tactile, action, visual) matches inference.
         if config.has_tactile:
@@ -646,8 +667,8 @@ class VTWAM(nn.Module):
         steps = num_steps or config.num_inference_steps
         proprio = observation["proprio"]
         batch, device = proprio.shape[0], proprio.device
-        context, context_valid = self.encode_context(proprio, observation.get("instruction_tokens", None))
         anchor = self.encode_visual(observation["wrist_rgb"].unsqueeze(1))
+        context, context_valid = self.encode_context(proprio, observation.get("instruction_tokens", None), anchor)
 
         clean, noisy = {"visual": anchor}, {}
         if config.has_tactile:
