@@ -7,13 +7,17 @@ import torch
 from vtwam_policy import VTWAM, VTWAMConfig
 
 
-def make_model(variant: str, anchor_readout: bool = False) -> VTWAM:
+def make_model(variant: str, readouts: bool = False) -> VTWAM:
+    """The tiny model of ``variant``; ``readouts``: with the anchor readout (and the tactile one where it has
+    touch), so that every promise below is also checked through the context tokens."""
     torch.manual_seed(0)
-    return VTWAM(VTWAMConfig.tiny(variant, anchor_readout=anchor_readout)).eval()
+    has_touch = VTWAMConfig.tiny(variant).has_tactile
+    config = VTWAMConfig.tiny(variant, anchor_readout=readouts, tactile_readout=readouts and has_touch)
+    return VTWAM(config).eval()
 
 
 def random_inputs(model: VTWAM, batch: int = 2, seed: int = 0):
-    """Latent tokens of every stream plus per-token times (0 on the clean conditioning frames)."""
+    """Latent tokens of every stream plus per-token times (0 on the clean conditioning frames), and proprio."""
     generator = torch.Generator().manual_seed(seed)
     layout = model.layout
     dims = {"visual": model.visual_token_dim, "tactile": model.tactile_token_dim, "action": 7}
@@ -24,27 +28,34 @@ def random_inputs(model: VTWAM, batch: int = 2, seed: int = 0):
         tokens[name] = torch.randn(batch, counts[name], dims[name], generator=generator)
         times[name] = torch.full((batch, counts[name]), 0.6)
         times[name][:, : clean[name]] = 0.0
-    anchor = tokens["visual"][:, : layout.n_first_visual]
-    context = model.encode_context(torch.randn(batch, 17, generator=generator), anchor_tokens=anchor)
-    return tokens, times, context
+    return tokens, times, torch.randn(batch, 17, generator=generator)
 
 
-def velocities_after(model, tokens, times, context, stream, start, stop=None):
-    """Velocities before and after replacing ``tokens[stream][:, start:stop]`` with new noise."""
+def context_of(model: VTWAM, tokens: dict, proprio: torch.Tensor):
+    """The context the model would build from these tokens' clean frames (the anchor, the current touch)."""
+    touch = tokens["tactile"][:, : model.layout.n_first_tactile] if "tactile" in tokens else None
+    return model.encode_context(
+        proprio, anchor_tokens=tokens["visual"][:, : model.layout.n_first_visual], touch_tokens=touch
+    )
+
+
+def velocities_after(model, tokens, times, proprio, stream, start, stop=None):
+    """Velocities before and after replacing ``tokens[stream][:, start:stop]`` with new noise (the context
+    rebuilt from the changed tokens, so that what reaches an expert through a readout counts too)."""
     with torch.no_grad():
-        before = model.predict_velocity(tokens, times, *context)
+        before = model.predict_velocity(tokens, times, *context_of(model, tokens, proprio))
         changed = {k: v.clone() for k, v in tokens.items()}
         changed[stream][:, start:stop] = torch.randn_like(changed[stream][:, start:stop]) * 3
-        after = model.predict_velocity(changed, times, *context)
+        after = model.predict_velocity(changed, times, *context_of(model, changed, proprio))
     return before, after
 
 
-@pytest.mark.parametrize("anchor_readout", [False, True])
+@pytest.mark.parametrize("readouts", [False, True])
 @pytest.mark.parametrize("variant", ["vtwam", "asym_t0", "fastwam"])
-def test_future_vision_does_not_reach_touch_or_action(variant, anchor_readout):
-    model = make_model(variant, anchor_readout)
-    tokens, times, context = random_inputs(model)
-    before, after = velocities_after(model, tokens, times, context, "visual", model.layout.n_first_visual)
+def test_future_vision_does_not_reach_touch_or_action(variant, readouts):
+    model = make_model(variant, readouts)
+    tokens, times, proprio = random_inputs(model)
+    before, after = velocities_after(model, tokens, times, proprio, "visual", model.layout.n_first_visual)
     assert torch.equal(before["action"], after["action"])
     if model.config.has_tactile:
         assert torch.equal(before["tactile"], after["tactile"])
@@ -53,19 +64,21 @@ def test_future_vision_does_not_reach_touch_or_action(variant, anchor_readout):
     assert not torch.allclose(before["visual"][:, anchor:], after["visual"][:, anchor:])
 
 
-def test_touch_reaches_action():
-    model = make_model("vtwam")
-    tokens, times, context = random_inputs(model)
-    before, after = velocities_after(model, tokens, times, context, "tactile", model.layout.n_first_tactile)
+@pytest.mark.parametrize("readouts", [False, True])
+def test_touch_reaches_action_and_not_vision(readouts):
+    model = make_model("vtwam", readouts)
+    tokens, times, proprio = random_inputs(model)
+    before, after = velocities_after(model, tokens, times, proprio, "tactile", model.layout.n_first_tactile)
     assert (before["action"] - after["action"]).abs().max() > 1e-4
     assert torch.equal(before["visual"], after["visual"])
 
 
+@pytest.mark.parametrize("readouts", [False, True])
 @pytest.mark.parametrize("variant", ["vtwam", "asym_t0", "sym"])
-def test_action_reaches_neither_vision_nor_touch(variant):
-    model = make_model(variant)
-    tokens, times, context = random_inputs(model)
-    before, after = velocities_after(model, tokens, times, context, "action", 0)
+def test_action_reaches_neither_vision_nor_touch(variant, readouts):
+    model = make_model(variant, readouts)
+    tokens, times, proprio = random_inputs(model)
+    before, after = velocities_after(model, tokens, times, proprio, "action", 0)
     if variant == "sym":  # symmetric attention: actions do leak into the world model
         assert not torch.allclose(before["tactile"], after["tactile"])
         return
@@ -75,12 +88,12 @@ def test_action_reaches_neither_vision_nor_touch(variant):
 
 def test_asym_t0_later_tactile_frames_do_not_reach_action():
     model = make_model("asym_t0")
-    tokens, times, context = random_inputs(model)
+    tokens, times, proprio = random_inputs(model)
     first = model.layout.n_first_tactile
-    before, after = velocities_after(model, tokens, times, context, "tactile", first)
+    before, after = velocities_after(model, tokens, times, proprio, "tactile", first)
     assert torch.equal(before["action"], after["action"])
     assert not torch.allclose(before["tactile"][:, first:], after["tactile"][:, first:])
-    before, after = velocities_after(model, tokens, times, context, "tactile", 0, first)
+    before, after = velocities_after(model, tokens, times, proprio, "tactile", 0, first)
     assert (before["action"] - after["action"]).abs().max() > 1e-4
 
 
@@ -93,10 +106,10 @@ def observation(model: VTWAM, batch: int = 2, seed: int = 1):
     return obs
 
 
-@pytest.mark.parametrize("anchor_readout", [False, True])
+@pytest.mark.parametrize("readouts", [False, True])
 @pytest.mark.parametrize("variant", ["vtwam", "asym_t0", "fastwam", "dp_tactile"])
-def test_visual_cache_and_joint_modes_agree(variant, anchor_readout):
-    model = make_model(variant, anchor_readout)
+def test_visual_cache_and_joint_modes_agree(variant, readouts):
+    model = make_model(variant, readouts)
     obs = observation(model)
     cached = model.predict_action_chunk(obs, mode="visual_cache", generator=torch.Generator().manual_seed(7))
     joint = model.predict_action_chunk(obs, mode="joint", generator=torch.Generator().manual_seed(7))
@@ -128,15 +141,15 @@ def test_sym_refuses_visual_cache_mode():
         model.predict_action_chunk(model.dummy_observation(1), mode="fast")
 
 
-def _action_change_when_the_socket_moves(spatial: bool) -> float:
+def _action_change_when_the_socket_moves(spatial: bool, readout: bool = False) -> float:
     """The largest change of the action velocities when the one distinct ("socket") token of a uniform anchor
     frame moves from grid cell 5 to cell 40, with the learned position embeddings at zero."""
     torch.manual_seed(0)
-    model = VTWAM(VTWAMConfig.tiny(spatial_positions=spatial, anchor_readout=False)).eval()
+    model = VTWAM(VTWAMConfig.tiny(spatial_positions=spatial, anchor_readout=readout)).eval()
     with torch.no_grad():
         for embedding in model.position_embeddings.values():
             embedding.zero_()
-    tokens, times, context = random_inputs(model)
+    tokens, times, proprio = random_inputs(model)
     anchor = model.layout.n_first_visual
     tokens["visual"][:, :anchor] = tokens["visual"][:, :1]
     socket = 3 * torch.randn(tokens["visual"].shape[0], tokens["visual"].shape[2])
@@ -145,7 +158,7 @@ def _action_change_when_the_socket_moves(spatial: bool) -> float:
         moved = {k: v.clone() for k, v in tokens.items()}
         moved["visual"][:, cell] = socket
         with torch.no_grad():
-            actions.append(model.predict_velocity(moved, times, *context)["action"])
+            actions.append(model.predict_velocity(moved, times, *context_of(model, moved, proprio))["action"])
     return float((actions[0] - actions[1]).abs().max())
 
 
@@ -171,33 +184,16 @@ def test_grid_position_codes_tell_every_cell_apart():
 
 def test_anchor_readout_sees_where_the_socket_is_without_any_position_code():
     """The anchor readout reads the flattened anchor frame, so it is position-aware by construction: with the
-    learned position embeddings at zero and no grid codes, moving the one distinct token of a uniform anchor
-    frame changes its context token, and through the cross-attention the actions."""
-    torch.manual_seed(0)
-    model = VTWAM(VTWAMConfig.tiny(anchor_readout=True)).eval()
-    with torch.no_grad():
-        for embedding in model.position_embeddings.values():
-            embedding.zero_()
-    tokens, times, _ = random_inputs(model)
-    anchor = model.layout.n_first_visual
-    tokens["visual"][:, :anchor] = tokens["visual"][:, :1]
-    socket = 3 * torch.randn(tokens["visual"].shape[0], tokens["visual"].shape[2])
-    proprio = torch.zeros(tokens["visual"].shape[0], 17)
-    actions, readouts = [], []
-    for cell in (5, 40):
-        moved = {k: v.clone() for k, v in tokens.items()}
-        moved["visual"][:, cell] = socket
-        with torch.no_grad():
-            context = model.encode_context(proprio, anchor_tokens=moved["visual"][:, :anchor])
-            readouts.append(context[0][:, -1])
-            actions.append(model.predict_velocity(moved, times, *context)["action"])
-    assert (readouts[0] - readouts[1]).abs().max() > 1e-3
-    assert (actions[0] - actions[1]).abs().max() > 1e-4
+    learned position embeddings at zero and no grid codes, moving the socket's token changes the actions."""
+    blind, reading = _action_change_when_the_socket_moves(False), _action_change_when_the_socket_moves(False, True)
+    assert reading > 1e-4 and reading > 100 * blind
 
 
 def test_anchor_readout_needs_the_anchor_tokens():
     model = VTWAM(VTWAMConfig.tiny(anchor_readout=True)).eval()
-    with pytest.raises(ValueError, match="anchor_readout needs the anchor frame's visual tokens"):
+    with pytest.raises(ValueError, match="anchor_readout needs its frame's tokens"):
         model.encode_context(torch.zeros(2, 17))
     with pytest.raises(ValueError, match=r"\(2, 64, 16\)"):
         model.encode_context(torch.zeros(2, 17), anchor_tokens=torch.zeros(2, 63, 16))
+    with pytest.raises(ValueError, match="tactile_readout needs a tactile expert"):
+        VTWAMConfig.tiny("fastwam", tactile_readout=True)

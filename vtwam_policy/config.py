@@ -164,6 +164,10 @@ class VTWAMConfig:
     # current image. The tiny model's attention pooling does not learn to localise the socket from 100
     # demonstrations, although a linear map of the same latents does (results/paper/README.md)
     anchor_readout: bool = False
+    # the same for the current tactile frame: a context token the tactile and action experts see (vision does not:
+    # the paper's vision never sees touch). The load a tool feels is linear in the tactile latents (R² 0.999 on
+    # WipeBoard's demonstrations), a global quantity attention pooling has to learn to sum
+    tactile_readout: bool = False
     # tactile tokenizer
     tactile_latent_channels: int = 4
     tactile_vae_hidden: int = 32
@@ -362,6 +366,8 @@ class VTWAMConfig:
                 raise ValueError(f"{name} must be a non-negative number, got {value!r}")
         for name in ("visual_expert", "tactile_expert", "action_expert"):
             getattr(self, name).validate(name)
+        if self.tactile_readout and not self.has_tactile:
+            raise ValueError(f"tactile_readout needs a tactile expert; variant {self.variant!r} has none")
         if not isinstance(self.default_instruction, str):
             raise ValueError("default_instruction must be a string")
 

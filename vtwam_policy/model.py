@@ -175,15 +175,10 @@ class VTWAM(nn.Module):
             nn.SiLU(),
             nn.Linear(config.context_width, config.context_width),
         )
-        self.anchor_readout = (
-            nn.Sequential(
-                nn.Linear(self.layout.n_first_visual * self.visual_token_dim, config.context_width),
-                nn.SiLU(),
-                nn.Linear(config.context_width, config.context_width),
-            )
-            if config.anchor_readout
-            else None
-        )
+        flat_anchor = self.layout.n_first_visual * self.visual_token_dim
+        flat_touch = self.layout.n_first_tactile * self.tactile_token_dim
+        self.anchor_readout = self._readout(flat_anchor) if config.anchor_readout else None
+        self.tactile_readout = self._readout(flat_touch) if config.tactile_readout else None
         self.backbone = MoTBackbone(
             experts,
             config.depth,
@@ -232,6 +227,11 @@ class VTWAM(nn.Module):
             n_tactile=tactile_frames * per_tactile,
             n_action=config.action_horizon,
         )
+
+    def _readout(self, flat_width: int) -> nn.Module:
+        """A context token from one whole frame's tokens, flattened (so it knows where each token sits)."""
+        width = self.config.context_width
+        return nn.Sequential(nn.Linear(flat_width, width), nn.SiLU(), nn.Linear(width, width))
 
     # ------------------------------------------------------------------------ normalisation
     def set_normalization(self, stats: Mapping[str, Mapping[str, torch.Tensor]]) -> None:
@@ -324,13 +324,17 @@ class VTWAM(nn.Module):
         proprio: torch.Tensor,
         instruction_tokens: torch.Tensor | None = None,
         anchor_tokens: torch.Tensor | None = None,
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Conditioning for every expert's cross-attention: ``[instruction words; proprio]``, and with
-        ``config.anchor_readout`` a third kind of token read from the whole anchor frame.
+        touch_tokens: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """Conditioning for the experts' cross-attention: ``[instruction words; proprio]``, then with
+        ``config.anchor_readout`` a token read from the whole anchor frame and with ``config.tactile_readout``
+        one read from the whole current tactile frame (which the visual expert does not see).
 
         proprio: (B, 17) raw; instruction_tokens: (B, L) int64 or None (the config's default);
-        anchor_tokens: the anchor frame's visual tokens (B, P_v, D_v), required with ``anchor_readout``.
-        Returns context (B, L + 1 [+ 1], context_width) and its validity mask (B, L + 1 [+ 1]) bool."""
+        anchor_tokens: the anchor frame's visual tokens (B, P_v, D_v), required with ``anchor_readout``;
+        touch_tokens: the current tactile frame's tokens (B, P_t, D_t), required with ``tactile_readout``.
+        Returns context (B, L + 1 + readouts, context_width) and, per expert, which of its tokens it may
+        attend to: modality -> (B, L + 1 + readouts) bool."""
         batch = proprio.shape[0]
         if instruction_tokens is None:
             instruction_tokens = self.default_instruction_tokens.expand(batch, -1)
@@ -341,15 +345,29 @@ class VTWAM(nn.Module):
             )
         words = self.instruction_embedding(instruction_tokens) + self.instruction_positions
         pieces = [words, self.proprio_projection((proprio.float() - self.proprio_mean) / self.proprio_std)[:, None]]
-        if self.anchor_readout is not None:
-            expected = (batch, self.layout.n_first_visual, self.visual_token_dim)
-            if anchor_tokens is None or tuple(anchor_tokens.shape) != expected:
-                got = None if anchor_tokens is None else tuple(anchor_tokens.shape)
-                raise ValueError(f"anchor_readout needs the anchor frame's visual tokens {expected}, got {got}")
-            pieces.append(self.anchor_readout(anchor_tokens.float().flatten(1))[:, None])
-        context = torch.cat(pieces, dim=1)
-        always = torch.ones(batch, context.shape[1] - words.shape[1], dtype=torch.bool, device=proprio.device)
-        return context, torch.cat([instruction_tokens != 0, always], 1)
+        valid = torch.cat([instruction_tokens != 0, torch.ones_like(instruction_tokens[:, :1], dtype=torch.bool)], 1)
+        seen_by = dict.fromkeys(self.backbone.modalities, valid)
+        readouts = (
+            ("anchor_readout", self.anchor_readout, anchor_tokens, self.layout.n_first_visual, self.visual_token_dim),
+            (
+                "tactile_readout",
+                self.tactile_readout,
+                touch_tokens,
+                self.layout.n_first_tactile,
+                self.tactile_token_dim,
+            ),
+        )
+        for name, readout, frame, count, width in readouts:
+            if readout is None:
+                continue
+            if frame is None or tuple(frame.shape) != (batch, count, width):
+                got = None if frame is None else tuple(frame.shape)
+                raise ValueError(f"{name} needs its frame's tokens of shape {(batch, count, width)}, got {got}")
+            pieces.append(readout(frame.float().flatten(1))[:, None])
+            for modality in seen_by:  # the paper's vision never sees touch
+                visible = modality != "visual" or name != "tactile_readout"
+                seen_by[modality] = torch.cat([seen_by[modality], torch.full_like(valid[:, :1], visible)], 1)
+        return torch.cat(pieces, dim=1), seen_by
 
     # --------------------------------------------------------------------------- denoiser
     def _embed(
@@ -422,7 +440,7 @@ class VTWAM(nn.Module):
         tokens: dict[str, torch.Tensor],
         times: dict[str, torch.Tensor],
         context: torch.Tensor | list,
-        context_valid: torch.Tensor,
+        context_valid: torch.Tensor | dict[str, torch.Tensor],
         prefix: PrefixCache | None = None,
         starts: dict[str, int] | None = None,
         with_attention_stats: bool = False,
@@ -458,7 +476,10 @@ class VTWAM(nn.Module):
         return velocities
 
     def encode_prefix(
-        self, clean_tokens: dict[str, torch.Tensor], context: torch.Tensor | list, context_valid: torch.Tensor
+        self,
+        clean_tokens: dict[str, torch.Tensor],
+        context: torch.Tensor | list,
+        context_valid: torch.Tensor | dict[str, torch.Tensor],
     ) -> PrefixCache:
         """Per-layer keys/values of clean conditioning tokens at the start of their modality:
         the visual anchor (B, P_v, D_v) and, if given, the current tactile frame (B, P_t, D_t).
@@ -501,14 +522,17 @@ class VTWAM(nn.Module):
             "tactile": config.num_tactile_frames if config.predicts_future else 1,
         }
         visual_clean = self._clean_tokens(batch, "visual", frames_used["visual"])
+        tactile_clean = self._clean_tokens(batch, "tactile", frames_used["tactile"]) if config.has_tactile else None
         context, context_valid = self.encode_context(
-            batch["proprio"], batch.get("instruction_tokens", None), visual_clean[:, : layout.n_first_visual]
+            batch["proprio"],
+            batch.get("instruction_tokens", None),
+            visual_clean[:, : layout.n_first_visual],
+            None if tactile_clean is None else tactile_clean[:, : layout.n_first_tactile],
         )
         flow_time = sample_flow_time(batch_size, generator, device)
         tokens, times, targets, valid = {}, {}, {}, {}
         # Noise order (tactile, action, visual) matches inference.
         if config.has_tactile:
-            tactile_clean = self._clean_tokens(batch, "tactile", frames_used["tactile"])
             self._add_flow_stream(
                 "tactile", tactile_clean, layout.n_first_tactile, flow_time, generator, tokens, times, targets
             )
@@ -667,12 +691,13 @@ class VTWAM(nn.Module):
         steps = num_steps or config.num_inference_steps
         proprio = observation["proprio"]
         batch, device = proprio.shape[0], proprio.device
-        anchor = self.encode_visual(observation["wrist_rgb"].unsqueeze(1))
-        context, context_valid = self.encode_context(proprio, observation.get("instruction_tokens", None), anchor)
-
-        clean, noisy = {"visual": anchor}, {}
+        clean, noisy = {"visual": self.encode_visual(observation["wrist_rgb"].unsqueeze(1))}, {}
         if config.has_tactile:
             clean["tactile"] = self.encode_tactile(observation["tactile"].unsqueeze(1))
+        context, context_valid = self.encode_context(
+            proprio, observation.get("instruction_tokens", None), clean["visual"], clean.get("tactile")
+        )
+        if config.has_tactile:
             if config.predicts_future:
                 shape = (batch, layout.n_tactile - layout.n_first_tactile, self.tactile_token_dim)
                 noisy["tactile"] = torch.randn(shape, generator=generator, device=device)
