@@ -1,9 +1,13 @@
 """Reproduce the paper's tables in simulation: one resumable sweep per table.
 
-    MUJOCO_GL=egl python finetune/reproduce.py table1 [--tasks WipeVase InsertPlug ...]
+    MUJOCO_GL=egl python finetune/reproduce.py table1|table2 [--tasks WipeVase InsertPlug ...]
         [--variants vtwam fastwam dp_tactile] [--seeds 0 1] [--trials 100] [--steps 3000]
         [--preset tiny] [--model KEY=VALUE ...] [--action-noise STD] [--runs runs/paper] [--results results/paper]
         [--summarise] [--workers 2]
+
+``table2``: the paper's ablation (Table II), M0-M4 (``fastwam``, ``sym``, ``asym_t0``, ``asym_tseq``,
+``vtwam``) on WipeVase and InsertTube with training seeds 0 and 1: cells of the same sweep (a cell both tables
+have, such as VT-WAM on WipeVase, runs once), written to ``results/paper/table2.{json,md,png}``.
 
 ``table1``: the paper's Table I, VT-WAM against Fast-WAM and DP + Tactile on the six tasks. Each cell
 (task, variant, training seed) collects the task's 100 expert demonstrations into ``data/<task>`` if they
@@ -107,6 +111,19 @@ SURFACE_TASKS = ("WipeBoard", "WipeVase", "PeelCucumber")
 INSERTION_TASKS = ("InsertPlug", "SwipeCard", "InsertTube")
 TABLE1_VARIANTS = ("vtwam", "fastwam", "dp_tactile")
 SECOND_SEED_TASKS = ("WipeVase", "InsertPlug")  # training variance is measured on these
+#: Table II: the paper's ablation, M0-M4 on two tasks with two training seeds each (its cells are Table I's cells)
+TABLE2_TASKS = ("WipeVase", "InsertTube")
+TABLE2_VARIANTS = ("fastwam", "sym", "asym_t0", "asym_tseq", "vtwam")
+TABLE2_SEEDS = (0, 1)
+PAPER_TABLE2 = {
+    "fastwam": {"WipeVase": 55, "InsertTube": 25},
+    "sym": {"WipeVase": 65, "InsertTube": 40},
+    "asym_t0": {"WipeVase": 40, "InsertTube": 30},
+    "asym_tseq": {"WipeVase": 70, "InsertTube": 50},
+    "vtwam": {"WipeVase": 85, "InsertTube": 55},
+}
+#: the paper's claims in Table II, as (better, worse) pairs: M4 > M3 > M1 > M0 and M2 < M3
+TABLE2_ORDER = (("vtwam", "asym_tseq"), ("asym_tseq", "sym"), ("sym", "fastwam"), ("asym_tseq", "asym_t0"))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -454,6 +471,105 @@ def plot_table1(summary: dict, path: Path) -> Path:
     return save_figure(figure, path)
 
 
+def summarise_table2(cells: list[dict], results: Path) -> dict:
+    """Table II from the finished cells of its tasks and variants: per (task, variant) the mean over training
+    seeds with its paired-bootstrap interval, and per task each of the paper's orderings (:data:`TABLE2_ORDER`)
+    as a difference with its interval. Writes table2.json, table2.md and table2.png."""
+    chosen = [c for c in cells if c["task"] in TABLE2_TASKS and c["variant"] in TABLE2_VARIANTS]
+    groups: dict[str, dict[str, list[dict]]] = {}
+    for cell in chosen:
+        groups.setdefault(cell["task"], {}).setdefault(cell["variant"], []).append(cell)
+    runs = {task: {v: _runs_matrix(group) for v, group in variants.items()} for task, variants in groups.items()}
+    draws = paired_task_draws(runs)
+    entries: dict[str, dict[str, dict]] = {}
+    orderings: dict[str, dict[str, dict]] = {}
+    for task, variants in groups.items():
+        for variant, group in variants.items():
+            entries.setdefault(variant, {})[task] = {
+                "mean": float(runs[task][variant].mean()),
+                "ci95": percentile_interval(draws[task][variant]),
+                "paper_protocol_mean": float(np.mean([c["paper_protocol"]["mean"] for c in group])),
+                "seeds": [c["seed"] for c in group],
+                "seed_means": [c["mean"] for c in group],
+                "trials": int(runs[task][variant].shape[1]),
+                "paper": PAPER_TABLE2[variant][task],
+            }
+        for better, worse in TABLE2_ORDER:
+            if better in variants and worse in variants and len(draws[task][better]) == len(draws[task][worse]):
+                delta = draws[task][better] - draws[task][worse]
+                orderings.setdefault(task, {})[f"{better}>{worse}"] = {
+                    "mean": float(runs[task][better].mean() - runs[task][worse].mean()),
+                    "ci95": percentile_interval(delta),
+                    "share_of_draws_above_zero": float(np.mean(delta > 0)),
+                    "paper": PAPER_TABLE2[better][task] - PAPER_TABLE2[worse][task],
+                }
+    summary = {"entries": entries, "orderings": orderings, "cells": chosen}
+    results.mkdir(parents=True, exist_ok=True)
+    _atomic_write(results / "table2.json", lambda temporary: temporary.write_text(json.dumps(summary, indent=2)))
+    _atomic_write(results / "table2.md", lambda temporary: temporary.write_text(table2_markdown(summary)))
+    plot_table2(summary, results / "table2.png")
+    return summary
+
+
+def table2_markdown(summary: dict) -> str:
+    entries = summary["entries"]
+    lines = [
+        "# Table II in simulation: the ablation",
+        "",
+        "Mean score (%) over the test trials with its 95 % paired-bootstrap interval (both training seeds where "
+        "run; the seeds' own means in brackets after it), beside the paper's 20 real trials. "
+        "`finetune/reproduce.py table2` wrote this file.",
+        "",
+        "| | Method | " + " | ".join(f"{t} (sim) | {t} (paper)" for t in TABLE2_TASKS) + " |",
+        "|---|---|" + "---|---|" * len(TABLE2_TASKS),
+    ]
+    for variant in TABLE2_VARIANTS:
+        row = [VARIANTS[variant].label, variant]
+        for task in TABLE2_TASKS:
+            entry = entries.get(variant, {}).get(task)
+            text = _format(entry)
+            if entry is not None and len(entry["seed_means"]) > 1:
+                text += " (" + ", ".join(f"{100 * m:.0f}" for m in entry["seed_means"]) + ")"
+            row += [text, str(PAPER_TABLE2[variant][task])]
+        lines.append("| " + " | ".join(row) + " |")
+    lines += ["", "The paper's orderings, as differences in points (paired bootstrap over the shared trial seeds):", ""]
+    for task, pairs in summary["orderings"].items():
+        for name, diff in pairs.items():
+            low, high = diff["ci95"]
+            better, worse = name.split(">")
+            lines.append(
+                f"- {task}: {VARIANTS[better].label} − {VARIANTS[worse].label} = {100 * diff['mean']:+.1f} "
+                f"[{100 * low:+.1f}, {100 * high:+.1f}] (paper {diff['paper']:+d}); share of draws above 0: "
+                f"{diff['share_of_draws_above_zero']:.3f}"
+            )
+    return "\n".join(lines) + "\n"
+
+
+def plot_table2(summary: dict, path: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    figure, axes = plt.subplots(1, len(TABLE2_TASKS), figsize=(10, 3.6), sharey=True)
+    for axis, task in zip(axes, TABLE2_TASKS, strict=True):
+        labels = [VARIANTS[v].label for v in TABLE2_VARIANTS]
+        found = [summary["entries"].get(v, {}).get(task) for v in TABLE2_VARIANTS]
+        means = [100 * e["mean"] if e else np.nan for e in found]
+        errors = [
+            [100 * (e["mean"] - e["ci95"][0]) if e else 0 for e in found],
+            [100 * (e["ci95"][1] - e["mean"]) if e else 0 for e in found],
+        ]
+        axis.bar(labels, means, yerr=errors, capsize=3, color="#2f6fdf", label="sim (100 test trials)")
+        axis.scatter(
+            labels, [PAPER_TABLE2[v][task] for v in TABLE2_VARIANTS], marker="_", s=300, color="black", zorder=3
+        )
+        axis.set_title(f"{task} (black: the paper)")
+        axis.set_ylim(0, 105)
+    axes[0].set_ylabel("mean score / success (%)")
+    return save_figure(figure, path)
+
+
 # ----------------------------------------------------------------------------------- command line
 
 
@@ -461,17 +577,18 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument(
         "table",
-        choices=["table1", "table3"],
-        help="table1: train and evaluate the cells; table3: tactile prediction quality of the finished cells",
+        choices=["table1", "table2", "table3"],
+        help="table1 / table2: train and evaluate the cells (Table II's are cells of the same sweep); "
+        "table3: tactile prediction quality of the finished cells",
     )
-    parser.add_argument("--tasks", nargs="+", default=list(SURFACE_TASKS + INSERTION_TASKS))
-    parser.add_argument("--variants", nargs="+", default=list(TABLE1_VARIANTS), choices=list(VARIANTS))
+    parser.add_argument("--tasks", nargs="+", default=None, help="default: the table's (six; table2: two)")
+    parser.add_argument("--variants", nargs="+", default=None, choices=list(VARIANTS), help="default: the table's")
     parser.add_argument(
         "--seeds",
         nargs="+",
         type=int,
         default=None,
-        help="training seeds of every cell (default: 0, and also 1 on WipeVase and InsertPlug)",
+        help="training seeds of every cell (default: table1 0, and also 1 on WipeVase and InsertPlug; table2 0 1)",
     )
     parser.add_argument("--trials", type=int, default=100, help="test trials per cell (default 100)")
     parser.add_argument("--steps", type=int, default=TrainConfig.steps, help="optimiser steps per cell")
@@ -507,6 +624,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     )
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
+    table2 = args.table == "table2"
+    if args.tasks is None:
+        args.tasks = list(TABLE2_TASKS if table2 else SURFACE_TASKS + INSERTION_TASKS)
+    if args.variants is None:
+        args.variants = list(TABLE2_VARIANTS if table2 else TABLE1_VARIANTS)
+    if args.seeds is None and table2:
+        args.seeds = list(TABLE2_SEEDS)
     for task in args.tasks:
         try:
             vtwam_gym.task_id(task)
@@ -553,7 +677,10 @@ def run_plan(plan: list[Cell], args: argparse.Namespace, cells_dir: Path, result
                 f"in {(time.perf_counter() - started) / 60:.1f} min",
                 flush=True,
             )
-            summarise_table1(_finished_cells(cells_dir, args), results)
+            finished = _finished_cells(cells_dir, args)
+            summarise_table1(finished, results)
+            if any(c["task"] in TABLE2_TASKS and c["variant"] in TABLE2_VARIANTS for c in finished):
+                summarise_table2(finished, results)
         if passed_over:
             time.sleep(LOCK_POLL_S)
         waiting = passed_over
@@ -688,7 +815,12 @@ def main(argv: list[str] | None = None) -> dict:
             run_workers(argv, args.workers)
         else:
             run_plan(table1_cells(args.tasks, args.variants, args.seeds), args, cells_dir, results)
-    summary = summarise_table1(_finished_cells(cells_dir, args), results)
+    finished = _finished_cells(cells_dir, args)
+    summary = summarise_table1(finished, results)
+    if args.table == "table2":
+        summary = summarise_table2(finished, results)
+        print((results / "table2.md").read_text())
+        return summary
     print(table1_markdown(summary))
     return summary
 

@@ -137,6 +137,36 @@ def test_summary_lays_out_the_papers_table(reproduce, tmp_path):
     assert json.loads((tmp_path / "table1.json").read_text())["entries"]["vtwam"]["WipeVase"]["trials"] == 100
 
 
+def test_table2_reports_the_papers_orderings_with_their_intervals(reproduce, tmp_path):
+    rng = np.random.default_rng(1)
+    levels = {"fastwam": 0.2, "sym": 0.4, "asym_t0": 0.3, "asym_tseq": 0.6, "vtwam": 0.6}  # M4 = M3 here
+    cells = [
+        _fake_cell(task, variant, seed, list((rng.random(100) < level).astype(float)))
+        for task in reproduce.TABLE2_TASKS
+        for variant, level in levels.items()
+        for seed in (0, 1)
+    ]
+    cells.append(_fake_cell("WipeBoard", "vtwam", 0, [1.0] * 100))  # not a Table II cell
+    summary = reproduce.summarise_table2(cells, tmp_path)
+    assert len(summary["cells"]) == 20 and summary["entries"]["vtwam"]["WipeVase"]["seeds"] == [0, 1]
+    orderings = summary["orderings"]["InsertTube"]
+    assert set(orderings) == {"vtwam>asym_tseq", "asym_tseq>sym", "sym>fastwam", "asym_tseq>asym_t0"}
+    assert orderings["sym>fastwam"]["ci95"][0] > 0 and orderings["sym>fastwam"]["paper"] == 15
+    low, high = orderings["vtwam>asym_tseq"]["ci95"]
+    assert low < 0 < high  # equal levels: the interval says the order is not shown
+    markdown = (tmp_path / "table2.md").read_text()
+    assert "| M4 | vtwam |" in markdown and "M1 − M0" in markdown
+    assert (tmp_path / "table2.png").stat().st_size > 10_000
+
+
+def test_table2_defaults_to_its_tasks_variants_and_two_seeds(reproduce):
+    args = reproduce.parse_args(["table2"])
+    assert args.tasks == ["WipeVase", "InsertTube"] and args.seeds == [0, 1] and len(args.variants) == 5
+    plan = reproduce.table1_cells(args.tasks, args.variants, args.seeds)
+    assert len(plan) == 20 and plan[0].name == "WipeVase-fastwam-s0"
+    assert reproduce.parse_args(["table1"]).seeds is None  # Table I's own seed rule
+
+
 def test_sweep_skips_finished_cells_and_re_evaluates_without_retraining(reproduce, tmp_path, monkeypatch):
     from vtwam_policy.data import collect_demonstrations
 
