@@ -8,7 +8,7 @@ per force band, the share of steps, the mean dz action and how far the commanded
 (``vtwam_policy.diagnostics``), whether the tactile tokenizer keeps the load the expert regulates on, and whether
 the policy's first action chunk follows where things are in the image (against the demonstrations' first chunks,
 and with another episode's image swapped in), and whether a linear map of the anchor frame's latents could
-(held-out R² of the next chunk's xy move).
+(held-out R² of the next chunk's xy move), and how well it fits the episodes' first steps against the rest.
 """
 
 from __future__ import annotations
@@ -28,6 +28,7 @@ import gymnasium as gym  # noqa: E402
 import vtwam_gym  # noqa: E402
 from vtwam_policy.data import DemoDataset  # noqa: E402
 from vtwam_policy.diagnostics import (  # noqa: E402
+    action_loss_by_phase,
     anchor_linear_probe,
     dataset_force_profile,
     first_chunk_localisation,
@@ -68,6 +69,7 @@ def main(argv: list[str] | None = None) -> dict:
             report["tactile_load_fidelity"] = tactile_load_fidelity(model, dataset)
         report["first_chunk_localisation"] = first_chunk_localisation(model, dataset)
         report["anchor_linear_probe"] = anchor_linear_probe(model, dataset)
+        report["action_loss_by_phase"] = action_loss_by_phase(model, dataset)
     env.close()
     run_dir = checkpoint.parent.parent if checkpoint.parent.name == CHECKPOINTS_DIR else checkpoint
     out = Path(args.out) if args.out else run_dir / "force_profile.json"
@@ -113,6 +115,12 @@ def print_profile(report: dict) -> None:
                 f"{entry['policy_std_mm']:.1f} mm; correlation {entry['correlation']}, with another episode's "
                 f"image {entry['correlation_swapped_image']}"
             )
+    if "action_loss_by_phase" in report:
+        phases = report["action_loss_by_phase"]
+        print(
+            f"loss_a on windows starting in the first {phases['first_steps']} steps: {phases['start']['loss_a']:.3f}, "
+            f"on the rest: {phases['rest']['loss_a']:.3f}"
+        )
     if "anchor_linear_probe" in report:
         probe = report["anchor_linear_probe"]
         for axis in "xy":

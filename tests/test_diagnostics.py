@@ -13,6 +13,7 @@ from vtwam_policy import VTWAM, VTWAMConfig
 from vtwam_policy.data import DemoDataset, collect_demonstrations
 from vtwam_policy.diagnostics import (
     FORCE_EDGES,
+    action_loss_by_phase,
     anchor_linear_probe,
     dataset_force_profile,
     first_chunk_localisation,
@@ -124,3 +125,29 @@ def test_anchor_linear_probe_reads_what_the_image_holds_and_not_what_it_does_not
     assert report["frames"] == 20
     assert report["x"]["r2"] > 0.9 and report["x"]["r2_first_frames"] == report["x"]["r2"]  # one frame each
     assert report["y"]["target_std_mm"] > 5 and report["y"]["r2"] < 0.3  # held-out episodes: nothing to read
+
+
+class _StepDataset:
+    """Three episodes of 50 windows; a window 'is' its start step."""
+
+    steps = torch.arange(50).repeat(3)
+
+    def window_index(self) -> torch.Tensor:
+        return torch.stack([torch.arange(150) // 50, self.steps], dim=1)
+
+    def windows(self, ids: torch.Tensor) -> torch.Tensor:
+        return self.steps[ids]
+
+
+class _StepLossModel:
+    """loss_a of a batch = the mean start step of its windows."""
+
+    def loss(self, batch: torch.Tensor, generator=None) -> dict:
+        return {"loss_a": batch.float().mean()}
+
+
+def test_action_loss_by_phase_splits_the_windows_at_the_episodes_first_steps():
+    report = action_loss_by_phase(_StepLossModel(), _StepDataset(), first_steps=8, windows=100)
+    assert report["start"]["windows"] == 24 and report["rest"]["windows"] == 100  # 3 x 8; capped at 100 of 126
+    assert report["start"]["loss_a"] == pytest.approx(3.5)  # mean of 0..7, batches weighted by their size
+    assert 8 <= report["rest"]["loss_a"] <= 49

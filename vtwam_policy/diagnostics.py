@@ -172,6 +172,28 @@ def first_chunk_localisation(model, dataset, episodes: int = 25, horizon: int | 
     return report
 
 
+def action_loss_by_phase(model, dataset, first_steps: int = 8, windows: int = 800, seed: int = 0) -> dict:
+    """Does the policy fit the start of its demonstrations as well as the rest? The action flow-matching loss
+    (``loss_a``, fixed flow times and noise) on up to ``windows`` windows starting in each episode's first
+    ``first_steps`` steps (where an insertion expert moves to the socket) against as many drawn from the rest.
+    Returns ``{"start": {"windows", "loss_a"}, "rest": {...}, "first_steps"}``."""
+    import torch
+
+    starts = dataset.window_index()[:, 1]
+    generator = torch.Generator().manual_seed(seed)
+    report: dict = {"first_steps": first_steps}
+    for name, chosen in (("start", starts < first_steps), ("rest", starts >= first_steps)):
+        ids = torch.nonzero(chosen).flatten()
+        ids = ids[torch.randperm(len(ids), generator=generator)[:windows]]
+        total = 0.0
+        for batch in ids.split(64):
+            with torch.no_grad():
+                loss = model.loss(dataset.windows(batch), generator=torch.Generator().manual_seed(seed + 1))
+            total += float(loss["loss_a"]) * len(batch)
+        report[name] = {"windows": int(len(ids)), "loss_a": total / max(1, len(ids))}
+    return report
+
+
 def anchor_linear_probe(
     model, dataset, steps: Iterable[int] = range(0, 60, 4), folds: int = 5, ridge: float = 0.01
 ) -> dict:
