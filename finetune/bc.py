@@ -44,7 +44,17 @@ QUICK = {
     "tokenizer_windows": 200,
     "checkpoint_every": 25,
 }
-TRAIN_FLAGS = ("task", "variant", "preset", "steps", "batch_size", "device", "seed")  # flags onto TrainConfig
+TRAIN_FLAGS = (
+    "task",
+    "variant",
+    "preset",
+    "steps",
+    "batch_size",
+    "device",
+    "seed",
+    "start_steps",
+    "start_share",
+)  # flags onto TrainConfig
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -71,6 +81,19 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     )
     parser.add_argument("--data", default=None, help="dataset folder (default data/<task>, data/<task>-quick)")
     parser.add_argument("--steps", type=int, default=None, help=f"optimiser steps (default {TrainConfig.steps})")
+    parser.add_argument(
+        "--start-share",
+        type=float,
+        default=None,
+        help="share of every epoch drawn from the windows of each episode's first --start-steps steps "
+        f"(default {TrainConfig.start_share}: every window equally often)",
+    )
+    parser.add_argument(
+        "--start-steps",
+        type=int,
+        default=None,
+        help=f"what --start-share counts as the start (default {TrainConfig.start_steps})",
+    )
     parser.add_argument(
         "--batch-size", type=int, default=None, help=f"per-rank batch (default {TrainConfig.batch_size})"
     )

@@ -186,6 +186,7 @@ def cell_train_config(cell: Cell, args: argparse.Namespace) -> TrainConfig:
         data=str(cell_data_dir(cell.task, args)),
         seed=cell.seed,
         steps=cell_steps(cell.task, args),
+        start_share=args.start_share,
         preset=args.preset,
         model_overrides=dict(args.model or []),
         tactile_vae_steps=args.tokenizer_steps,
@@ -196,9 +197,18 @@ def cell_train_config(cell: Cell, args: argparse.Namespace) -> TrainConfig:
     return config
 
 
+#: training fields added after cells were run, with the value every earlier cell trained with: left out of a cell's
+#: settings at that value, so the finished cells (and their run folders' hashes) stay what they were
+FIELDS_ADDED_LATER = {"start_steps": 16, "start_share": 0.0}
+
+
 def cell_settings(config: TrainConfig, trials: int) -> dict:
     """What a finished cell must match to be kept: its training config (minus where it ran) and trials."""
-    kept = {k: v for k, v in config.to_dict().items() if k not in RESUMABLE_CHANGES}
+    kept = {
+        k: v
+        for k, v in config.to_dict().items()
+        if k not in RESUMABLE_CHANGES and not (k in FIELDS_ADDED_LATER and v == FIELDS_ADDED_LATER[k])
+    }
     return {"train": kept, "trials": trials}
 
 
@@ -597,6 +607,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         type=float,
         default=None,
         help="instead of --steps: passes over each task's training windows (5.8 = the default's on WipeVase)",
+    )
+    parser.add_argument(
+        "--start-share",
+        type=float,
+        default=TrainConfig.start_share,
+        help="as in bc.py: share of every epoch drawn from the windows of each episode's first steps",
     )
     parser.add_argument("--preset", default="tiny", choices=list(PRESETS))
     parser.add_argument(

@@ -220,6 +220,21 @@ def test_epoch_indices_partition_windows_across_ranks(dataset):
         dataset.epoch_indices(epoch=0, rank=3, world_size=3)
 
 
+def test_epoch_indices_oversample_the_episodes_first_windows_to_the_asked_share(dataset):
+    steps = dataset.window_index()[:, 1]
+    order = dataset.epoch_indices(epoch=1, seed=2, start_steps=8, start_share=0.4)
+    assert (steps[order] < 8).float().mean() == pytest.approx(0.4, abs=0.01)
+    assert torch.equal(order.unique(), torch.arange(dataset.num_windows))  # every window still comes
+    counts = torch.bincount(order, minlength=dataset.num_windows)
+    assert counts[steps >= 8].max() == 1 and counts[steps < 8].min() >= 2  # only the start windows repeat
+    assert torch.equal(order, dataset.epoch_indices(epoch=1, seed=2, start_steps=8, start_share=0.4))
+    assert torch.equal(dataset.epoch_indices(epoch=1, seed=2), dataset.epoch_indices(1, 2, start_share=0.0))
+    with pytest.raises(ValueError, match="start_share"):
+        dataset.epoch_indices(epoch=0, start_steps=8, start_share=1.0)
+    with pytest.raises(ValueError, match="start_steps > 0"):
+        dataset.epoch_indices(epoch=0, start_share=0.3)
+
+
 def test_stats_are_saved_once_and_match_the_episodes(dataset_dir, dataset):
     recomputed = compute_dataset_stats([dataset.episode(i) for i in range(dataset.num_episodes)])
     for key in ("proprio", "action", "tactile"):

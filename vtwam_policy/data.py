@@ -966,15 +966,37 @@ class DemoDataset:
         """LongTensor (num_windows, 2): ``(episode, start step t)`` of every window id, in id order."""
         return torch.stack([self._window_episode, self._window_step], dim=1)
 
-    def epoch_indices(self, epoch: int, seed: int = 0, rank: int = 0, world_size: int = 1) -> torch.Tensor:
+    def epoch_indices(
+        self,
+        epoch: int,
+        seed: int = 0,
+        rank: int = 0,
+        world_size: int = 1,
+        start_steps: int = 0,
+        start_share: float = 0.0,
+    ) -> torch.Tensor:
         """This rank's window ids for one epoch: one permutation of all ids from ``(seed, epoch)``, shared
         by every rank, split into ``world_size`` interleaved shares of equal length (the last
-        ``num_windows % world_size`` ids are dropped) so that DDP ranks step together."""
+        ``num_windows % world_size`` ids are dropped) so that DDP ranks step together.
+
+        ``start_share`` > 0 oversamples the windows that start in the first ``start_steps`` steps of their
+        episode (where an insertion expert moves to what it saw) until they are that share of the epoch: every
+        window still comes once, the start windows again and again (cycling through them in a shuffled order),
+        and the epoch grows by those repeats."""
         if not 0 <= rank < world_size:
             raise ValueError(f"rank must be in [0, world_size={world_size}), got {rank}")
+        if not 0.0 <= start_share < 1.0 or (start_share > 0 and start_steps <= 0):
+            raise ValueError(f"start_share must be in [0, 1) with start_steps > 0, got {start_share}, {start_steps}")
         generator = torch.Generator().manual_seed(int(seed) * 1_000_003 + int(epoch))
-        permutation = torch.randperm(self.num_windows, generator=generator)
-        usable = self.num_windows - self.num_windows % world_size
+        ids = torch.arange(self.num_windows)
+        starts = torch.nonzero(self._window_step < start_steps).flatten() if start_share > 0 else ids[:0]
+        extra = (start_share * self.num_windows - len(starts)) / (1.0 - start_share)
+        if len(starts) and extra > 0:
+            cycles = math.ceil(extra / len(starts))
+            repeats = torch.cat([starts[torch.randperm(len(starts), generator=generator)] for _ in range(cycles)])
+            ids = torch.cat([ids, repeats[: round(extra)]])
+        permutation = ids[torch.randperm(len(ids), generator=generator)]
+        usable = len(permutation) - len(permutation) % world_size
         return permutation[rank:usable:world_size]
 
     def sample(self, batch_size: int, generator: torch.Generator | None = None) -> TensorDict:

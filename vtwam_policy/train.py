@@ -92,6 +92,10 @@ class TrainConfig:
     tactile_vae_steps: int = 400
     visual_vae_steps: int = 400
     tokenizer_windows: int = 600  # windows whose frames the tokenizers are pretrained on
+    # oversample the windows of each episode's first ``start_steps`` steps to ``start_share`` of every epoch
+    # (DemoDataset.epoch_indices); 0: every window equally often
+    start_steps: int = 16
+    start_share: float = 0.0
     checkpoint_every: int = 250
     keep_checkpoints: int = 2
     device: str = "cpu"
@@ -117,7 +121,9 @@ class TrainConfig:
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
                 raise ValueError(f"{name} must be a positive int, got {value!r}")
-        for name in ("tactile_vae_steps", "visual_vae_steps", "seed"):
+        if not (isinstance(self.start_share, int | float) and 0.0 <= self.start_share < 1.0):
+            raise ValueError(f"start_share must be in [0, 1), got {self.start_share!r}")
+        for name in ("tactile_vae_steps", "visual_vae_steps", "seed", "start_steps"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 0:
                 raise ValueError(f"{name} must be a non-negative int, got {value!r}")
@@ -190,17 +196,29 @@ class WindowSampler:
     that runs past the end of an epoch continues into the next. Its state is ``(epoch, position)``.
     """
 
-    def __init__(self, dataset, batch_size: int, seed: int, rank: int = 0, world_size: int = 1):
+    def __init__(
+        self,
+        dataset,
+        batch_size: int,
+        seed: int,
+        rank: int = 0,
+        world_size: int = 1,
+        start_steps: int = 0,
+        start_share: float = 0.0,
+    ):
         if dataset.num_windows < world_size:
             raise ValueError(f"the dataset has {dataset.num_windows} windows, fewer than {world_size} ranks")
         self.dataset, self.batch_size, self.seed = dataset, batch_size, seed
         self.rank, self.world_size = rank, world_size
+        self.start_steps, self.start_share = start_steps, start_share
         self.epoch, self.position = 0, 0
         self._order: torch.Tensor | None = None
 
     def _epoch_order(self) -> torch.Tensor:
         if self._order is None:
-            self._order = self.dataset.epoch_indices(self.epoch, self.seed, self.rank, self.world_size)
+            self._order = self.dataset.epoch_indices(
+                self.epoch, self.seed, self.rank, self.world_size, self.start_steps, self.start_share
+            )
         return self._order
 
     def next_ids(self) -> torch.Tensor:
@@ -463,7 +481,15 @@ def train(
     torch.manual_seed(config.seed)  # the same initial weights on every rank
     model = VTWAM(model_config)
     model.set_normalization(dataset.stats)
-    sampler = WindowSampler(dataset, config.batch_size, config.seed, context.rank, context.world_size)
+    sampler = WindowSampler(
+        dataset,
+        config.batch_size,
+        config.seed,
+        context.rank,
+        context.world_size,
+        config.start_steps,
+        config.start_share,
+    )
     generator = torch.Generator(device=context.device).manual_seed(config.seed * 1000 + context.rank)
     start_step, state = 0, None
     if checkpoint is not None:
