@@ -297,19 +297,18 @@ def cell_record(cell: Cell, config: TrainConfig, run_dir: Path, result: dict, tr
 # ----------------------------------------------------------------------------------- the table
 
 
-def summarise_table1(cells: list[dict], results: Path) -> dict:
-    """Means and paired-bootstrap intervals per (task, variant), per variant over tasks, and VT-WAM's
-    differences from each baseline; then write table1.json, table1.md and table1.png."""
-    by_task: dict[str, dict[str, list[dict]]] = {}
+def cell_entries(cells: list[dict], paper: dict[str, dict[str, float]]) -> tuple[dict, dict, dict]:
+    """The cells grouped by (task, variant), training seeds together: ``entries[variant][task]`` (mean over seeds
+    and trials, its paired-bootstrap 95 % interval, the paper-protocol mean, seeds and their means, trials, and
+    ``paper[variant][task]`` or None), plus the score matrices ``runs[task][variant]`` (seeds, trials) and the
+    bootstrap ``draws[task][variant]`` they came from, paired within a task."""
+    groups: dict[str, dict[str, list[dict]]] = {}
     for cell in cells:
-        by_task.setdefault(cell["task"], {}).setdefault(cell["variant"], []).append(cell)
-    runs = {
-        task: {variant: _runs_matrix(group) for variant, group in variants.items()}
-        for task, variants in by_task.items()
-    }
+        groups.setdefault(cell["task"], {}).setdefault(cell["variant"], []).append(cell)
+    runs = {task: {v: _runs_matrix(group) for v, group in variants.items()} for task, variants in groups.items()}
     draws = paired_task_draws(runs)
-    entries = {}
-    for task, variants in by_task.items():
+    entries: dict[str, dict[str, dict]] = {}
+    for task, variants in groups.items():
         for variant, group in variants.items():
             entries.setdefault(variant, {})[task] = {
                 "mean": float(runs[task][variant].mean()),
@@ -318,8 +317,15 @@ def summarise_table1(cells: list[dict], results: Path) -> dict:
                 "seeds": [c["seed"] for c in group],
                 "seed_means": [c["mean"] for c in group],
                 "trials": int(runs[task][variant].shape[1]),
-                "paper": PAPER_TABLE1.get(variant, {}).get(task, None),
+                "paper": paper.get(variant, {}).get(task, None),
             }
+    return entries, runs, draws
+
+
+def summarise_table1(cells: list[dict], results: Path) -> dict:
+    """Means and paired-bootstrap intervals per (task, variant), per variant over tasks, and VT-WAM's
+    differences from each baseline; then write table1.json, table1.md and table1.png."""
+    entries, runs, draws = cell_entries(cells, PAPER_TABLE1)
     averages = {}
     for variant, tasks in entries.items():
         groups = (("surface", SURFACE_TASKS), ("insertion", INSERTION_TASKS), ("all", SURFACE_TASKS + INSERTION_TASKS))
@@ -435,12 +441,28 @@ def table1_markdown(summary: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def plot_table1(summary: dict, path: Path) -> Path:
+def _pyplot():
+    """matplotlib's pyplot on the file-only Agg backend (the sweep runs headless)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    return plt
+
+
+def _bar_heights(found: list[dict | None]) -> tuple[list[float], list[list[float]]]:
+    """Bar heights (%) and their asymmetric error bars (the 95 % interval) of table entries; NaN where absent."""
+    means = [100 * e["mean"] if e else np.nan for e in found]
+    errors = [
+        [100 * (e["mean"] - e["ci95"][0]) if e else 0 for e in found],
+        [100 * (e["ci95"][1] - e["mean"]) if e else 0 for e in found],
+    ]
+    return means, errors
+
+
+def plot_table1(summary: dict, path: Path) -> Path:
+    plt = _pyplot()
     tasks = list(SURFACE_TASKS + INSERTION_TASKS)
     figure, axis = plt.subplots(figsize=(10, 4))
     width = 0.27
@@ -448,11 +470,7 @@ def plot_table1(summary: dict, path: Path) -> Path:
     for offset, variant in enumerate(TABLE1_VARIANTS):
         entries = summary["entries"].get(variant, {})
         positions = [i + (offset - 1) * width for i in range(len(tasks))]
-        means = [100 * entries[t]["mean"] if t in entries else np.nan for t in tasks]
-        errors = [
-            [100 * (entries[t]["mean"] - entries[t]["ci95"][0]) if t in entries else 0 for t in tasks],
-            [100 * (entries[t]["ci95"][1] - entries[t]["mean"]) if t in entries else 0 for t in tasks],
-        ]
+        means, errors = _bar_heights([entries.get(t) for t in tasks])
         axis.bar(
             positions,
             means,
@@ -486,24 +504,9 @@ def summarise_table2(cells: list[dict], results: Path) -> dict:
     seeds with its paired-bootstrap interval, and per task each of the paper's orderings (:data:`TABLE2_ORDER`)
     as a difference with its interval. Writes table2.json, table2.md and table2.png."""
     chosen = [c for c in cells if c["task"] in TABLE2_TASKS and c["variant"] in TABLE2_VARIANTS]
-    groups: dict[str, dict[str, list[dict]]] = {}
-    for cell in chosen:
-        groups.setdefault(cell["task"], {}).setdefault(cell["variant"], []).append(cell)
-    runs = {task: {v: _runs_matrix(group) for v, group in variants.items()} for task, variants in groups.items()}
-    draws = paired_task_draws(runs)
-    entries: dict[str, dict[str, dict]] = {}
+    entries, runs, draws = cell_entries(chosen, PAPER_TABLE2)
     orderings: dict[str, dict[str, dict]] = {}
-    for task, variants in groups.items():
-        for variant, group in variants.items():
-            entries.setdefault(variant, {})[task] = {
-                "mean": float(runs[task][variant].mean()),
-                "ci95": percentile_interval(draws[task][variant]),
-                "paper_protocol_mean": float(np.mean([c["paper_protocol"]["mean"] for c in group])),
-                "seeds": [c["seed"] for c in group],
-                "seed_means": [c["mean"] for c in group],
-                "trials": int(runs[task][variant].shape[1]),
-                "paper": PAPER_TABLE2[variant][task],
-            }
+    for task, variants in runs.items():
         for better, worse in TABLE2_ORDER:
             if better in variants and worse in variants and len(draws[task][better]) == len(draws[task][worse]):
                 delta = draws[task][better] - draws[task][worse]
@@ -556,20 +559,11 @@ def table2_markdown(summary: dict) -> str:
 
 
 def plot_table2(summary: dict, path: Path) -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = _pyplot()
     figure, axes = plt.subplots(1, len(TABLE2_TASKS), figsize=(10, 3.6), sharey=True)
     for axis, task in zip(axes, TABLE2_TASKS, strict=True):
         labels = [VARIANTS[v].label for v in TABLE2_VARIANTS]
-        found = [summary["entries"].get(v, {}).get(task) for v in TABLE2_VARIANTS]
-        means = [100 * e["mean"] if e else np.nan for e in found]
-        errors = [
-            [100 * (e["mean"] - e["ci95"][0]) if e else 0 for e in found],
-            [100 * (e["ci95"][1] - e["mean"]) if e else 0 for e in found],
-        ]
+        means, errors = _bar_heights([summary["entries"].get(v, {}).get(task) for v in TABLE2_VARIANTS])
         axis.bar(labels, means, yerr=errors, capsize=3, color="#2f6fdf", label="sim (100 test trials)")
         axis.scatter(
             labels, [PAPER_TABLE2[v][task] for v in TABLE2_VARIANTS], marker="_", s=300, color="black", zorder=3

@@ -21,22 +21,9 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import torch  # noqa: E402
 
 from vtwam_policy.data import DemoDataset  # noqa: E402
-from vtwam_policy.diagnostics import first_chunk_localisation  # noqa: E402
+from vtwam_policy.diagnostics import first_chunk_localisation, mean_action_loss  # noqa: E402
 from vtwam_policy.model import VTWAM, _atomic_write  # noqa: E402
 from vtwam_policy.train import make_optimizer, resolve_checkpoint  # noqa: E402
-
-
-def mean_action_loss(model: VTWAM, dataset: DemoDataset, ids: torch.Tensor) -> float:
-    """loss_a over the windows ``ids`` at fixed flow times and noise."""
-    model.eval()
-    total = 0.0
-    for batch in ids.split(64):
-        with torch.no_grad():
-            total += float(
-                model.loss(dataset.windows(batch), generator=torch.Generator().manual_seed(1))["loss_a"]
-            ) * len(batch)
-    model.train()
-    return total / len(ids)
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -48,7 +35,8 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--out", default="diagnostics/fit_first_windows.json")
     args = parser.parse_args(argv)
     torch.manual_seed(0)
-    model = VTWAM.load(resolve_checkpoint(args.ckpt))
+    checkpoint = resolve_checkpoint(args.ckpt)
+    model = VTWAM.load(checkpoint)
     dataset = DemoDataset(args.data, model.config, verify_checksums=False)
     index = dataset.window_index()
     first = torch.nonzero(index[:, 1] < args.first_steps).flatten()
@@ -75,7 +63,7 @@ def main(argv: list[str] | None = None) -> dict:
             print(f"step {step}: loss_a trained {curve['trained'][-1]:.3f}, held out {curve['held_out'][-1]:.3f}")
     model.eval()
     report = {
-        "checkpoint": str(resolve_checkpoint(args.ckpt)),
+        "checkpoint": str(checkpoint),
         "data": args.data,
         "first_steps": args.first_steps,
         "windows": {"trained": len(trained), "held_out": len(held)},

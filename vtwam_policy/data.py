@@ -848,6 +848,17 @@ def _stats_from_json(path: Path) -> dict[str, dict[str, torch.Tensor]]:
 # ------------------------------------------------------------------------------ the dataset
 
 
+def check_start_oversampling(start_steps: int, start_share: float) -> None:
+    """The rule for :meth:`DemoDataset.epoch_indices`' oversampling: ``start_share`` in [0, 1), ``start_steps`` a
+    non-negative int, positive where the share is; a ``ValueError`` naming what is wrong otherwise."""
+    if not isinstance(start_steps, int) or isinstance(start_steps, bool) or start_steps < 0:
+        raise ValueError(f"start_steps must be a non-negative int, got {start_steps!r}")
+    if not (isinstance(start_share, int | float) and 0.0 <= start_share < 1.0) or (
+        start_share > 0 and start_steps == 0
+    ):
+        raise ValueError(f"start_share must be in [0, 1), with start_steps > 0, got {start_share!r}, {start_steps}")
+
+
 class DemoDataset:
     """A collected demonstration folder, read as VT-WAM training windows.
 
@@ -985,8 +996,7 @@ class DemoDataset:
         and the epoch grows by those repeats."""
         if not 0 <= rank < world_size:
             raise ValueError(f"rank must be in [0, world_size={world_size}), got {rank}")
-        if not 0.0 <= start_share < 1.0 or (start_share > 0 and start_steps <= 0):
-            raise ValueError(f"start_share must be in [0, 1) with start_steps > 0, got {start_share}, {start_steps}")
+        check_start_oversampling(start_steps, start_share)
         generator = torch.Generator().manual_seed(int(seed) * 1_000_003 + int(epoch))
         ids = torch.arange(self.num_windows)
         starts = torch.nonzero(self._window_step < start_steps).flatten() if start_share > 0 else ids[:0]

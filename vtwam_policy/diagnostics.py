@@ -122,6 +122,27 @@ def tactile_load_fidelity(model, dataset, episodes: int = 10) -> dict:
     }
 
 
+def chunk_xy_displacement_mm(actions) -> np.ndarray:
+    """The commanded xy displacement [mm] of an action chunk (S, 7) in [-1, 1] (torch or numpy): its x and y
+    actions summed, times the controller's largest step (5 mm)."""
+    from vtwam_gym.control import ControllerLimits
+
+    return np.asarray(actions[:, :2]).sum(0) * 1000.0 * ControllerLimits().max_delta_pos
+
+
+def mean_action_loss(model, dataset, window_ids, seed: int = 1, batch_size: int = 64) -> float:
+    """``loss_a`` averaged over the windows ``window_ids`` (LongTensor), in batches of ``batch_size``, every batch
+    at the same fixed flow times and noise (``seed``), without gradients."""
+    import torch
+
+    total = 0.0
+    for batch in window_ids.split(batch_size):
+        with torch.no_grad():
+            loss = model.loss(dataset.windows(batch), generator=torch.Generator().manual_seed(seed))
+        total += float(loss["loss_a"]) * len(batch)
+    return total / max(1, len(window_ids))
+
+
 def first_chunk_localisation(model, dataset, episodes: int = 25, horizon: int | None = None, seed: int = 0) -> dict:
     """Does the policy read *where* things are from the image? For every ``dataset.num_episodes // episodes``-th
     demonstration, the policy's first action chunk (visual-cache mode, from the episode's first observation)
@@ -134,13 +155,11 @@ def first_chunk_localisation(model, dataset, episodes: int = 25, horizon: int | 
     swapped image; plus the median error |policy - demonstration| [mm]."""
     import torch
 
-    from vtwam_gym.control import ControllerLimits
     from vtwam_policy.rollout import observation_to_tensordict
     from vtwam_policy.tokenizers import tokenize_instruction
 
     config = model.config
     horizon = horizon or config.action_horizon
-    scale_mm = 1000.0 * ControllerLimits().max_delta_pos
     tokens = tokenize_instruction(dataset.metadata["instruction"], config.instruction_length, config.instruction_vocab)
     picks = list(range(0, dataset.num_episodes, max(1, dataset.num_episodes // episodes)))[:episodes]
     rows: dict[str, list] = {"demonstration": [], "policy": [], "policy_swapped_image": []}
@@ -154,8 +173,8 @@ def first_chunk_localisation(model, dataset, episodes: int = 25, horizon: int | 
                 chunk = model.predict_action_chunk(
                     observation_to_tensordict(inputs, tokens, "cpu"), generator=torch.Generator().manual_seed(seed)
                 )
-            rows[name].append(chunk["action"][0, :horizon, :2].sum(0).numpy() * scale_mm)
-        rows["demonstration"].append(steps["action"][:horizon, :2].numpy().sum(0) * scale_mm)
+            rows[name].append(chunk_xy_displacement_mm(chunk["action"][0, :horizon]))
+        rows["demonstration"].append(chunk_xy_displacement_mm(steps["action"][:horizon]))
     demo, policy, swapped = (np.array(rows[k]) for k in ("demonstration", "policy", "policy_swapped_image"))
     report = {
         "episodes": picks,
@@ -185,12 +204,7 @@ def action_loss_by_phase(model, dataset, first_steps: int = 8, windows: int = 80
     for name, chosen in (("start", starts < first_steps), ("rest", starts >= first_steps)):
         ids = torch.nonzero(chosen).flatten()
         ids = ids[torch.randperm(len(ids), generator=generator)[:windows]]
-        total = 0.0
-        for batch in ids.split(64):
-            with torch.no_grad():
-                loss = model.loss(dataset.windows(batch), generator=torch.Generator().manual_seed(seed + 1))
-            total += float(loss["loss_a"]) * len(batch)
-        report[name] = {"windows": int(len(ids)), "loss_a": total / max(1, len(ids))}
+        report[name] = {"windows": int(len(ids)), "loss_a": mean_action_loss(model, dataset, ids, seed + 1)}
     return report
 
 
@@ -208,10 +222,7 @@ def anchor_linear_probe(
     (:func:`first_chunk_localisation`) says the tokenizer keeps the information and the policy fails to read it."""
     import torch
 
-    from vtwam_gym.control import ControllerLimits
-
     horizon = model.config.action_horizon
-    scale_mm = 1000.0 * ControllerLimits().max_delta_pos
     features, targets, groups, first = [], [], [], []
     for index in range(dataset.num_episodes):
         episode = dataset.episode(index)
@@ -222,7 +233,7 @@ def anchor_linear_probe(
         with torch.no_grad():
             tokens = model.encode_visual(episode["wrist_rgb"][picked][:, None])
         features.append(tokens.flatten(1).numpy())
-        targets += [actions[step : step + horizon, :2].sum(0).numpy() * scale_mm for step in picked]
+        targets += [chunk_xy_displacement_mm(actions[step : step + horizon]) for step in picked]
         groups += [index % folds] * len(picked)
         first += [step == picked[0] for step in picked]
     x, y = np.concatenate(features).astype(np.float64), np.array(targets, dtype=np.float64)

@@ -347,26 +347,32 @@ class VTWAM(nn.Module):
         pieces = [words, self.proprio_projection((proprio.float() - self.proprio_mean) / self.proprio_std)[:, None]]
         valid = torch.cat([instruction_tokens != 0, torch.ones_like(instruction_tokens[:, :1], dtype=torch.bool)], 1)
         seen_by = dict.fromkeys(self.backbone.modalities, valid)
-        readouts = (
-            ("anchor_readout", self.anchor_readout, anchor_tokens, self.layout.n_first_visual, self.visual_token_dim),
+        readouts = (  # (name, module, frame tokens, their shape, experts that may not see the token)
+            (
+                "anchor_readout",
+                self.anchor_readout,
+                anchor_tokens,
+                (self.layout.n_first_visual, self.visual_token_dim),
+                (),
+            ),
             (
                 "tactile_readout",
                 self.tactile_readout,
                 touch_tokens,
-                self.layout.n_first_tactile,
-                self.tactile_token_dim,
+                (self.layout.n_first_tactile, self.tactile_token_dim),
+                ("visual",),  # the paper's vision never sees touch
             ),
         )
-        for name, readout, frame, count, width in readouts:
+        for name, readout, frame, shape, hidden_from in readouts:
             if readout is None:
                 continue
-            if frame is None or tuple(frame.shape) != (batch, count, width):
+            if frame is None or tuple(frame.shape) != (batch, *shape):
                 got = None if frame is None else tuple(frame.shape)
-                raise ValueError(f"{name} needs its frame's tokens of shape {(batch, count, width)}, got {got}")
+                raise ValueError(f"{name} needs its frame's tokens of shape {(batch, *shape)}, got {got}")
             pieces.append(readout(frame.float().flatten(1))[:, None])
-            for modality in seen_by:  # the paper's vision never sees touch
-                visible = modality != "visual" or name != "tactile_readout"
-                seen_by[modality] = torch.cat([seen_by[modality], torch.full_like(valid[:, :1], visible)], 1)
+            for modality in seen_by:
+                visible = torch.full_like(valid[:, :1], modality not in hidden_from)
+                seen_by[modality] = torch.cat([seen_by[modality], visible], 1)
         return torch.cat(pieces, dim=1), seen_by
 
     # --------------------------------------------------------------------------- denoiser
@@ -440,7 +446,7 @@ class VTWAM(nn.Module):
         tokens: dict[str, torch.Tensor],
         times: dict[str, torch.Tensor],
         context: torch.Tensor | list,
-        context_valid: torch.Tensor | dict[str, torch.Tensor],
+        context_valid: dict[str, torch.Tensor],
         prefix: PrefixCache | None = None,
         starts: dict[str, int] | None = None,
         with_attention_stats: bool = False,
@@ -479,7 +485,7 @@ class VTWAM(nn.Module):
         self,
         clean_tokens: dict[str, torch.Tensor],
         context: torch.Tensor | list,
-        context_valid: torch.Tensor | dict[str, torch.Tensor],
+        context_valid: dict[str, torch.Tensor],
     ) -> PrefixCache:
         """Per-layer keys/values of clean conditioning tokens at the start of their modality:
         the visual anchor (B, P_v, D_v) and, if given, the current tactile frame (B, P_t, D_t).
@@ -694,10 +700,6 @@ class VTWAM(nn.Module):
         clean, noisy = {"visual": self.encode_visual(observation["wrist_rgb"].unsqueeze(1))}, {}
         if config.has_tactile:
             clean["tactile"] = self.encode_tactile(observation["tactile"].unsqueeze(1))
-        context, context_valid = self.encode_context(
-            proprio, observation.get("instruction_tokens", None), clean["visual"], clean.get("tactile")
-        )
-        if config.has_tactile:
             if config.predicts_future:
                 shape = (batch, layout.n_tactile - layout.n_first_tactile, self.tactile_token_dim)
                 noisy["tactile"] = torch.randn(shape, generator=generator, device=device)
@@ -706,6 +708,9 @@ class VTWAM(nn.Module):
             shape = (batch, layout.n_visual - layout.n_first_visual, self.visual_token_dim)
             noisy["visual"] = torch.randn(shape, generator=generator, device=device)
 
+        context, context_valid = self.encode_context(
+            proprio, observation.get("instruction_tokens", None), clean["visual"], clean.get("tactile")
+        )
         context = self.backbone.context_key_values(context)  # constant over the denoising steps
         if mode == "visual_cache":  # clean tokens: keys/values once, then only noisy streams
             prefix = self.encode_prefix(clean, context, context_valid)

@@ -260,7 +260,7 @@ class MoTBackbone(nn.Module):
         streams: dict[str, torch.Tensor],
         time_embeddings: dict[str, TimeEmbedding],
         context: torch.Tensor | list[dict[str, tuple[torch.Tensor, torch.Tensor]]],
-        context_valid: torch.Tensor | dict[str, torch.Tensor],
+        context_valid: dict[str, torch.Tensor],
         mask: torch.Tensor,
         prefix_key_values: list[tuple[torch.Tensor, torch.Tensor]] | None = None,
         record_key_values: bool = False,
@@ -270,7 +270,7 @@ class MoTBackbone(nn.Module):
 
         streams: modality -> (B, N_m, width_m); time_embeddings: modality -> per-token time embedding;
         context: (B, L, context_width), or its :meth:`context_key_values`, with context_valid
-        (B, L) bool, or modality -> (B, L) where experts see different context tokens; mask:
+        modality -> (B, L) bool, the context tokens each expert may attend to; mask:
         (N_q, N_prefix + N_q) bool, True = may attend, rows in stream order, columns = [prefix keys;
         stream keys]; prefix_key_values: per layer (k, v), each
         (B, H, N_prefix, Dh), keys computed earlier and reused (visual-cache inference);
@@ -279,8 +279,6 @@ class MoTBackbone(nn.Module):
         """
         names = [m for m in self.modalities if m in streams]
         sizes = [streams[m].shape[1] for m in names]
-        if not isinstance(context_valid, dict):
-            context_valid = dict.fromkeys(names, context_valid)
         context_masks = {name: context_valid[name][:, None, None, :] for name in names}
         cross = self.context_key_values(context) if isinstance(context, torch.Tensor) else context
         modulations = {

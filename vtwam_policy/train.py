@@ -50,6 +50,7 @@ import torch.distributed as dist
 from torch import nn
 
 from vtwam_policy.config import VTWAMConfig, variant_flags
+from vtwam_policy.data import check_start_oversampling
 from vtwam_policy.latents import encode_dataset_frames
 from vtwam_policy.model import VTWAM, _atomic_write, save_figure
 from vtwam_policy.tokenizers import pretrain_tactile_vae, pretrain_visual_vae
@@ -121,9 +122,8 @@ class TrainConfig:
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
                 raise ValueError(f"{name} must be a positive int, got {value!r}")
-        if not (isinstance(self.start_share, int | float) and 0.0 <= self.start_share < 1.0):
-            raise ValueError(f"start_share must be in [0, 1), got {self.start_share!r}")
-        for name in ("tactile_vae_steps", "visual_vae_steps", "seed", "start_steps"):
+        check_start_oversampling(self.start_steps, self.start_share)
+        for name in ("tactile_vae_steps", "visual_vae_steps", "seed"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 0:
                 raise ValueError(f"{name} must be a non-negative int, got {value!r}")
