@@ -13,6 +13,8 @@ import pytest
 
 import vtwam_gym
 from vtwam_gym.env import (
+    APPROACH_BONUS_PER_EPISODE,
+    APPROACH_GAP_MAX,
     CONTACT_BONUS_PER_EPISODE,
     DROP_PENALTY,
     FORCE_EXCESS_FULL_SCALE,
@@ -362,4 +364,27 @@ def test_experts_act_in_the_held_tool_space():
         action = expert(obs)
         assert action.shape == (6,) and action.dtype == np.float32
         obs, *_ = env.step(action)
+    env.close()
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_approach_term_pays_for_closing_the_gap_and_charges_for_opening_it(task):
+    """Out of contact the reward is the approach term alone: descending toward the object earns
+    ``0.25 · Δgap / start gap`` a step, rising costs the same, and the episode's approach terms telescope."""
+    env = gym.make(task, camera=False, hold_tool=True)
+    env.reset(seed=2)
+    base = env.unwrapped
+    start = base.approach_gap()
+    assert 0.03 < start < APPROACH_GAP_MAX  # every task starts well above its object
+    down, up = np.array([0, 0, -0.5, 0, 0, 0], np.float32), np.array([0, 0, 0.5, 0, 0, 0], np.float32)
+    total, gap = 0.0, start
+    for action in [down] * 6 + [up] * 3:
+        _, reward, *_ = env.step(action)
+        now = base.approach_gap()
+        assert now > 0.005 and base.contact_force() == 0.0  # still out of contact: no progress or contact terms
+        expected = APPROACH_BONUS_PER_EPISODE * (min(gap, start) - min(now, start)) / start
+        assert reward == pytest.approx(expected, abs=1e-9)
+        total, gap = total + reward, now
+    assert total > 0 and gap < start  # it went down further than up
+    assert total == pytest.approx(APPROACH_BONUS_PER_EPISODE * (1 - gap / start), abs=1e-9)
     env.close()

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from task_probes import update_progress_touching
 
-from vtwam_gym.env import CONTACT_BONUS_PER_EPISODE, SUCCESS_BONUS
+from vtwam_gym.env import APPROACH_BONUS_PER_EPISODE, CONTACT_BONUS_PER_EPISODE, SUCCESS_BONUS
 from vtwam_gym.tasks import wipe_vase
 from vtwam_gym.tasks.wipe_vase import HEAD_OFFSET, HEAD_RADIUS, MIN_WIPE_FORCE, WIPE_RADIUS, WipeVaseEnv
 
@@ -100,7 +100,8 @@ def test_expert_wipes_the_band_without_lifting_off_between_rows():
     assert max(forces) < wipe_vase.GENTLE_FORCE[1] * 1.5
     # The return ranks finishing first: full coverage (1) plus the success bonus, paid on the last step.
     assert info["rewards"][-1] >= SUCCESS_BONUS
-    assert 1.0 + SUCCESS_BONUS <= sum(info["rewards"]) <= 1.0 + SUCCESS_BONUS + CONTACT_BONUS_PER_EPISODE
+    most = 1.0 + SUCCESS_BONUS + CONTACT_BONUS_PER_EPISODE + APPROACH_BONUS_PER_EPISODE
+    assert 1.0 + SUCCESS_BONUS <= sum(info["rewards"]) <= most
 
 
 def test_support_drop_defeats_the_open_loop_plan_but_not_the_tactile_expert():

@@ -74,11 +74,17 @@ _BADQPOS, _BADQVEL, _BADQACC = (int(mujoco.mjtWarning.mjWARN_BADQPOS), int(mujoc
 # contact quality can add at most CONTACT_BONUS_PER_EPISODE and cost at most VIOLATION_PENALTY_PER_EPISODE
 # over a whole episode.  So no amount of gentle contact pays more than finishing (the episode ends at
 # success), and no contact penalty is dodged profitably by lifting off (which forfeits the progress) or by
-# dropping the tool (which ends the episode with DROP_PENALTY).
+# dropping the tool (which ends the episode with DROP_PENALTY).  The approach term (:meth:`VTWAMEnv.approach_shaping`)
+# pays for closing the gap between the tool and the task's object before the first contact, at most
+# APPROACH_BONUS_PER_EPISODE per episode and never less than 0 in total; without it an agent learning from
+# scratch starts 70-100 mm above the object and finds no reward at all (SAC, 25 000 frames on WipeVase).
 SUCCESS_BONUS = 1.0
 DROP_PENALTY = 1.0
 CONTACT_BONUS_PER_EPISODE = 0.25
 VIOLATION_PENALTY_PER_EPISODE = 0.5
+APPROACH_BONUS_PER_EPISODE = 0.25
+APPROACH_MIN_GAP = 0.005  # m: an episode that starts closer than this is shaped as if it started this far
+APPROACH_GAP_MAX = 0.5  # m: gaps are measured up to this (far beyond any task's start gap)
 FORCE_EXCESS_FULL_SCALE = 10.0  # N above a task's force limit that counts as a full contact violation
 
 _NOMINAL_ARM_GUESS = np.array([0.0, -0.3, 0.0, 1.0, 0.0, 1.3, 3.14159])
@@ -211,9 +217,30 @@ class VTWAMEnv(gym.Env):
         raise NotImplementedError
 
     def reward(self) -> float:
-        """Dense reward of the last control step without the success and drop terms, which :meth:`step`
-        adds: the task's progress plus :meth:`contact_shaping` (documented per task)."""
+        """Dense reward of the last control step without the approach, success and drop terms, which
+        :meth:`step` adds: the task's progress plus :meth:`contact_shaping` (documented per task)."""
         raise NotImplementedError
+
+    def approach_pair(self) -> ContactPair | None:
+        """The tool–object pair whose gap the approach term of the reward closes (None: no approach term)."""
+        return None
+
+    def approach_gap(self) -> float:
+        """Privileged: the distance [m] between the tool and the task's object now (0 in contact)."""
+        pair = self.approach_pair()
+        return 0.0 if pair is None else pair.gap(self.data, APPROACH_GAP_MAX)
+
+    def _approach_potential(self) -> float:
+        """``φ = −APPROACH_BONUS_PER_EPISODE · min(gap, g₀) / g₀`` with ``g₀`` the episode's start gap."""
+        return -APPROACH_BONUS_PER_EPISODE * min(self.approach_gap(), self._approach_start) / self._approach_start
+
+    def approach_shaping(self) -> float:
+        """The approach term of the last step's reward: ``φ(s′) − φ(s)``, potential-based shaping (Ng et al.,
+        1999), so it changes no optimal policy. Over an episode it sums to ``φ(end) − φ(start)`` ∈ [0, 0.25]:
+        closing the whole start gap earns 0.25, and lifting off from contact costs what reaching it paid."""
+        potential = self._approach_potential()
+        shaping, self._approach_last = potential - self._approach_last, potential
+        return shaping
 
     def task_info(self) -> dict[str, Any]:
         """Task-specific info entries (``coverage`` for surface tasks, ...)."""
@@ -284,6 +311,8 @@ class VTWAMEnv(gym.Env):
         self._settle()
         self._read_tactile()
         self.update_progress()
+        self._approach_start = max(self.approach_gap(), APPROACH_MIN_GAP)
+        self._approach_last = self._approach_potential()
         obs = self._observation()
         self._last_obs = obs
         return obs, self._info()
@@ -301,7 +330,10 @@ class VTWAMEnv(gym.Env):
         # Info and reward before the render: they do not need the image, and run faster while the caches
         # still hold this step's state (a software render evicts them).
         info = self._info()
-        reward = float(self.reward()) + SUCCESS_BONUS * info["is_success"] - DROP_PENALTY * info["tool_dropped"]
+        # A dropped tool falls toward the object: that step earns no approach term (and the episode ends).
+        approach = 0.0 if info["tool_dropped"] else self.approach_shaping()
+        reward = (float(self.reward()) + approach + SUCCESS_BONUS * info["is_success"]
+                  - DROP_PENALTY * info["tool_dropped"])
         terminated = bool(info["is_success"] or info["tool_dropped"])
         obs = self._observation()
         self._last_obs = obs

@@ -142,6 +142,7 @@ class ContactPair:
         if np.intersect1d(geoms_a, geoms_b).size:
             raise ValueError(f"ContactPair: geom sets overlap: {np.intersect1d(geoms_a, geoms_b).tolist()}")
         self.model = model
+        self.geoms_a, self.geoms_b = geoms_a, geoms_b
         self._side = np.zeros(model.ngeom, np.int64)  # bit 1: in set a, bit 2: in set b
         self._side[geoms_a] = 1
         self._side[geoms_b] = 2
@@ -169,6 +170,14 @@ class ContactPair:
                 mujoco.mj_contactForce(self.model, data, int(c), self._force6)
                 normal[row] = self._force6[0]
         return PairContacts(contacts.pos[hits], normal, -contacts.dist[hits])
+
+    def gap(self, data: mujoco.MjData, distmax: float) -> float:
+        """The smallest distance [m] between the two sets now, 0 when they touch or overlap, at most ``distmax``
+        (MuJoCo's ``mj_geomDistance`` over every pair of their geoms: a few microseconds per pair)."""
+        fromto = np.zeros(6)
+        nearest = min(mujoco.mj_geomDistance(self.model, data, int(a), int(b), distmax, fromto)
+                      for a in self.geoms_a for b in self.geoms_b)
+        return max(float(nearest), 0.0)
 
 
 def mocap_pose(data: mujoco.MjData, mocap_id: int) -> tuple[np.ndarray, np.ndarray]:

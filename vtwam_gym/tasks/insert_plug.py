@@ -139,6 +139,10 @@ class InsertPlugEnv(VTWAMEnv):
     def contact_force(self) -> float:
         return self.contacts(self._plug_on_socket).normal_force
 
+    def approach_pair(self) -> ContactPair:
+        """The approach term closes the gap between the plug and the socket."""
+        return self._plug_on_socket
+
     def reward(self) -> float:
         force = self.contact_force()
         gentle = GENTLE_FORCE[0] <= force <= GENTLE_FORCE[1]

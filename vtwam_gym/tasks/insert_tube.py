@@ -153,6 +153,10 @@ class InsertTubeEnv(VTWAMEnv):
     def contact_force(self) -> float:
         return self.contacts(self._tube_on_rack).normal_force
 
+    def approach_pair(self) -> ContactPair:
+        """The approach term closes the gap between the tube and the rack."""
+        return self._tube_on_rack
+
     def reward(self) -> float:
         force = self.contact_force()
         gentle = GENTLE_FORCE[0] <= force <= GENTLE_FORCE[1]

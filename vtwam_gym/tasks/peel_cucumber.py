@@ -198,6 +198,10 @@ class PeelCucumberEnv(SurfaceTaskEnv):
             return
         self.data.qfrc_applied[dof] = -JAM_FORCE * min(1.0, speed / JAM_SPEED) * velocity / speed
 
+    def approach_pair(self) -> ContactPair:
+        """The approach term closes the gap between the peeler's blade and the cucumber."""
+        return self._blade_on_cucumber
+
     def reward(self) -> float:
         in_band = DEPTH_BAND[0] <= self.depth <= DEPTH_BAND[1]
         return self.cells.progress_reward + self.contact_shaping(in_band, float(self.jammed))

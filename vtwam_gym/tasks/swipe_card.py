@@ -174,6 +174,10 @@ class SwipeCardEnv(VTWAMEnv):
     def contact_force(self) -> float:
         return self.contacts(self._card_on_reader).normal_force
 
+    def approach_pair(self) -> ContactPair:
+        """The approach term closes the gap between the card and the reader."""
+        return self._card_on_reader
+
     def reward(self) -> float:
         force = self.contact_force()
         return self._new_bins / N_BINS + self.contact_shaping(self._in_slot, self.force_violation(force, 10.0))

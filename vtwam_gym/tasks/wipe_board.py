@@ -160,6 +160,10 @@ class WipeBoardEnv(SurfaceTaskEnv):
         in_band = len(contacts) > 0 and WIPE_FORCE_BAND[0] <= force <= WIPE_FORCE_BAND[1]
         self.cells.mark_near(self.cells_world, contacts.positions if in_band else [], WIPE_RADIUS)
 
+    def approach_pair(self) -> ContactPair:
+        """The approach term closes the gap between the eraser's felt and the board."""
+        return self._felt_on_board
+
     def reward(self) -> float:
         force = self.contact_force()
         in_band = WIPE_FORCE_BAND[0] <= force <= WIPE_FORCE_BAND[1]

@@ -163,6 +163,10 @@ class WipeVaseEnv(SurfaceTaskEnv):
         pressed = contacts.positions[contacts.normal_forces >= MIN_WIPE_FORCE] if len(contacts) else ()
         self.cells.mark_near(self.cells_world, pressed, WIPE_RADIUS)
 
+    def approach_pair(self) -> ContactPair:
+        """The approach term closes the gap between the sponge head and the vase."""
+        return self._head_on_vase
+
     def reward(self) -> float:
         force = self.contact_force()
         gentle = GENTLE_FORCE[0] <= force <= GENTLE_FORCE[1]
