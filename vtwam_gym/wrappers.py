@@ -5,6 +5,8 @@
 * :class:`ResidualActionWrapper` — residual RL on top of any frozen base policy: the agent's action is a
   correction in ``[-1, 1]`` added, scaled, to the base policy's action.  Works with any RL library
   (stable-baselines3, torchrl's ``GymWrapper``, cleanrl-style loops).
+* :class:`StateTouchObservation` — one flat float32 vector (proprio, tactile features, the task's state) for
+  state-based RL from scratch with an MLP policy (camera off).
 """
 
 from __future__ import annotations
@@ -76,6 +78,14 @@ def _privileged_vector(env: gym.Env) -> np.ndarray:
     return np.concatenate(parts + [np.array([elapsed])]).astype(np.float32)
 
 
+def _privileged_dim(env: gym.Env) -> int:
+    """Size of :func:`_privileged_vector`. A task's privileged state exists only after a reset, so this resets
+    ``env`` once (seed 0). No episode depends on that reset, each being a function of its seed alone; it does
+    seed ``env``'s generator, which later unseeded resets then continue."""
+    env.reset(seed=0)
+    return int(_privileged_vector(env).shape[0])
+
+
 def _max_steps(env: gym.Env) -> int:
     spec = getattr(env, "spec", None)
     if spec is not None and spec.max_episode_steps:
@@ -96,10 +106,8 @@ class ResidualActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             ``clip(base + scale * residual, -1, 1)``; the default 0.1 is 10 % of each command's full scale
             (0.5 mm / step, 5 mrad / step, 0.1 of the gripper command).
         privileged: also put the simulator's privileged state into the observation (key ``privileged``) for an
-            asymmetric critic; a deployed policy must not read it.  Sizing it takes one ``reset(seed=0)`` of
-            ``env`` at construction (the state exists only after a reset).  No episode depends on that reset,
-            each being a function of its seed alone; it does seed ``env``'s generator, which later unseeded
-            resets then continue.
+            asymmetric critic; a deployed policy must not read it.  Sizing it resets ``env`` once
+            (:func:`_privileged_dim`).
 
     Observation: the inner observation plus ``base_action`` (7,) (what the base policy will do now, before the
     residual) and ``tactile_features`` (14,) (:func:`tactile_features` of the current tactile frame).
@@ -132,10 +140,7 @@ class ResidualActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             "tactile_features": spaces.Box(-np.inf, np.inf, (TACTILE_FEATURE_DIM,), np.float32),
         }
         if self.privileged:
-            # A task's privileged state exists only after a reset: one reset (seed 0) sizes it.
-            env.reset(seed=0)
-            dim = _privileged_vector(env).shape[0]
-            extra["privileged"] = spaces.Box(-np.inf, np.inf, (dim,), np.float32)
+            extra["privileged"] = spaces.Box(-np.inf, np.inf, (_privileged_dim(env),), np.float32)
         self.observation_space = spaces.Dict({**inner.spaces, **extra})
         self.action_space = spaces.Box(-1.0, 1.0, self._action_shape, np.float32)
         self._seed_rng = np.random.default_rng()
@@ -181,3 +186,28 @@ class ResidualActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if self.privileged:
             augmented["privileged"] = _privileged_vector(self.env)
         return augmented
+
+
+class StateTouchObservation(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
+    """The observation as one flat float32 vector for state-based RL (an MLP policy, camera off):
+
+    ``[proprio (17), tactile_features (14), task state (privileged_state(), keys sorted, then the elapsed
+    fraction of the episode)]`` — the "state" observation of ManiSkill and robosuite (object poses included),
+    plus touch. The task state tells the agent where the objects are, which the VT-WAM policy must read from
+    the camera instead, so a from-scratch agent on it is a baseline of what the dense reward teaches, not a
+    deployable visuo-tactile policy. Its size is task dependent (``observation_space.shape``); sizing it takes
+    one ``reset(seed=0)`` of ``env`` at construction (see :func:`_privileged_dim`).
+    """
+
+    def __init__(self, env: gym.Env) -> None:
+        gym.utils.RecordConstructorArgs.__init__(self)
+        gym.ObservationWrapper.__init__(self, env)
+        inner = env.observation_space
+        if not isinstance(inner, spaces.Dict) or "tactile" not in inner.spaces or "proprio" not in inner.spaces:
+            raise ValueError("StateTouchObservation needs a Dict observation with 'tactile' and 'proprio'")
+        size = inner["proprio"].shape[0] + TACTILE_FEATURE_DIM + _privileged_dim(env)
+        self.observation_space = spaces.Box(-np.inf, np.inf, (size,), np.float32)
+
+    def observation(self, observation: dict[str, np.ndarray]) -> np.ndarray:
+        parts = (observation["proprio"], tactile_features(observation["tactile"]), _privileged_vector(self.env))
+        return np.concatenate([np.asarray(part, np.float32).ravel() for part in parts])

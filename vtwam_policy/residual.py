@@ -295,7 +295,7 @@ def evaluate_residual(env, residual_fn, trials: int, label: str, checkpoint: str
 class RunLog:
     """metrics.jsonl / curve.jsonl / TensorBoard of a run; on resume, rows past the checkpoint are dropped."""
 
-    def __init__(self, run_dir: Path, frames: int, progress_total: int, progress: bool):
+    def __init__(self, run_dir: Path, frames: int, progress_total: int, progress: bool, desc: str = "residual RL"):
         from torch.utils.tensorboard import SummaryWriter
         from tqdm import tqdm
 
@@ -305,7 +305,7 @@ class RunLog:
             text = "".join(json.dumps(r) + "\n" for r in rows)
             _atomic_write(run_dir / name, lambda p, text=text: p.write_text(text))
         self.writer = SummaryWriter(str(run_dir / "tensorboard"), purge_step=frames + 1)
-        self.bar = tqdm(total=progress_total, initial=frames, unit="frame", desc="residual RL", disable=not progress)
+        self.bar = tqdm(total=progress_total, initial=frames, unit="frame", desc=desc, disable=not progress)
 
     def metrics(self, row: dict[str, Any]) -> None:
         self._append(METRICS_FILE, row, "train")
@@ -342,11 +342,14 @@ def read_jsonl(path: Path) -> list[dict[str, Any]]:
     return rows
 
 
-def prepare_run(config: ResidualConfig, run_dir: Path, resume: bool) -> None:
-    """Write (fresh run) or check (resume) the run's config.json; refuse to overwrite a run by accident."""
+def prepare_run(config, run_dir: Path, resume: bool, read_config=None) -> None:
+    """Write (fresh run) or check (resume) the run's config.json; refuse to overwrite a run by accident.
+
+    ``config``: a dataclass config with ``to_dict()``; ``read_config(run_dir)`` reads the saved one
+    (:func:`read_run_config` by default)."""
     path = run_dir / CONFIG_FILE
     if resume:
-        saved = read_run_config(run_dir)
+        saved = (read_config or read_run_config)(run_dir)
         changed = {k: (v, config.to_dict()[k]) for k, v in saved.to_dict().items()
                    if k not in ("progress", "eval_every", "eval_trials", "workers") and config.to_dict()[k] != v}
         if changed:
