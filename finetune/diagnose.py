@@ -7,8 +7,10 @@ Rolls the policy and the expert out on the same validation seeds (200000, ...; n
 per force band, the share of steps, the mean dz action and how far the commanded TCP leads the measured one along z
 (``vtwam_policy.diagnostics``), whether the tactile tokenizer keeps the load the expert regulates on, and whether
 the policy's first action chunk follows where things are in the image (against the demonstrations' first chunks,
-and with another episode's image swapped in), and whether a linear map of the anchor frame's latents could
-(held-out R² of the next chunk's xy move), and how well it fits the episodes' first steps against the rest.
+and with another episode's image swapped in), on insertion tasks how far off the hole the tool is when it
+comes down and how much it still moves sideways after the first chunk, and whether a linear map of the anchor
+frame's latents could (held-out R² of the next chunk's xy move), and how well it fits the episodes' first steps
+against the rest.
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ from vtwam_policy.diagnostics import (  # noqa: E402
     dataset_force_profile,
     first_chunk_localisation,
     force_profile,
+    insertion_approach_trace,
     tactile_load_fidelity,
 )
 from vtwam_policy.evaluation import VALIDATION_SEED_BASE, evaluation_seeds  # noqa: E402
@@ -61,6 +64,12 @@ def main(argv: list[str] | None = None) -> dict:
     report = {"task": vtwam_gym.task_name(env_id), "checkpoint": str(checkpoint), "seeds": seeds}
     report["policy"] = force_profile(env, executor, seeds, reset_policy=executor.reset)
     report["expert"] = force_profile(env, vtwam_gym.make_expert(env), seeds)
+    env.reset(seed=seeds[0])
+    if "hole_planned_pos" in env.unwrapped.privileged_state():
+        report["approach_trace"] = {
+            "policy": insertion_approach_trace(env, executor, seeds, reset_policy=executor.reset),
+            "expert": insertion_approach_trace(env, vtwam_gym.make_expert(env), seeds),
+        }
     data = Path(args.data or f"data/{report['task']}")
     if data.is_dir():
         dataset = DemoDataset(data, verify_checksums=False)
@@ -121,6 +130,14 @@ def print_profile(report: dict) -> None:
             f"loss_a on windows starting in the first {phases['first_steps']} steps: {phases['start']['loss_a']:.3f}, "
             f"on the rest: {phases['rest']['loss_a']:.3f}"
         )
+    if "approach_trace" in report:
+        for name, trace in report["approach_trace"].items():
+            print(
+                f"{name}: lateral offset from the planned hole (median mm) at steps "
+                f"{trace['median_offset_mm']}, near the face {trace['median_offset_near_face_mm']} "
+                f"({trace['reached_near_face']} of {len(trace['trials'])} got there); sideways command after the "
+                f"first chunk {trace['median_sideways_after_first_chunk_mm']:.1f} mm"
+            )
     if "anchor_linear_probe" in report:
         probe = report["anchor_linear_probe"]
         for axis in "xy":

@@ -151,3 +151,19 @@ def test_action_loss_by_phase_splits_the_windows_at_the_episodes_first_steps():
     assert report["start"]["windows"] == 24 and report["rest"]["windows"] == 100  # 3 x 8; capped at 100 of 126
     assert report["start"]["loss_a"] == pytest.approx(3.5)  # mean of 0..7, batches weighted by their size
     assert 8 <= report["rest"]["loss_a"] <= 49
+
+
+def test_insertion_approach_trace_tells_an_expert_from_a_policy_that_stays_put():
+    from vtwam_policy.diagnostics import insertion_approach_trace
+
+    env = gym.make("VTWAM/InsertPlug-v0", camera=False, hold_tool=True)
+    expert = insertion_approach_trace(env, vtwam_gym.make_expert(env), [200000, 200001], steps=60)
+    still = insertion_approach_trace(env, lambda observation: np.zeros(6, np.float32), [200000, 200001], steps=60)
+    env.close()
+    # The expert moves over the planned hole first (to its raster's first corner, within 3 + 1.5 mm per axis of
+    # the plan), then comes down there.
+    assert expert["median_offset_mm"]["0"] > 20.0 and expert["median_offset_mm"]["32"] < 7.0
+    assert expert["reached_near_face"] == 2 and expert["median_offset_near_face_mm"] < 7.0
+    # A policy that commands nothing stays where it started, never comes down, and moves 0 mm sideways.
+    assert still["median_offset_mm"]["32"] == pytest.approx(still["median_offset_mm"]["0"], abs=1.0)
+    assert still["reached_near_face"] == 0 and still["median_sideways_after_first_chunk_mm"] == 0.0

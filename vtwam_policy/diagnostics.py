@@ -71,6 +71,54 @@ def force_profile(
     }
 
 
+APPROACH_TRACE_STEPS = (0, 8, 16, 32)  # control steps at which the lateral offset is reported
+HOVER_MM = 20.0  # the descent is "near the face" once the tip is this far above the planned hole or lower
+
+
+def insertion_approach_trace(
+    env, policy: Callable[[dict], np.ndarray], seeds: Iterable[int], reset_policy: Callable[[int], None] | None = None,
+    steps: int = 120,
+) -> dict:
+    """How an insertion policy gets over the hole: per seed, the tool tip's lateral offset from the planned
+    hole [mm] at :data:`APPROACH_TRACE_STEPS`, the offset when the tip first comes within ``HOVER_MM`` of the
+    hole's height, and the sideways command [mm] after the first executed chunk (steps 8 on: what it does to
+    correct once the first chunk has played). Uses the privileged ``hole_planned_pos`` and ``tool_tip``."""
+    trials = []
+    for seed in seeds:
+        observation, _ = env.reset(seed=int(seed))
+        if reset_policy is not None:
+            reset_policy(int(seed))
+        offsets, heights, sideways = [], [], []
+        for _ in range(steps):
+            state = env.unwrapped.privileged_state()
+            offsets.append(1e3 * float(np.linalg.norm(state["hole_planned_pos"][:2] - state["tool_tip"][:2])))
+            heights.append(1e3 * float(state["tool_tip"][2] - state["hole_planned_pos"][2]))
+            action = policy(observation)
+            sideways.append(float(np.linalg.norm(action[:2])) * 5.0)  # 5 mm per unit command
+            observation, _, terminated, truncated, _ = env.step(action)
+            if terminated or truncated:
+                break
+        near = next((i for i, height in enumerate(heights) if height <= HOVER_MM), None)
+        trials.append({
+            "seed": int(seed),
+            "offset_mm": {str(t): round(offsets[t], 2) for t in APPROACH_TRACE_STEPS if t < len(offsets)},
+            "offset_near_face_mm": None if near is None else round(offsets[near], 2),
+            "step_near_face": near,
+            "sideways_after_first_chunk_mm": round(float(np.sum(sideways[8:])), 1),
+        })
+    near_face = [t["offset_near_face_mm"] for t in trials if t["offset_near_face_mm"] is not None]
+    return {
+        "trials": trials,
+        "median_offset_mm": {str(t): float(np.median([x["offset_mm"][str(t)] for x in trials
+                                                      if str(t) in x["offset_mm"]]))
+                             for t in APPROACH_TRACE_STEPS},
+        "median_offset_near_face_mm": float(np.median(near_face)) if near_face else None,
+        "reached_near_face": len(near_face),
+        "median_sideways_after_first_chunk_mm": float(np.median([t["sideways_after_first_chunk_mm"]
+                                                                 for t in trials])),
+    }
+
+
 def dataset_force_profile(dataset) -> dict:
     """The same bins over every stored step of a :class:`~vtwam_policy.data.DemoDataset`: the force after each
     action (``contact_force`` of the next frame) against that action's dz."""
