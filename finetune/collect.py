@@ -3,7 +3,8 @@
 Usage::
 
     MUJOCO_GL=egl python finetune/collect.py --task WipeVase --episodes 100 --out data/WipeVase \
-        [--disturbed-fraction 0.3] [--action-noise 0.3 --noise-correlation 0.8] [--workers 2] [--seed 0]
+        [--disturbed-fraction 0.3] [--action-noise 0.3 --noise-correlation 0.8 | --approach-bump 20]
+        [--workers 2] [--seed 0]
         [--keep-failed] [--max-attempts N]
 
 Rerun with the same arguments after an interruption: complete episodes are kept, a half-written one is
@@ -43,6 +44,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         "expert's intended step; 0.3 = 1.5 mm a step)",
     )
     parser.add_argument("--noise-correlation", type=float, default=0.8, help="AR(1) coefficient of that noise")
+    parser.add_argument("--approach-bump", type=float, default=0.0, metavar="MM",
+                        help="one sideways shove of MM mm per episode during the approach; the expert's raw actions "
+                        "(its way back) are the labels (vtwam_policy.data.ActionNoise)")
     parser.add_argument("--workers", type=int, default=2, help="rollout processes (1: in this process)")
     parser.add_argument("--seed", type=int, default=0, help="env seed of attempt 0; attempt j uses seed + j")
     parser.add_argument("--keep-failed", action="store_true", help="keep episodes the expert did not finish")
@@ -70,7 +74,7 @@ def main(argv: list[str] | None = None) -> dict:
             seed=args.seed,
             max_attempts=args.max_attempts,
             progress=progress,
-            noise=ActionNoise(args.action_noise, args.noise_correlation),
+            noise=ActionNoise(args.action_noise, args.noise_correlation, args.approach_bump),
         )
     finally:
         bar.close()

@@ -497,6 +497,41 @@ def test_action_noise_is_a_stationary_ar1_process_on_the_arm_only():
             ActionNoise(**bad)
 
 
+def test_approach_bump_shoves_xy_once_and_keeps_the_experts_raw_actions_as_labels():
+    noise = ActionNoise(bump_mm=20.0)
+    assert not noise.intent_labels
+    perturb = noise.sampler(seed=5)
+    action = np.array([0.1, -0.2, -0.5, 0.01, 0.02, 0.03, 1.0], np.float32)
+    executed = np.stack([perturb(action) for _ in range(40)])
+    bumped = np.flatnonzero(np.any(executed != action, axis=1))
+    assert len(bumped) == 4 and np.all(np.diff(bumped) == 1)  # ceil(20 mm / 5 mm) consecutive steps
+    assert data_module.BUMP_FIRST_STEP <= bumped[0] <= data_module.BUMP_LAST_STEP
+    push = executed[bumped, :2]
+    assert np.allclose(push, push[0]) and np.linalg.norm(push.sum(axis=0)) * 5.0 == pytest.approx(20.0, rel=1e-5)
+    assert np.all(executed[:, 2:] == action[2:])  # z, rotation and gripper stay the expert's
+    again = ActionNoise(bump_mm=20.0).sampler(seed=5)
+    assert np.array_equal(np.stack([again(action) for _ in range(40)]), executed)  # seeded by the episode
+    with pytest.raises(ValueError, match="exclusive"):
+        ActionNoise(std=0.3, bump_mm=20.0)
+    with pytest.raises(ValueError, match="approach bump"):
+        ActionNoise(bump_mm=-1.0)
+    env = data_module._make_env(vtwam_gym.task_id(TASK))
+    try:
+        expert = vtwam_gym.make_expert(env)
+        record, steps = data_module._rollout(env, expert, 11, False, noise)
+        # The labels are what the expert commanded, including its way back after the shove: replaying them
+        # from the same start with the same shove gives the same states.
+        env.reset(seed=11)
+        expert = vtwam_gym.make_expert(env)
+        shove = noise.sampler(11)
+        for t in range(20):
+            observation = env.unwrapped._observation()
+            assert np.array_equal(np.asarray(expert(observation), np.float32), steps["action"][t].numpy())
+            env.step(shove(steps["action"][t].numpy()))
+    finally:
+        env.close()
+
+
 def test_noisy_demonstrations_label_the_experts_intent_on_the_states_of_the_perturbed_execution():
     """Under execution noise the stored states are the ones the perturbed actions reach, and the label is the
     expert's intended step: its action plus the last step's perturbation, which its action undoes (the
@@ -537,7 +572,7 @@ def test_a_folder_keeps_the_noise_it_was_collected_with(dataset_dir, tmp_path):
         ensure_demonstrations(TASK, copy, 3, progress=False, noise=ActionNoise(0.3, 0.8))
     # A folder written before the noise settings existed is a noise-free collection, and resumes as one.
     metadata = json.loads((copy / "dataset.json").read_text())
-    for key in ("action_noise", "noise_correlation"):
+    for key in ("action_noise", "noise_correlation", "approach_bump_mm"):
         del metadata["collection"][key]
     (copy / "dataset.json").write_text(json.dumps(metadata))
     summary = collect_demonstrations(TASK, 3, copy, disturbed_fraction=0.3, workers=1, keep_failed=True)

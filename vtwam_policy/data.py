@@ -92,7 +92,7 @@ DEFAULT_DEMONSTRATIONS = 100
 
 #: collection settings added after the first format-1 datasets, with the value those were collected with
 #: (a folder without the key is a collection with that value, so it still resumes)
-SETTING_DEFAULTS: dict[str, Any] = {"action_noise": 0.0, "noise_correlation": 0.0}
+SETTING_DEFAULTS: dict[str, Any] = {"action_noise": 0.0, "noise_correlation": 0.0, "approach_bump_mm": 0.0}
 
 
 class DatasetError(ValueError):
@@ -324,6 +324,10 @@ def close_envs() -> None:
 atexit.register(close_envs)  # (a worker process's environment, closed when the process exits)
 
 
+BUMP_FIRST_STEP, BUMP_LAST_STEP = 4, 24  # the approach bump's start step (every task's tool is still in the air)
+MM_PER_ACTION_UNIT = 5.0  # a translation command of 1 moves the TCP target 5 mm
+
+
 @dataclasses.dataclass(frozen=True)
 class ActionNoise:
     """DART-style execution noise (Laskey et al., 2017): the collector executes the expert's action plus an
@@ -342,10 +346,19 @@ class ActionNoise:
     ``std``: stationary standard deviation of the perturbation in action units ([-1, 1] spans ±5 mm and
     ±0.05 rad per step, so 0.3 is 1.5 mm); 0 turns it off. ``correlation``: AR(1) coefficient ρ per
     control step, ``ε_t = ρ ε_{t-1} + sqrt(1 - ρ²) · std · ξ_t`` (0: white noise; 0.8: ~5-step drifts).
+
+    ``bump_mm`` (instead of the AR(1) noise; 0 turns it off): one sideways shove per episode. At a step drawn
+    from [:data:`BUMP_FIRST_STEP`, :data:`BUMP_LAST_STEP`] (before the tool reaches its object on every task),
+    the executed xy command is replaced for ``ceil(bump_mm / 5 mm)`` steps by a push of ``bump_mm`` in all, in a
+    random direction; z and rotation stay the expert's. The expert tracks its target, so afterwards it moves
+    back, and its raw actions are the labels: the correction is visible in the observation (the tool sits off
+    its target by up to ``bump_mm``), unlike the one-step undo of the AR(1) noise. This puts into the data what
+    the imitation policies never saw: being beside the hole after the approach, and moving back over it.
     """
 
     std: float = 0.0
     correlation: float = 0.0
+    bump_mm: float = 0.0
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.std) and self.std >= 0.0):
@@ -354,17 +367,28 @@ class ActionNoise:
             raise ValueError(f"action noise correlation must be in [0, 1), got {self.correlation!r}")
         if self.std == 0.0:  # no noise has no correlation: every noise-free collection has the same settings
             object.__setattr__(self, "correlation", 0.0)
+        if not (math.isfinite(self.bump_mm) and self.bump_mm >= 0.0):
+            raise ValueError(f"approach bump must be a finite number of mm >= 0, got {self.bump_mm!r}")
+        if self.bump_mm and self.std:
+            raise ValueError("action noise and an approach bump are exclusive (their labels differ)")
+
+    @property
+    def intent_labels(self) -> bool:
+        """Whether the stored label is the expert's intended step (AR(1) noise) rather than its raw action."""
+        return self.std > 0.0
 
     @classmethod
     def of_collection(cls, collection: Mapping[str, Any]) -> ActionNoise:
         """The noise a dataset's ``collection`` settings (``dataset.json``) record; none for folders written
         before the setting existed (:data:`SETTING_DEFAULTS`)."""
         settings = SETTING_DEFAULTS | dict(collection)
-        return cls(settings["action_noise"], settings["noise_correlation"])
+        return cls(settings["action_noise"], settings["noise_correlation"], settings["approach_bump_mm"])
 
     def sampler(self, seed: int) -> Callable[[np.ndarray], np.ndarray]:
         """A function ``executed = perturb(action)`` for one episode, seeded by the episode's env seed (the
-        same seed perturbs the same way). The identity when ``std`` is 0."""
+        same seed perturbs the same way). The identity when ``std`` and ``bump_mm`` are 0."""
+        if self.bump_mm:
+            return self._bump_sampler(seed)
         if self.std == 0.0:
             return lambda action: action
         from vtwam_gym.env import ARM_ACTION_DIM
@@ -378,6 +402,24 @@ class ActionNoise:
             executed = action.copy()
             executed[:ARM_ACTION_DIM] = np.clip(action[:ARM_ACTION_DIM] + state, -1.0, 1.0)
             state = self.correlation * state + innovation * rng.standard_normal(ARM_ACTION_DIM)
+            return executed
+
+        return perturb
+
+    def _bump_sampler(self, seed: int) -> Callable[[np.ndarray], np.ndarray]:
+        rng = np.random.default_rng([int(seed), 0xB0B])
+        start = int(rng.integers(BUMP_FIRST_STEP, BUMP_LAST_STEP + 1))
+        steps = math.ceil(self.bump_mm / MM_PER_ACTION_UNIT)
+        angle = rng.uniform(0.0, 2.0 * math.pi)
+        push = self.bump_mm / steps / MM_PER_ACTION_UNIT * np.array([math.cos(angle), math.sin(angle)])
+        step = 0
+
+        def perturb(action: np.ndarray) -> np.ndarray:
+            nonlocal step
+            executed = action.copy()
+            if start <= step < start + steps:
+                executed[:2] = push
+            step += 1
             return executed
 
         return perturb
@@ -416,7 +458,7 @@ def _rollout(
             rows[key].append(obs[key])
         rows["action"].append(action if offset is None else np.clip(action + offset, -1.0, 1.0))
         executed = perturb(action)
-        offset = executed - action if noise.std else None
+        offset = executed - action if noise.intent_labels else None
         obs, reward, terminated, truncated, info = env.step(executed)
         if rewards is not None:
             rewards.append(float(reward))
@@ -547,6 +589,7 @@ def _settings(
         "base_seed": seed,
         "action_noise": noise.std,
         "noise_correlation": noise.correlation,
+        "approach_bump_mm": noise.bump_mm,
     }
 
 
@@ -696,7 +739,8 @@ def ensure_demonstrations(
     elif metadata and held != noise:
         raise ValueError(
             f"{out} holds demonstrations collected with action noise std {held.std}, correlation "
-            f"{held.correlation}; asked for {noise.std}, {noise.correlation}: use another folder"
+            f"{held.correlation}, approach bump {held.bump_mm} mm; asked for {noise.std}, {noise.correlation}, "
+            f"{noise.bump_mm} mm: use another folder"
         )
     if metadata.get("complete") and metadata.get("num_episodes", 0) >= (episodes or 1):
         return
