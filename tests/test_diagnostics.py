@@ -167,3 +167,39 @@ def test_insertion_approach_trace_tells_an_expert_from_a_policy_that_stays_put()
     # A policy that commands nothing stays where it started, never comes down, and moves 0 mm sideways.
     assert still["median_offset_mm"]["32"] == pytest.approx(still["median_offset_mm"]["0"], abs=1.0)
     assert still["reached_near_face"] == 0 and still["median_sideways_after_first_chunk_mm"] == 0.0
+
+
+def test_experiment_record_gathers_losses_validation_and_approach_from_a_run(tmp_path):
+    import importlib.util
+    import json
+    from pathlib import Path
+
+    from vtwam_policy.evaluation import write_eval
+
+    script = Path(__file__).resolve().parents[1] / "scripts" / "experiment_record.py"
+    spec = importlib.util.spec_from_file_location("experiment_record", script)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps({"train": {"task": "InsertPlug", "steps": 40}}))
+    rows = [{"step": s, "loss": 2.0 - s / 40, "loss_a": 1.0 - s / 40} for s in range(1, 41)]
+    (run / "metrics.jsonl").write_text("".join(json.dumps(row) + "\n" for row in rows))
+    trials = [{"seed": 200000 + i, "score": float(i == 0), "closest_lateral_error": e, "tool_dropped": i == 2}
+              for i, e in enumerate([0.001, 0.010, 0.020, 0.002])]
+    write_eval(run / "eval_validation.json", {"task": "InsertPlug", "variant": "vtwam", "mode": "visual_cache",
+                                              "trials": 4, "seeds": [t["seed"] for t in trials],
+                                              "scores": [t["score"] for t in trials], "mean_score": 0.25,
+                                              "disturbance": False, "checkpoint": "x", "per_trial": trials})
+    out = module.main(["--run", str(run), "--name", "demo", "--experiment", "e", "--command", "c",
+                       "--out-dir", str(tmp_path / "out")])
+    payload = json.loads(out.read_text())
+    assert payload["final_losses"]["steps"] == 40 and payload["final_losses"]["loss_a"] == pytest.approx(0.0125)
+    validation = payload["validation"]
+    assert validation["mean_score"] == 0.25 and validation["trials_within_3_mm"] == 2
+    assert validation["closest_lateral_error_median_mm"] == pytest.approx(6.0) and validation["tool_dropped"] == 1
+    assert "diagnose" not in payload  # no diagnose.json in the run
+    (run / "metrics.jsonl").write_text("")
+    with pytest.raises(SystemExit, match="no training steps"):
+        module.main(["--run", str(run), "--name", "demo", "--experiment", "e", "--command", "c",
+                     "--out-dir", str(tmp_path / "out")])
