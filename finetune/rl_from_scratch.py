@@ -32,10 +32,11 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import vtwam_gym  # noqa: E402
 from vtwam_policy.model import _atomic_write  # noqa: E402
-from vtwam_policy.residual import CONFIG_FILE, PLOT_FILE  # noqa: E402
+from vtwam_policy.residual import CONFIG_FILE, PLOT_FILE, prepare_run  # noqa: E402
 from vtwam_policy.rl_from_scratch import (  # noqa: E402
     ALGOS,
     ScratchConfig,
+    read_scratch_config,
     read_scratch_result,
     summarise_scratch,
     summary_markdown,
@@ -119,10 +120,13 @@ def main(argv: list[str] | None = None) -> dict:
             for algo in args.algos:
                 config = run_config(task, algo, args)
                 run_dir = run_dir_of(config, args)
+                started_before = (run_dir / CONFIG_FILE).is_file()
+                if started_before:  # a run of other settings in that folder is refused, finished or not
+                    prepare_run(config, run_dir, resume=True, read_config=read_scratch_config)
                 result = read_scratch_result(run_dir)
                 if result is None:
                     started = time.perf_counter()
-                    result = train_scratch(config, run_dir, resume=(run_dir / CONFIG_FILE).is_file())
+                    result = train_scratch(config, run_dir, resume=started_before)
                     print(f"{task} {algo}: test {result['mean_score']:.3f} over {result['trials']} trials "
                           f"({(time.perf_counter() - started) / 60:.1f} min this call)")
                 publish(run_dir, result, Path(args.results))

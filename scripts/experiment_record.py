@@ -24,17 +24,20 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from vtwam_policy.evaluation import read_eval  # noqa: E402
 from vtwam_policy.model import _atomic_write  # noqa: E402
+from vtwam_policy.train import read_metrics  # noqa: E402
 
 DIAGNOSE_KEYS = ("first_chunk_localisation", "action_loss_by_phase", "approach_trace", "anchor_linear_probe")
 
 
 def final_losses(run: Path) -> dict[str, float]:
-    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines() if line.strip()]
+    """The mean of every ``loss*`` field over the last 5 % of the logged steps (rows lacking a field skipped)."""
+    rows = read_metrics(run)
     if not rows:
         raise ValueError(f"{run}/metrics.jsonl has no training steps")
     tail = rows[-max(1, len(rows) // 20):]
     keys = [key for key in rows[-1] if key.startswith("loss")]
-    return {"steps": rows[-1]["step"], **{key: float(np.mean([row[key] for row in tail])) for key in keys}}
+    return {"steps": rows[-1]["step"],
+            **{key: float(np.mean([row[key] for row in tail if key in row])) for key in keys}}
 
 
 def validation_summary(path: Path) -> dict:
@@ -52,6 +55,8 @@ def validation_summary(path: Path) -> dict:
 
 def record(run: Path, experiment: str, command: str) -> dict:
     config = json.loads((run / "config.json").read_text())
+    if "train" not in config:
+        raise ValueError(f"{run}/config.json has no 'train' settings: not a bc.py run folder")
     payload = {"experiment": experiment, "command": command, "run": str(run), "train": config["train"],
                "final_losses": final_losses(run)}
     if (run / "eval_validation.json").is_file():

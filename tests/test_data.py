@@ -519,15 +519,20 @@ def test_approach_bump_shoves_xy_once_and_keeps_the_experts_raw_actions_as_label
     try:
         expert = vtwam_gym.make_expert(env)
         record, steps = data_module._rollout(env, expert, 11, False, noise)
-        # The labels are what the expert commanded, including its way back after the shove: replaying them
-        # from the same start with the same shove gives the same states.
+        # The labels are what the expert commanded, including its way back after the shove: replaying the whole
+        # episode from the same start with the same shove, the expert commands exactly the stored labels.
         env.reset(seed=11)
         expert = vtwam_gym.make_expert(env)
         shove = noise.sampler(11)
-        for t in range(20):
+        shoved = []
+        for t in range(record["length"]):
             observation = env.unwrapped._observation()
-            assert np.array_equal(np.asarray(expert(observation), np.float32), steps["action"][t].numpy())
-            env.step(shove(steps["action"][t].numpy()))
+            label = steps["action"][t].numpy()
+            assert np.array_equal(np.asarray(expert(observation), np.float32), label)
+            executed = shove(label)
+            shoved.append(not np.array_equal(executed, label))
+            env.step(executed)
+        assert sum(shoved) == 4 and record["is_success"]  # the shove happened and the expert still finished
     finally:
         env.close()
 

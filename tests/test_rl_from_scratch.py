@@ -92,6 +92,34 @@ def test_tiny_run_selects_on_validation_tests_on_test_seeds_and_resumes(algo, tm
         train_scratch(_tiny(algo), run)
 
 
+def test_a_run_killed_mid_way_resumes_with_its_replay_buffer_and_one_curve_row_per_checkpoint(tmp_path, monkeypatch):
+    import pickle
+
+    from vtwam_policy import rl_from_scratch
+
+    real_save_state, calls = rl_from_scratch.save_state, []
+
+    def save_then_die(*args, **kwargs):
+        path = real_save_state(*args, **kwargs)
+        calls.append(path)
+        if len(calls) == 1:
+            raise KeyboardInterrupt  # killed after the first checkpoint, before its validation
+        return path
+
+    run = tmp_path / "killed"
+    monkeypatch.setattr(rl_from_scratch, "save_state", save_then_die)
+    with pytest.raises(KeyboardInterrupt):
+        train_scratch(_tiny("sac"), run)
+    assert not (run / "curve.jsonl").is_file() or not (run / "curve.jsonl").read_text().strip()
+    result = train_scratch(_tiny("sac"), run, resume=True)
+    curve = [json.loads(line) for line in (run / "curve.jsonl").read_text().splitlines()]
+    metrics = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [row["frames"] for row in curve] == [32, 64] and [row["frames"] for row in metrics] == [32, 64]
+    assert result["frames"] == 64 and result["selected_frames"] in (32, 64)
+    with open(run / "checkpoint" / "replay_buffer.pkl", "rb") as file:
+        assert pickle.load(file).size() == 64  # the first 32 transitions survived the kill
+
+
 def test_read_scratch_result_refuses_a_corrupt_eval(tmp_path):
     assert read_scratch_result(tmp_path) is None
     (tmp_path / "eval.json").write_text(json.dumps({"task": "WipeBoard", "scores": [1.0]}))

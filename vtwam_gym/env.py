@@ -76,8 +76,9 @@ _BADQPOS, _BADQVEL, _BADQACC = (int(mujoco.mjtWarning.mjWARN_BADQPOS), int(mujoc
 # success), and no contact penalty is dodged profitably by lifting off (which forfeits the progress) or by
 # dropping the tool (which ends the episode with DROP_PENALTY).  The approach term (:meth:`VTWAMEnv.approach_shaping`)
 # pays for closing the gap between the tool and the task's object before the first contact, at most
-# APPROACH_BONUS_PER_EPISODE per episode and never less than 0 in total; without it an agent learning from
-# scratch starts 70-100 mm above the object and finds no reward at all (SAC, 25 000 frames on WipeVase).
+# APPROACH_BONUS_PER_EPISODE per episode (never less than 0 in total when the episode starts further than
+# APPROACH_MIN_GAP away, as every task's does); without it an agent learning from scratch starts 64-96 mm above
+# the object and finds no reward at all (SAC, 25 000 frames on WipeVase).
 SUCCESS_BONUS = 1.0
 DROP_PENALTY = 1.0
 CONTACT_BONUS_PER_EPISODE = 0.25
@@ -236,8 +237,11 @@ class VTWAMEnv(gym.Env):
 
     def approach_shaping(self) -> float:
         """The approach term of the last step's reward: ``φ(s′) − φ(s)``, potential-based shaping (Ng et al.,
-        1999), so it changes no optimal policy. Over an episode it sums to ``φ(end) − φ(start)`` ∈ [0, 0.25]:
-        closing the whole start gap earns 0.25, and lifting off from contact costs what reaching it paid."""
+        1999) for an undiscounted return, so over an episode it telescopes to ``φ(end) − φ(start)`` ∈ [0, 0.25]
+        (start gap ≥ ``APPROACH_MIN_GAP``): closing the whole start gap earns 0.25, and lifting off from contact
+        costs what reaching it paid. For a learner with discount γ < 1 it is not exactly potential-based: it adds
+        ``(1 − γ) φ(s′) ≤ 0`` a step (at most 0.0025 at γ = 0.99, the full gap away), a small pull toward the
+        object."""
         potential = self._approach_potential()
         shaping, self._approach_last = potential - self._approach_last, potential
         return shaping

@@ -193,9 +193,10 @@ class StateTouchObservation(gym.ObservationWrapper, gym.utils.RecordConstructorA
 
     ``[proprio (17), tactile_features (14), task state (privileged_state(), keys sorted, then the elapsed
     fraction of the episode)]`` — the "state" observation of ManiSkill and robosuite (object poses included),
-    plus touch. The task state tells the agent where the objects are, which the VT-WAM policy must read from
-    the camera instead, so a from-scratch agent on it is a baseline of what the dense reward teaches, not a
-    deployable visuo-tactile policy. Its size is task dependent (``observation_space.shape``); sizing it takes
+    plus touch. The task state tells the agent where the objects are (on the insertion tasks the *planned* hole;
+    its hidden ±3 mm offset is left to touch), which the VT-WAM policy must read from the camera instead, so a
+    from-scratch agent on it is a baseline of what the dense reward teaches, not a deployable visuo-tactile
+    policy. Its size is task dependent (``observation_space.shape``); sizing it takes
     one ``reset(seed=0)`` of ``env`` at construction (see :func:`_privileged_dim`).
     """
 
@@ -204,10 +205,22 @@ class StateTouchObservation(gym.ObservationWrapper, gym.utils.RecordConstructorA
         gym.ObservationWrapper.__init__(self, env)
         inner = env.observation_space
         if not isinstance(inner, spaces.Dict) or "tactile" not in inner.spaces or "proprio" not in inner.spaces:
-            raise ValueError("StateTouchObservation needs a Dict observation with 'tactile' and 'proprio'")
+            raise ValueError("StateTouchObservation needs a Dict observation with 'tactile' and 'proprio', "
+                             f"got {inner}")
         size = inner["proprio"].shape[0] + TACTILE_FEATURE_DIM + _privileged_dim(env)
         self.observation_space = spaces.Box(-np.inf, np.inf, (size,), np.float32)
 
     def observation(self, observation: dict[str, np.ndarray]) -> np.ndarray:
         parts = (observation["proprio"], tactile_features(observation["tactile"]), _privileged_vector(self.env))
         return np.concatenate([np.asarray(part, np.float32).ravel() for part in parts])
+
+
+def make_state_touch_env(task: str, disturbance: bool = False, max_episode_steps: int | None = None) -> gym.Env:
+    """``task`` (short name or id) with the camera off and the tool held (``hold_tool=True``: action
+    ``Box(-1, 1, (6,))``), its observation flattened by :class:`StateTouchObservation`: the environment of
+    RL from scratch (``finetune/rl_from_scratch.py``). Torch-free, so vector-env workers stay small."""
+    import vtwam_gym
+
+    kwargs = {"max_episode_steps": max_episode_steps} if max_episode_steps else {}
+    env = gym.make(vtwam_gym.task_id(task), camera=False, hold_tool=True, disturbance=disturbance, **kwargs)
+    return StateTouchObservation(env)

@@ -324,8 +324,7 @@ def close_envs() -> None:
 atexit.register(close_envs)  # (a worker process's environment, closed when the process exits)
 
 
-BUMP_FIRST_STEP, BUMP_LAST_STEP = 4, 24  # the approach bump's start step (every task's tool is still in the air)
-MM_PER_ACTION_UNIT = 5.0  # a translation command of 1 moves the TCP target 5 mm
+BUMP_FIRST_STEP, BUMP_LAST_STEP = 4, 24  # the approach bump's start step (the tool is still in the air)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -348,7 +347,8 @@ class ActionNoise:
     control step, ``ε_t = ρ ε_{t-1} + sqrt(1 - ρ²) · std · ξ_t`` (0: white noise; 0.8: ~5-step drifts).
 
     ``bump_mm`` (instead of the AR(1) noise; 0 turns it off): one sideways shove per episode. At a step drawn
-    from [:data:`BUMP_FIRST_STEP`, :data:`BUMP_LAST_STEP`] (before the tool reaches its object on every task),
+    from [:data:`BUMP_FIRST_STEP`, :data:`BUMP_LAST_STEP`] (on the way down, before the first contact: the
+    experts first touch at steps 26-47; on InsertPlug the tip is within 20 mm of the face from step ~17),
     the executed xy command is replaced for ``ceil(bump_mm / 5 mm)`` steps by a push of ``bump_mm`` in all, in a
     random direction; z and rotation stay the expert's. The expert tracks its target, so afterwards it moves
     back, and its raw actions are the labels: the correction is visible in the observation (the tool sits off
@@ -407,11 +407,14 @@ class ActionNoise:
         return perturb
 
     def _bump_sampler(self, seed: int) -> Callable[[np.ndarray], np.ndarray]:
+        from vtwam_gym.control import ControllerLimits
+
+        mm_per_unit = 1000.0 * ControllerLimits().max_delta_pos  # a translation command of 1 moves 5 mm
         rng = np.random.default_rng([int(seed), 0xB0B])
         start = int(rng.integers(BUMP_FIRST_STEP, BUMP_LAST_STEP + 1))
-        steps = math.ceil(self.bump_mm / MM_PER_ACTION_UNIT)
+        steps = math.ceil(self.bump_mm / mm_per_unit)
         angle = rng.uniform(0.0, 2.0 * math.pi)
-        push = self.bump_mm / steps / MM_PER_ACTION_UNIT * np.array([math.cos(angle), math.sin(angle)])
+        push = self.bump_mm / steps / mm_per_unit * np.array([math.cos(angle), math.sin(angle)])
         step = 0
 
         def perturb(action: np.ndarray) -> np.ndarray:

@@ -81,8 +81,13 @@ def insertion_approach_trace(
 ) -> dict:
     """How an insertion policy gets over the hole: per seed, the tool tip's lateral offset from the planned
     hole [mm] at :data:`APPROACH_TRACE_STEPS`, the offset when the tip first comes within ``HOVER_MM`` of the
-    hole's height, and the sideways command [mm] after the first executed chunk (steps 8 on: what it does to
-    correct once the first chunk has played). Uses the privileged ``hole_planned_pos`` and ``tool_tip``."""
+    hole's height, and the sideways command [mm] after the first executed chunk (steps
+    ``DEFAULT_EXECUTE_STEPS`` on: what it does to correct once the first chunk has played); None where no trial
+    got that far. Uses the privileged ``hole_planned_pos`` and ``tool_tip``."""
+    from vtwam_gym.control import ControllerLimits
+    from vtwam_policy.rollout import DEFAULT_EXECUTE_STEPS
+
+    mm_per_unit = 1000.0 * ControllerLimits().max_delta_pos
     trials = []
     for seed in seeds:
         observation, _ = env.reset(seed=int(seed))
@@ -94,7 +99,7 @@ def insertion_approach_trace(
             offsets.append(1e3 * float(np.linalg.norm(state["hole_planned_pos"][:2] - state["tool_tip"][:2])))
             heights.append(1e3 * float(state["tool_tip"][2] - state["hole_planned_pos"][2]))
             action = policy(observation)
-            sideways.append(float(np.linalg.norm(action[:2])) * 5.0)  # 5 mm per unit command
+            sideways.append(float(np.linalg.norm(action[:2])) * mm_per_unit)
             observation, _, terminated, truncated, _ = env.step(action)
             if terminated or truncated:
                 break
@@ -104,19 +109,24 @@ def insertion_approach_trace(
             "offset_mm": {str(t): round(offsets[t], 2) for t in APPROACH_TRACE_STEPS if t < len(offsets)},
             "offset_near_face_mm": None if near is None else round(offsets[near], 2),
             "step_near_face": near,
-            "sideways_after_first_chunk_mm": round(float(np.sum(sideways[8:])), 1),
+            "sideways_after_first_chunk_mm": round(float(np.sum(sideways[DEFAULT_EXECUTE_STEPS:])), 1),
         })
     near_face = [t["offset_near_face_mm"] for t in trials if t["offset_near_face_mm"] is not None]
     return {
         "trials": trials,
-        "median_offset_mm": {str(t): float(np.median([x["offset_mm"][str(t)] for x in trials
-                                                      if str(t) in x["offset_mm"]]))
+        "median_offset_mm": {str(t): _median_or_none([x["offset_mm"][str(t)] for x in trials
+                                                      if str(t) in x["offset_mm"]])
                              for t in APPROACH_TRACE_STEPS},
-        "median_offset_near_face_mm": float(np.median(near_face)) if near_face else None,
+        "median_offset_near_face_mm": _median_or_none(near_face),
         "reached_near_face": len(near_face),
         "median_sideways_after_first_chunk_mm": float(np.median([t["sideways_after_first_chunk_mm"]
                                                                  for t in trials])),
     }
+
+
+def _median_or_none(values: list[float]) -> float | None:
+    """The median, or None (valid JSON, unlike NaN) when there is nothing to take it of."""
+    return float(np.median(values)) if values else None
 
 
 def dataset_force_profile(dataset) -> dict:

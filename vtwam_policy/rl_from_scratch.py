@@ -143,18 +143,6 @@ def read_scratch_config(run_dir: str | os.PathLike) -> ScratchConfig:
     return ScratchConfig.from_dict(values)
 
 
-def make_scratch_env(task: str, disturbance: bool = False, max_episode_steps: int | None = None):
-    """The task with camera off and the tool held, its observation flattened (:class:`StateTouchObservation`)."""
-    import gymnasium as gym
-
-    import vtwam_gym
-    from vtwam_gym.wrappers import StateTouchObservation
-
-    kwargs = {"max_episode_steps": max_episode_steps} if max_episode_steps else {}
-    env = gym.make(vtwam_gym.task_id(task), camera=False, hold_tool=True, disturbance=disturbance, **kwargs)
-    return StateTouchObservation(env)
-
-
 def _make_vec_env(config: ScratchConfig):
     """``envs`` training environments (subprocesses when more than one), each seeded ``seed + rank``, with a
     VecMonitor that keeps every episode's final ``score`` beside its return."""
@@ -162,7 +150,9 @@ def _make_vec_env(config: ScratchConfig):
 
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMonitor
 
-    factory = functools.partial(make_scratch_env, config.task, config.disturbance, config.max_episode_steps)
+    from vtwam_gym.wrappers import make_state_touch_env
+
+    factory = functools.partial(make_state_touch_env, config.task, config.disturbance, config.max_episode_steps)
     vector = (SubprocVecEnv([factory] * config.envs, start_method="spawn") if config.envs > 1
               else DummyVecEnv([factory]))
     vector.seed(config.seed)
@@ -216,6 +206,7 @@ def evaluate_scratch(env, model, config: ScratchConfig, trials: int, seed_base: 
     return {
         "task": config.task,
         "variant": f"{config.algo}-scratch",
+        "seed": config.seed,
         "mode": MODE,
         "trials": trials,
         "seeds": seeds,
@@ -241,8 +232,16 @@ def _training_episodes(model) -> dict[str, float | None]:
 
 def train_scratch(config: ScratchConfig, run_dir: str | os.PathLike, resume: bool = False) -> dict[str, Any]:
     """Run (or, with ``resume``, continue from its checkpoint) one from-scratch run into ``run_dir``; returns the
-    eval.json payload."""
+    eval.json payload.
+
+    Each chunk of ``eval_every`` frames ends with: checkpoint, then the validation evaluation, its curve row and
+    the selection. A run killed between the two is resumed by evaluating the checkpoint first, so every
+    checkpoint is offered to the selection exactly once and ``curve.jsonl`` has one row per checkpoint. A resumed
+    run reseeds its environments and SB3's generators with ``seed + frames`` (SB3's ``load`` reseeds them with
+    ``seed``, which would replay the first episodes and exploration noise)."""
     from stable_baselines3 import PPO, SAC
+
+    from vtwam_gym.wrappers import make_state_touch_env
 
     config.validate()
     run_dir = Path(run_dir)
@@ -250,7 +249,7 @@ def train_scratch(config: ScratchConfig, run_dir: str | os.PathLike, resume: boo
     torch.manual_seed(config.seed)
     algo = {"sac": SAC, "ppo": PPO}[config.algo]
     train_env = _make_vec_env(config)
-    eval_env = make_scratch_env(config.task, config.disturbance, config.max_episode_steps)
+    eval_env = make_state_touch_env(config.task, config.disturbance, config.max_episode_steps)
     folder = run_dir / CHECKPOINT_DIR
     frames, wall_before = 0, 0.0
     if resume and (folder / "model.zip").is_file():
@@ -259,6 +258,7 @@ def train_scratch(config: ScratchConfig, run_dir: str | os.PathLike, resume: boo
             model.load_replay_buffer(folder / REPLAY_FILE)
         saved = json.loads((folder / "state.json").read_text())
         frames, wall_before = int(saved["frames"]), float(saved["wall_s"])
+        model.set_random_seed(config.seed + frames)  # also seeds train_env
     else:
         model = make_model(config, train_env, run_dir / "tensorboard")
     started = time.perf_counter()
@@ -278,18 +278,24 @@ def train_scratch(config: ScratchConfig, run_dir: str | os.PathLike, resume: boo
 
     log = RunLog(run_dir, frames, config.total_frames, config.progress, desc=f"{config.task} {config.algo}")
     selection = BestOnValidation(run_dir, NO_SCORE, write_model)
+
+    def validate_checkpoint() -> None:
+        validation = evaluate_scratch(eval_env, model, config, config.eval_trials, VALIDATION_SEED_BASE,
+                                      str(folder / "model.zip"))
+        selected = selection.offer(frames, validation["mean_score"], write_model)
+        log.curve({"frames": frames, "wall_s": wall(), "validation_score": validation["mean_score"],
+                   "selected": selected})
+
     try:
+        if frames and frames not in [row["frames"] for row in read_jsonl(run_dir / CURVE_FILE)]:
+            validate_checkpoint()  # killed after its last checkpoint, before that checkpoint's validation
         while frames < config.total_frames:
             chunk = min(config.eval_every, config.total_frames - frames)
             model.learn(total_timesteps=chunk, reset_num_timesteps=False)
             frames = int(model.num_timesteps)
             log.metrics({"frames": frames, "wall_s": wall(), **_training_episodes(model)})
-            validation = evaluate_scratch(eval_env, model, config, config.eval_trials, VALIDATION_SEED_BASE,
-                                          str(folder / "model.zip"))
-            selected = selection.offer(frames, validation["mean_score"], write_model)
-            log.curve({"frames": frames, "wall_s": wall(), "validation_score": validation["mean_score"],
-                       "selected": selected})
             save_state(run_dir, write_checkpoint)
+            validate_checkpoint()
         log.close()
         best = algo.load(selection.folder / "model.zip", device="cpu")
         test = evaluate_scratch(eval_env, best, config, config.test_trials, EVAL_SEED_BASE,
@@ -387,15 +393,21 @@ def reference_cells(task: str, expert_file: Path, table1_file: Path, residual_ro
 
 def summarise_scratch(results: list[dict[str, Any]], tasks: list[str], expert_file: Path, table1_file: Path,
                       residual_root: Path) -> dict[str, Any]:
-    """Per task: the reference cells and every finished from-scratch run (``<algo>`` cells, 100 test trials)."""
+    """Per task: the reference cells and every finished from-scratch run: cell ``<algo>`` for training seed 0
+    (the Markdown table's columns), ``<algo>-s<seed>`` for other seeds. ValueError for two runs of one cell."""
     rows = []
     for task in tasks:
         cells = reference_cells(task, expert_file, table1_file, residual_root)
         for result in results:
             if result["task"] == task:
+                algo, seed = result["variant"].removesuffix("-scratch"), int(result.get("seed", 0))
+                key = algo if seed == 0 else f"{algo}-s{seed}"
+                if key in cells:
+                    raise ValueError(f"two finished {key} runs of {task}: {cells[key]['source']} and "
+                                     f"{result['checkpoint']}")
                 cell = result_cell(result, str(result["checkpoint"]), frames=result["frames"])
-                cells[result["variant"].removesuffix("-scratch")] = cell | {
-                    "train_wall_s": result["train_wall_s"], "selected_frames": result["selected_frames"]}
+                cells[key] = cell | {"seed": seed, "train_wall_s": result["train_wall_s"],
+                                     "selected_frames": result["selected_frames"]}
         rows.append({"task": task, "cells": cells})
     return {"mode": MODE, "hold_tool": True, "rows": rows}
 
