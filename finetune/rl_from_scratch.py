@@ -36,6 +36,7 @@ from vtwam_policy.residual import CONFIG_FILE, PLOT_FILE, prepare_run  # noqa: E
 from vtwam_policy.rl_from_scratch import (  # noqa: E402
     ALGOS,
     ScratchConfig,
+    plot_summary,
     read_scratch_config,
     read_scratch_result,
     summarise_scratch,
@@ -108,6 +109,7 @@ def write_summary(args: argparse.Namespace) -> dict:
     results.mkdir(parents=True, exist_ok=True)
     _atomic_write(results / "summary.json", lambda p: p.write_text(json.dumps(summary, indent=2)))
     _atomic_write(results / "summary.md", lambda p: p.write_text(summary_markdown(summary)))
+    plot_summary(summary, results / "summary.png")
     return summary
 
 

@@ -432,4 +432,35 @@ def summary_markdown(summary: dict[str, Any]) -> str:
             dagger = " †" if cell["disturbance"] else ""
             entries.append(f"{cell['mean']:.3f} [{low:.2f}, {high:.2f}] ({cell['trials']}{frames}){dagger}")
         lines.append(f"| {row['task']} | " + " | ".join(entries) + " |")
+    lines += ["", "Mean score [95 % bootstrap interval] (trials, environment frames for RL); † disturbed trials, the "
+              "rest nominal. From scratch: SB3 with an MLP on the state + touch vector, `hold_tool=True`, the policy "
+              "selected on 20 validation seeds (200000+), reported on the test seeds (100000+)."]
     return "\n".join(lines) + "\n"
+
+
+def plot_summary(summary: dict[str, Any], path: Path) -> Path:
+    """Grouped bars per task (the summary's columns) with their 95 % intervals; a missing cell is left out."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = summary["rows"]
+    width = 0.8 / len(SUMMARY_COLUMNS)
+    figure, axis = plt.subplots(figsize=(11, 4))
+    for column, (key, title) in enumerate(SUMMARY_COLUMNS):
+        positions, heights, errors = [], [], [[], []]
+        for index, row in enumerate(rows):
+            cell = row["cells"].get(key)
+            if cell is None:
+                continue
+            positions.append(index + (column - (len(SUMMARY_COLUMNS) - 1) / 2) * width)
+            heights.append(cell["mean"])
+            errors[0].append(cell["mean"] - cell["ci95"][0])
+            errors[1].append(cell["ci95"][1] - cell["mean"])
+        axis.bar(positions, heights, width, yerr=errors, capsize=2, label=title)
+    axis.set_xticks(range(len(rows)), [row["task"] for row in rows])
+    axis.set(ylabel="score", ylim=(0, 1.22), yticks=np.linspace(0, 1, 6),
+             title="RL from scratch beside the expert, imitation and residual RL")
+    axis.legend(fontsize=8, ncol=len(SUMMARY_COLUMNS), loc="upper center")
+    return save_figure(figure, path)
