@@ -167,6 +167,7 @@ def test_summary_plot_draws_the_cells_that_exist(tmp_path):
     from vtwam_policy.rl_from_scratch import plot_summary
 
     cell = {"mean": 0.5, "ci95": [0.4, 0.6]}
-    summary = {"rows": [{"task": "WipeBoard", "cells": {"expert": cell, "ppo": cell}}, {"task": "WipeVase", "cells": {}}]}
+    summary = {"rows": [{"task": "WipeBoard", "cells": {"expert": cell, "ppo": cell}},
+                        {"task": "WipeVase", "cells": {}}]}
     path = plot_summary(summary, tmp_path / "summary.png")
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and path.stat().st_size > 5_000
