@@ -100,8 +100,11 @@ def test_expert_wipes_the_band_without_lifting_off_between_rows():
     assert max(forces) < wipe_vase.GENTLE_FORCE[1] * 1.5
     # The return ranks finishing first: full coverage (1) plus the success bonus, paid on the last step.
     assert info["rewards"][-1] >= SUCCESS_BONUS
-    most = 1.0 + SUCCESS_BONUS + CONTACT_BONUS_PER_EPISODE + APPROACH_BONUS_PER_EPISODE
-    assert 1.0 + SUCCESS_BONUS <= sum(info["rewards"]) <= most
+    # It ends with the sponge on the vase (gap 0), so it has earned the whole approach term as well.
+    assert forces[-1] > 0.0
+    least = 1.0 + SUCCESS_BONUS + APPROACH_BONUS_PER_EPISODE
+    most = least + CONTACT_BONUS_PER_EPISODE
+    assert least - 1e-9 <= sum(info["rewards"]) <= most
 
 
 def test_support_drop_defeats_the_open_loop_plan_but_not_the_tactile_expert():
