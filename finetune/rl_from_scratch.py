@@ -37,7 +37,6 @@ from vtwam_policy.rl_from_scratch import (  # noqa: E402
     ALGOS,
     ScratchConfig,
     plot_summary,
-    read_scratch_config,
     read_scratch_result,
     summarise_scratch,
     summary_markdown,
@@ -124,7 +123,7 @@ def main(argv: list[str] | None = None) -> dict:
                 run_dir = run_dir_of(config, args)
                 started_before = (run_dir / CONFIG_FILE).is_file()
                 if started_before:  # a run of other settings in that folder is refused, finished or not
-                    prepare_run(config, run_dir, resume=True, read_config=read_scratch_config)
+                    prepare_run(config, run_dir, resume=True)
                 result = read_scratch_result(run_dir)
                 if result is None:
                     started = time.perf_counter()

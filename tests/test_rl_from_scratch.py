@@ -9,7 +9,6 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import pytest
-import torch
 
 import vtwam_gym
 from vtwam_gym.wrappers import TACTILE_FEATURE_DIM, StateTouchObservation, _privileged_vector, tactile_features
@@ -22,13 +21,7 @@ from vtwam_policy.rl_from_scratch import (
     train_scratch,
 )
 
-
-@pytest.fixture(scope="module", autouse=True)
-def one_torch_thread():
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # conftest.py
 
 
 @pytest.mark.parametrize("task", ["VTWAM/WipeBoard-v0", "VTWAM/InsertPlug-v0"])

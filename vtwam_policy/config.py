@@ -80,6 +80,14 @@ VARIANTS: dict[str, VariantFlags] = {
 }
 
 
+def reject_unknown_fields(config_class: type, values: dict[str, Any], what: str) -> None:
+    """ValueError listing the keys of ``values`` that are not fields of the dataclass ``config_class`` (a saved
+    config written by another version, or a typo), worded ``unknown <what> [...]``."""
+    unknown = sorted(set(values) - {f.name for f in dataclasses.fields(config_class)})
+    if unknown:
+        raise ValueError(f"unknown {what} {unknown}")
+
+
 def parse_config_override(text: str) -> tuple[str, Any]:
     """``KEY=VALUE`` -> ``(key, value)``, VALUE read as JSON (numbers, lists, objects, true/false) or else
     kept as a string: one model-config override from a command line (``bc.py --model``). The key is
@@ -389,10 +397,7 @@ class VTWAMConfig:
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> VTWAMConfig:
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(values) - known)
-        if unknown:
-            raise ValueError(f"unknown VTWAMConfig fields: {unknown}")
+        reject_unknown_fields(cls, values, "VTWAMConfig fields:")
         return cls(**values)
 
     def to_json(self) -> str:

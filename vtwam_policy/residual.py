@@ -57,6 +57,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from vtwam_policy.config import reject_unknown_fields
 from vtwam_policy.evaluation import (
     EVAL_KEYS,
     EVAL_SEED_BASE,
@@ -124,10 +125,8 @@ class ResidualConfig:
             raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
         if self.algo not in ALGOS or (self.backend == "torchrl" and self.algo != "ppo"):
             raise ValueError(f"algo must be one of {ALGOS} (torchrl: ppo only), got {self.algo!r}")
-        for name in ("total_frames", "frames_per_batch", "workers", "ppo_epochs", "minibatch_size", "eval_every"):
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
-                raise ValueError(f"{name} must be a positive int, got {value!r}")
+        check_positive_ints(self, ("total_frames", "frames_per_batch", "workers", "ppo_epochs", "minibatch_size",
+                                   "eval_every"))
         if self.frames_per_batch % self.workers:
             raise ValueError(f"frames_per_batch ({self.frames_per_batch}) must be a multiple of workers")
         if self.minibatch_size > self.frames_per_batch:
@@ -148,9 +147,7 @@ class ResidualConfig:
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> ResidualConfig:
-        unknown = sorted(set(values) - {f.name for f in dataclasses.fields(cls)})
-        if unknown:
-            raise ValueError(f"unknown residual config fields {unknown}")
+        reject_unknown_fields(cls, values, "residual config fields")
         config = cls(**values)
         config.validate()
         return config
@@ -342,14 +339,13 @@ def read_jsonl(path: Path) -> list[dict[str, Any]]:
     return rows
 
 
-def prepare_run(config, run_dir: Path, resume: bool, read_config=None) -> None:
+def prepare_run(config, run_dir: Path, resume: bool) -> None:
     """Write (fresh run) or check (resume) the run's config.json; refuse to overwrite a run by accident.
 
-    ``config``: a dataclass config with ``to_dict()``; ``read_config(run_dir)`` reads the saved one
-    (:func:`read_run_config` by default)."""
+    ``config``: a dataclass config with ``to_dict()`` / ``from_dict()`` (the saved one is read as its type)."""
     path = run_dir / CONFIG_FILE
     if resume:
-        saved = (read_config or read_run_config)(run_dir)
+        saved = read_run_config(run_dir, type(config))
         changed = {k: (v, config.to_dict()[k]) for k, v in saved.to_dict().items()
                    if k not in ("progress", "eval_every", "eval_trials", "workers") and config.to_dict()[k] != v}
         if changed:
@@ -361,13 +357,24 @@ def prepare_run(config, run_dir: Path, resume: bool, read_config=None) -> None:
     _atomic_write(path, lambda p: p.write_text(json.dumps(config.to_dict(), indent=2)))
 
 
-def read_run_config(run_dir: str | os.PathLike) -> ResidualConfig:
+def read_run_config(run_dir: str | os.PathLike, config_class=None):
+    """The ``config.json`` of an RL run folder as ``config_class`` (:class:`ResidualConfig` by default; the
+    from-scratch runs pass theirs), validated; ValueError naming the file when it cannot be read."""
+    config_class = config_class or ResidualConfig
     path = Path(run_dir) / CONFIG_FILE
     try:
         values = json.loads(path.read_text())
     except (OSError, json.JSONDecodeError) as error:
-        raise ValueError(f"cannot read residual run config {path}: {error}") from error
-    return ResidualConfig.from_dict(values)
+        raise ValueError(f"cannot read {config_class.__name__} run config {path}: {error}") from error
+    return config_class.from_dict(values)
+
+
+def check_positive_ints(config, names: tuple[str, ...]) -> None:
+    """ValueError naming the first of ``config``'s fields ``names`` that is not a positive int (bools refused)."""
+    for name in names:
+        value = getattr(config, name)
+        if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
+            raise ValueError(f"{name} must be a positive int, got {value!r}")
 
 
 def base_evaluation(env, config: ResidualConfig, run_dir: Path, validation: bool = False) -> dict[str, Any]:

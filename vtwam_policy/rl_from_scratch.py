@@ -39,17 +39,18 @@ from typing import Any
 import numpy as np
 import torch
 
+from vtwam_policy.config import reject_unknown_fields
 from vtwam_policy.evaluation import EVAL_KEYS, EVAL_SEED_BASE, VALIDATION_SEED_BASE, evaluation_seeds, run_trial
 from vtwam_policy.model import _atomic_write, save_figure
 from vtwam_policy.residual import (
     CHECKPOINT_DIR,
-    CONFIG_FILE,
     CURVE_FILE,
     EVAL_FILE,
     METRICS_FILE,
     PLOT_FILE,
     BestOnValidation,
     RunLog,
+    check_positive_ints,
     prepare_run,
     read_jsonl,
     save_state,
@@ -100,11 +101,8 @@ class ScratchConfig:
         vtwam_gym.task_id(self.task)
         if self.algo not in ALGOS:
             raise ValueError(f"algo must be one of {ALGOS}, got {self.algo!r}")
-        for name in ("total_frames", "envs", "eval_every", "eval_trials", "test_trials", "batch_size",
-                     "gradient_steps", "n_steps", "ppo_epochs"):
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
-                raise ValueError(f"{name} must be a positive int, got {value!r}")
+        check_positive_ints(self, ("total_frames", "envs", "eval_every", "eval_trials", "test_trials", "batch_size",
+                                   "gradient_steps", "n_steps", "ppo_epochs"))
         if not isinstance(self.learning_starts, int) or self.learning_starts < 0:
             raise ValueError(f"learning_starts must be an int >= 0, got {self.learning_starts!r}")
         for name in ("lr", "gamma"):
@@ -122,25 +120,13 @@ class ScratchConfig:
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> ScratchConfig:
-        known = {field.name for field in dataclasses.fields(cls)}
-        unknown = sorted(set(values) - known)
-        if unknown:
-            raise ValueError(f"unknown from-scratch settings {unknown}")
+        reject_unknown_fields(cls, values, "from-scratch settings")
         values = dict(values)
         if "hidden" in values:
             values["hidden"] = tuple(values["hidden"])
         config = cls(**values)
         config.validate()
         return config
-
-
-def read_scratch_config(run_dir: str | os.PathLike) -> ScratchConfig:
-    path = Path(run_dir) / CONFIG_FILE
-    try:
-        values = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as error:
-        raise ValueError(f"cannot read from-scratch run config {path}: {error}") from error
-    return ScratchConfig.from_dict(values)
 
 
 def _make_vec_env(config: ScratchConfig):
@@ -245,7 +231,7 @@ def train_scratch(config: ScratchConfig, run_dir: str | os.PathLike, resume: boo
 
     config.validate()
     run_dir = Path(run_dir)
-    prepare_run(config, run_dir, resume, read_config=read_scratch_config)
+    prepare_run(config, run_dir, resume)
     torch.manual_seed(config.seed)
     algo = {"sac": SAC, "ppo": PPO}[config.algo]
     train_env = _make_vec_env(config)

@@ -49,7 +49,7 @@ import torch
 import torch.distributed as dist
 from torch import nn
 
-from vtwam_policy.config import VTWAMConfig, variant_flags
+from vtwam_policy.config import VTWAMConfig, reject_unknown_fields, variant_flags
 from vtwam_policy.data import check_start_oversampling
 from vtwam_policy.latents import encode_dataset_frames
 from vtwam_policy.model import VTWAM, _atomic_write, save_figure
@@ -148,10 +148,7 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> TrainConfig:
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(values) - known)
-        if unknown:
-            raise ValueError(f"unknown training config fields {unknown}")
+        reject_unknown_fields(cls, values, "training config fields")
         config = cls(**values)
         config.validate()
         return config
