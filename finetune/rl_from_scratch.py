@@ -46,7 +46,7 @@ from vtwam_policy.rl_from_scratch import (  # noqa: E402
 QUICK = {"total_frames": 2_000, "eval_every": 1_000, "eval_trials": 2, "test_trials": 2, "learning_starts": 200,
          "n_steps": 256, "batch_size": 64, "max_episode_steps": 60}
 FLAGS = ("seed", "total_frames", "eval_every", "eval_trials", "test_trials", "envs", "lr", "learning_starts",
-         "gradient_steps")
+         "gradient_steps", "reward_scale")
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -62,6 +62,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--lr", type=float, default=None, help="learning rate (default 3e-4)")
     parser.add_argument("--learning-starts", type=int, default=None, help="SAC: random frames first (default 5000)")
     parser.add_argument("--gradient-steps", type=int, default=None, help="SAC: updates per vector step (default 1)")
+    parser.add_argument("--reward-scale", type=float, default=None,
+                        help="multiplier on the reward the learner sees (default: 20 for SAC, 1 for PPO)")
     parser.add_argument("--runs-root", default="runs/rl_from_scratch", help="run folders")
     parser.add_argument("--results", default="results/rl_from_scratch", help="summary folder")
     parser.add_argument("--expert-scores", default="benchmarks/results/expert_scores.json")

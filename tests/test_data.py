@@ -184,6 +184,31 @@ def test_padding_at_episode_end_is_masked(dataset):
     assert batch["tactile_is_pad"][1].tolist() == [False, False, False, True, True]
 
 
+def test_approach_bump_labels_a_window_cannot_foresee_are_masked(dataset_dir, dataset, tmp_path):
+    """In a bump collection a window anchored before the shove ends gets no labels from the shove on (its frame
+    cannot tell which way the shove goes); a window anchored after it keeps its whole chunk (the way back)."""
+    copy = _copy(dataset_dir, tmp_path)
+    metadata = json.loads((copy / "dataset.json").read_text())
+    metadata["collection"]["approach_bump_mm"] = 20.0
+    (copy / "dataset.json").write_text(json.dumps(metadata))
+    bumped, noise = DemoDataset(copy, verify_checksums=False), ActionNoise(bump_mm=20.0)
+    horizon = dataset.config.action_horizon
+    offset = 0
+    for record in dataset.episode_records:
+        length = record["length"]
+        first, end = noise.bump_steps(record["seed"])
+        assert end - first == 4 and data_module.BUMP_FIRST_STEP <= first <= data_module.BUMP_LAST_STEP
+        ids = torch.arange(offset, offset + length)
+        plain, masked = dataset.windows(ids)["action_is_pad"], bumped.windows(ids)["action_is_pad"]
+        rows = torch.arange(length)[:, None] + torch.arange(horizon)
+        expected = plain | ((torch.arange(length) < end)[:, None] & (rows >= first))
+        assert torch.equal(masked, expected)
+        assert masked[first - 1, 0] == False and masked[first - 1, 1]  # noqa: E712 (one step before the shove)
+        assert torch.equal(masked[end:], plain[end:])  # after the shove: only the end-of-episode padding
+        offset += length
+    assert bumped.windows(torch.arange(4))["action"].equal(dataset.windows(torch.arange(4))["action"])
+
+
 def test_sample_matches_the_model_contract_and_feeds_the_loss(dataset):
     config = VTWAMConfig.tiny()
     batch = dataset.sample(4, generator=torch.Generator().manual_seed(0))
@@ -509,6 +534,7 @@ def test_approach_bump_shoves_xy_once_and_keeps_the_experts_raw_actions_as_label
     push = executed[bumped, :2]
     assert np.allclose(push, push[0]) and np.linalg.norm(push.sum(axis=0)) * 5.0 == pytest.approx(20.0, rel=1e-5)
     assert np.all(executed[:, 2:] == action[2:])  # z, rotation and gripper stay the expert's
+    assert noise.bump_steps(5) == (bumped[0], bumped[-1] + 1) and ActionNoise().bump_steps(5) is None
     again = ActionNoise(bump_mm=20.0).sampler(seed=5)
     assert np.array_equal(np.stack([again(action) for _ in range(40)]), executed)  # seeded by the episode
     with pytest.raises(ValueError, match="exclusive"):

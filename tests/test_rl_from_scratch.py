@@ -3,6 +3,7 @@ selection on validation seeds, test evaluation, resume of a killed run) and the 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -14,7 +15,9 @@ import vtwam_gym
 from vtwam_gym.wrappers import TACTILE_FEATURE_DIM, StateTouchObservation, _privileged_vector, tactile_features
 from vtwam_policy.evaluation import EVAL_KEYS, EVAL_SEED_BASE
 from vtwam_policy.rl_from_scratch import (
+    SAC_REWARD_SCALE,
     ScratchConfig,
+    _make_vec_env,
     read_scratch_result,
     summarise_scratch,
     summary_markdown,
@@ -56,6 +59,32 @@ def test_scratch_config_names_what_is_wrong():
         ScratchConfig(total_frames=0).validate()
     with pytest.raises(ValueError, match="unknown from-scratch settings"):
         ScratchConfig.from_dict({"task": "WipeBoard", "entropy": 0.1})
+    with pytest.raises(ValueError, match="reward_scale"):
+        ScratchConfig(reward_scale=0.0).validate()
+
+
+def test_the_learner_sees_scaled_rewards_and_the_monitor_logs_task_rewards():
+    """SAC's default scale reaches the learner's rewards; episode returns stay in the task's units; PPO is
+    unscaled."""
+    assert ScratchConfig(algo="sac").learner_reward_scale() == SAC_REWARD_SCALE > 1
+    assert ScratchConfig(algo="ppo").learner_reward_scale() == 1.0
+    assert ScratchConfig(algo="ppo", reward_scale=3.0).learner_reward_scale() == 3.0
+    config = ScratchConfig(task="WipeVase", algo="sac", envs=1, max_episode_steps=40, progress=False)
+    scaled, plain = _make_vec_env(config), _make_vec_env(dataclasses.replace(config, reward_scale=1.0))
+    down = np.zeros((1, 6), np.float32)
+    down[0, 2] = -1.0  # descend onto the vase: the approach term pays every step
+    scaled.reset(), plain.reset()
+    learner, task, returns = [], [], []
+    for _ in range(40):
+        _, reward_scaled, done, info = scaled.step(down)
+        _, reward_plain, _, _ = plain.step(down)
+        learner.append(reward_scaled[0]), task.append(reward_plain[0])
+        if done[0]:
+            returns.append(info[0]["episode"]["r"])
+    scaled.close(), plain.close()
+    assert np.abs(task).max() > 1e-3
+    np.testing.assert_allclose(learner, SAC_REWARD_SCALE * np.asarray(task), rtol=1e-5, atol=1e-7)
+    assert returns and returns[0] == pytest.approx(sum(task), rel=1e-4)  # VecMonitor sits below the scaling
 
 
 def _tiny(algo: str, **changes) -> ScratchConfig:

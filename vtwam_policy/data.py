@@ -26,7 +26,8 @@ a memmap gather (batched per episode, never a Python loop per window).
 
 Windows (:class:`DemoDataset`): every action step ``t`` of every episode starts one window.  Frame
 ``t + o`` past the final observation, or action ``t + k`` past the last action, repeats the last valid
-row and is flagged in the ``*_is_pad`` masks.  The window shape comes from a :class:`VTWAMConfig`
+row and is flagged in the ``*_is_pad`` masks; so are the action labels an approach-bump window cannot foresee
+(:meth:`DemoDataset._unforeseen_labels`).  The window shape comes from a :class:`VTWAMConfig`
 (``visual_offsets``, ``tactile_offsets``, ``action_horizon``) and the batch follows the data contract of
 ``VTWAM.loss`` (see ``docs/policy.md``).
 """
@@ -324,6 +325,13 @@ def close_envs() -> None:
 atexit.register(close_envs)  # (a worker process's environment, closed when the process exits)
 
 
+def _mm_per_translation_unit() -> float:
+    """How far [mm] a translation command of 1 moves the commanded pose in one step (5 mm)."""
+    from vtwam_gym.control import ControllerLimits
+
+    return 1000.0 * ControllerLimits().max_delta_pos
+
+
 BUMP_FIRST_STEP, BUMP_LAST_STEP = 4, 24  # the approach bump's start step (the tool is still in the air)
 
 
@@ -406,15 +414,23 @@ class ActionNoise:
 
         return perturb
 
-    def _bump_sampler(self, seed: int) -> Callable[[np.ndarray], np.ndarray]:
-        from vtwam_gym.control import ControllerLimits
-
-        mm_per_unit = 1000.0 * ControllerLimits().max_delta_pos  # a translation command of 1 moves 5 mm
+    def _bump_plan(self, seed: int) -> tuple[int, int, float]:
+        """The episode's shove: (first step, number of steps, direction [rad] in the xy plane)."""
         rng = np.random.default_rng([int(seed), 0xB0B])
         start = int(rng.integers(BUMP_FIRST_STEP, BUMP_LAST_STEP + 1))
-        steps = math.ceil(self.bump_mm / mm_per_unit)
-        angle = rng.uniform(0.0, 2.0 * math.pi)
-        push = self.bump_mm / steps / mm_per_unit * np.array([math.cos(angle), math.sin(angle)])
+        return start, math.ceil(self.bump_mm / _mm_per_translation_unit()), float(rng.uniform(0.0, 2.0 * math.pi))
+
+    def bump_steps(self, seed: int) -> tuple[int, int] | None:
+        """The steps ``[first, end)`` whose executed xy command the episode of env seed ``seed`` replaces by its
+        shove, or None without an approach bump."""
+        if not self.bump_mm:
+            return None
+        start, steps, _ = self._bump_plan(seed)
+        return start, start + steps
+
+    def _bump_sampler(self, seed: int) -> Callable[[np.ndarray], np.ndarray]:
+        start, steps, angle = self._bump_plan(seed)
+        push = self.bump_mm / steps / _mm_per_translation_unit() * np.array([math.cos(angle), math.sin(angle)])
         step = 0
 
         def perturb(action: np.ndarray) -> np.ndarray:
@@ -1000,9 +1016,26 @@ class DemoDataset:
         self._row_views = {
             key: [_row_words(steps[key]) for steps in self._episodes] for key in ("wrist_rgb", "tactile")
         }
+        self._unforeseen_from, self._unforeseen_until = self._unforeseen_labels()
         self._visual_offsets = torch.tensor((0, *self.config.visual_offsets))
         self._tactile_offsets = torch.tensor((0, *self.config.tactile_offsets))
         self._action_offsets = torch.arange(self.config.action_horizon)
+
+    def _unforeseen_labels(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per episode (E,) each: labels from step ``from`` on are unforeseeable for windows anchored before
+        step ``until``.
+
+        In an approach-bump collection (:class:`ActionNoise`) the shove of steps ``[first, end)`` is drawn
+        at random, so a window anchored before it ends cannot see it coming, and its labels from the shove on
+        (the expert's reaction to being pushed, then its way back) are noise to it: they taught the policy to
+        wander sideways in a random direction. Those labels are masked (``action_is_pad``); the windows
+        anchored after the shove see the tool beside its target and keep their whole chunk, which is the
+        correction the collection exists for. Episodes without a shove mask nothing (``from`` past their end)."""
+        noise = ActionNoise.of_collection(self.metadata.get("collection", {}))
+        never = int(self.episode_lengths.max()) + 1
+        plans = [noise.bump_steps(record["seed"]) or (never, 0) for record in self.episode_records]
+        first, end = zip(*plans, strict=True)
+        return torch.tensor(first, dtype=torch.long), torch.tensor(end, dtype=torch.long)
 
     # ------------------------------------------------------------------ access
     @property
@@ -1099,7 +1132,10 @@ class DemoDataset:
         visual_rows = steps[:, None] + self._visual_offsets
         tactile_rows = steps[:, None] + self._tactile_offsets
         action_rows = steps[:, None] + self._action_offsets
-        action_is_pad = action_rows >= lengths
+        unforeseen = (steps < self._unforeseen_until[episodes])[:, None] & (
+            action_rows >= self._unforeseen_from[episodes][:, None]
+        )
+        action_is_pad = (action_rows >= lengths) | unforeseen
         action_index = frame_start + torch.minimum(action_rows, lengths - 1)
         batch_size = len(window_ids)
         visual_frames, tactile_frames = torch.minimum(visual_rows, lengths), torch.minimum(tactile_rows, lengths)

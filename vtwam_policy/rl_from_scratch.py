@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import time
 from dataclasses import dataclass
@@ -38,6 +39,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from stable_baselines3.common.vec_env import VecEnvWrapper
 
 from vtwam_policy.config import reject_unknown_fields
 from vtwam_policy.evaluation import EVAL_KEYS, EVAL_SEED_BASE, VALIDATION_SEED_BASE, evaluation_seeds, run_trial
@@ -59,6 +61,12 @@ from vtwam_policy.residual import (
 ALGOS = ("sac", "ppo")
 MODE = "state+touch"
 REPLAY_FILE = "replay_buffer.pkl"
+#: SAC's reward multiplier when ``reward_scale`` is None.  The dense reward pays ~0.01 a step, far below SAC's
+#: entropy bonus at its initial coefficient (1.0 · ~6 nats): unscaled, the soft Q-values are the entropy's
+#: (~38 at 30 k frames on WipeVase against returns of ~0-2), the entropy coefficient falls to 0.001 by 55 k frames
+#: and the policy never learns to wipe (score 0.000 after 200 k frames).  PPO's advantages are normalised per batch,
+#: so its reward scale does not matter (1.0).
+SAC_REWARD_SCALE = 20.0
 #: below any score (scores lie in [0, 1]): the untrained policy is the selection's first candidate, and the
 #: first validation evaluation always replaces it
 NO_SCORE = -1.0
@@ -93,6 +101,7 @@ class ScratchConfig:
     disturbance: bool = False
     max_episode_steps: int | None = None
     seed: int = 0
+    reward_scale: float | None = None
     progress: bool = True
 
     def validate(self) -> None:
@@ -109,11 +118,20 @@ class ScratchConfig:
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and 0.0 < value <= 1.0):
                 raise ValueError(f"{name} must be a number in (0, 1], got {value!r}")
+        if self.reward_scale is not None and not (isinstance(self.reward_scale, (int, float))
+                                                  and math.isfinite(self.reward_scale) and self.reward_scale > 0):
+            raise ValueError(f"reward_scale must be a positive number or None, got {self.reward_scale!r}")
         if not self.hidden or any(not isinstance(width, int) or width <= 0 for width in self.hidden):
             raise ValueError(f"hidden must be positive layer widths, got {self.hidden!r}")
         if self.max_episode_steps is not None and (not isinstance(self.max_episode_steps, int)
                                                    or self.max_episode_steps <= 0):
             raise ValueError(f"max_episode_steps must be a positive int or None, got {self.max_episode_steps!r}")
+
+    def learner_reward_scale(self) -> float:
+        """The multiplier on the reward the learner sees (``reward_scale``, or the algorithm's default)."""
+        if self.reward_scale is not None:
+            return float(self.reward_scale)
+        return SAC_REWARD_SCALE if self.algo == "sac" else 1.0
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -142,7 +160,24 @@ def _make_vec_env(config: ScratchConfig):
     vector = (SubprocVecEnv([factory] * config.envs, start_method="spawn") if config.envs > 1
               else DummyVecEnv([factory]))
     vector.seed(config.seed)
-    return VecMonitor(vector, info_keywords=("score",))
+    monitored = VecMonitor(vector, info_keywords=("score",))
+    scale = config.learner_reward_scale()
+    return monitored if scale == 1.0 else ScaledReward(monitored, scale)
+
+
+class ScaledReward(VecEnvWrapper):
+    """Multiplies the rewards by ``scale`` above the VecMonitor (whose episode returns stay unscaled)."""
+
+    def __init__(self, venv, scale: float) -> None:
+        super().__init__(venv)
+        self.scale = scale
+
+    def reset(self):
+        return self.venv.reset()
+
+    def step_wait(self):
+        observations, rewards, dones, infos = self.venv.step_wait()
+        return observations, rewards * self.scale, dones, infos
 
 
 def make_model(config: ScratchConfig, env, tensorboard_dir: Path):
