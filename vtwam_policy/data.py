@@ -1033,8 +1033,9 @@ class DemoDataset:
         correction the collection exists for. Episodes without a shove mask nothing (``from`` past their end)."""
         noise = ActionNoise.of_collection(self.metadata.get("collection", {}))
         never = int(self.episode_lengths.max()) + 1
-        plans = [noise.bump_steps(record["seed"]) or (never, 0) for record in self.episode_records]
-        first, end = zip(*plans, strict=True)
+        if not noise.bump_mm:
+            return torch.full((self.num_episodes,), never), torch.zeros(self.num_episodes, dtype=torch.long)
+        first, end = zip(*(noise.bump_steps(record["seed"]) for record in self.episode_records), strict=True)
         return torch.tensor(first, dtype=torch.long), torch.tensor(end, dtype=torch.long)
 
     # ------------------------------------------------------------------ access
