@@ -63,12 +63,29 @@ def test_scratch_config_names_what_is_wrong():
         ScratchConfig(reward_scale=0.0).validate()
 
 
+def test_a_run_saved_before_the_reward_scale_resumes_only_at_its_own_scale(tmp_path):
+    from vtwam_policy.residual import prepare_run
+
+    for algo in ("sac", "ppo"):
+        saved = {k: v for k, v in ScratchConfig(algo=algo).to_dict().items() if k != "reward_scale"}
+        assert ScratchConfig.from_dict(saved).reward_scale == 1.0
+        (tmp_path / "config.json").write_text(json.dumps(saved))
+        prepare_run(ScratchConfig(algo=algo, reward_scale=1.0), tmp_path, resume=True)
+        if algo == "sac":  # today's default is 20: refused rather than mixing two scales in one replay buffer
+            with pytest.raises(ValueError, match="reward_scale"):
+                prepare_run(ScratchConfig(algo=algo), tmp_path, resume=True)
+        else:  # PPO's default is the raw reward: its old runs stay finished runs of the default command
+            prepare_run(ScratchConfig(algo=algo), tmp_path, resume=True)
+    (tmp_path / "config.json").write_text(json.dumps(ScratchConfig(algo="sac").to_dict() | {"reward_scale": None}))
+    prepare_run(ScratchConfig(algo="sac"), tmp_path, resume=True)  # a run saved with None: the default it ran at
+
+
 def test_the_learner_sees_scaled_rewards_and_the_monitor_logs_task_rewards():
     """SAC's default scale reaches the learner's rewards; episode returns stay in the task's units; PPO is
     unscaled."""
-    assert ScratchConfig(algo="sac").learner_reward_scale() == SAC_REWARD_SCALE > 1
-    assert ScratchConfig(algo="ppo").learner_reward_scale() == 1.0
-    assert ScratchConfig(algo="ppo", reward_scale=3.0).learner_reward_scale() == 3.0
+    assert ScratchConfig(algo="sac").reward_scale == SAC_REWARD_SCALE > 1
+    assert ScratchConfig(algo="ppo").reward_scale == 1.0
+    assert ScratchConfig(algo="ppo", reward_scale=3.0).reward_scale == 3.0
     config = ScratchConfig(task="WipeVase", algo="sac", envs=1, max_episode_steps=40, progress=False)
     scaled, plain = _make_vec_env(config), _make_vec_env(dataclasses.replace(config, reward_scale=1.0))
     down = np.zeros((1, 6), np.float32)

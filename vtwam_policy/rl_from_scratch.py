@@ -127,11 +127,9 @@ class ScratchConfig:
                                                    or self.max_episode_steps <= 0):
             raise ValueError(f"max_episode_steps must be a positive int or None, got {self.max_episode_steps!r}")
 
-    def learner_reward_scale(self) -> float:
-        """The multiplier on the reward the learner sees (``reward_scale``, or the algorithm's default)."""
-        if self.reward_scale is not None:
-            return float(self.reward_scale)
-        return SAC_REWARD_SCALE if self.algo == "sac" else 1.0
+    def __post_init__(self) -> None:
+        if self.reward_scale is None:  # the algorithm's default, stored as a number so that config.json says it
+            self.reward_scale = SAC_REWARD_SCALE if self.algo == "sac" else 1.0
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -140,6 +138,9 @@ class ScratchConfig:
     def from_dict(cls, values: dict[str, Any]) -> ScratchConfig:
         reject_unknown_fields(cls, values, "from-scratch settings")
         values = dict(values)
+        # A run saved before the field existed trained on the raw reward: read it as that, so that resuming it
+        # with today's default (SAC ×20) is refused instead of mixing two scales in one replay buffer.
+        values.setdefault("reward_scale", 1.0)
         if "hidden" in values:
             values["hidden"] = tuple(values["hidden"])
         config = cls(**values)
@@ -161,8 +162,7 @@ def _make_vec_env(config: ScratchConfig):
               else DummyVecEnv([factory]))
     vector.seed(config.seed)
     monitored = VecMonitor(vector, info_keywords=("score",))
-    scale = config.learner_reward_scale()
-    return monitored if scale == 1.0 else ScaledReward(monitored, scale)
+    return monitored if config.reward_scale == 1.0 else ScaledReward(monitored, config.reward_scale)
 
 
 class ScaledReward(VecEnvWrapper):
