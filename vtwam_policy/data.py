@@ -1030,11 +1030,11 @@ class DemoDataset:
         (the expert's reaction to being pushed, then its way back) are noise to it: they taught the policy to
         wander sideways in a random direction. Those labels are masked (``action_is_pad``); the windows
         anchored after the shove see the tool beside its target and keep their whole chunk, which is the
-        correction the collection exists for. Episodes without a shove mask nothing (``from`` past their end)."""
+        correction the collection exists for. Episodes without a shove mask nothing (``until`` 0)."""
         noise = ActionNoise.of_collection(self.metadata.get("collection", {}))
-        never = int(self.episode_lengths.max()) + 1
         if not noise.bump_mm:
-            return torch.full((self.num_episodes,), never), torch.zeros(self.num_episodes, dtype=torch.long)
+            none = torch.zeros(self.num_episodes, dtype=torch.long)
+            return none, none
         first, end = zip(*(noise.bump_steps(record["seed"]) for record in self.episode_records), strict=True)
         return torch.tensor(first, dtype=torch.long), torch.tensor(end, dtype=torch.long)
 

@@ -104,6 +104,10 @@ class ScratchConfig:
     reward_scale: float | None = None
     progress: bool = True
 
+    def __post_init__(self) -> None:
+        if self.reward_scale is None:  # the algorithm's default, stored as a number so that config.json says it
+            self.reward_scale = SAC_REWARD_SCALE if self.algo == "sac" else 1.0
+
     def validate(self) -> None:
         import vtwam_gym
 
@@ -118,18 +122,14 @@ class ScratchConfig:
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and 0.0 < value <= 1.0):
                 raise ValueError(f"{name} must be a number in (0, 1], got {value!r}")
-        if self.reward_scale is not None and not (isinstance(self.reward_scale, (int, float))
-                                                  and math.isfinite(self.reward_scale) and self.reward_scale > 0):
-            raise ValueError(f"reward_scale must be a positive number or None, got {self.reward_scale!r}")
+        if not (isinstance(self.reward_scale, (int, float)) and math.isfinite(self.reward_scale)
+                and self.reward_scale > 0):
+            raise ValueError(f"reward_scale must be a positive number, got {self.reward_scale!r}")
         if not self.hidden or any(not isinstance(width, int) or width <= 0 for width in self.hidden):
             raise ValueError(f"hidden must be positive layer widths, got {self.hidden!r}")
         if self.max_episode_steps is not None and (not isinstance(self.max_episode_steps, int)
                                                    or self.max_episode_steps <= 0):
             raise ValueError(f"max_episode_steps must be a positive int or None, got {self.max_episode_steps!r}")
-
-    def __post_init__(self) -> None:
-        if self.reward_scale is None:  # the algorithm's default, stored as a number so that config.json says it
-            self.reward_scale = SAC_REWARD_SCALE if self.algo == "sac" else 1.0
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
