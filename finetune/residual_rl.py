@@ -37,10 +37,11 @@ QUICK = {
     "ppo_epochs": 3,
     "eval_every": 1_200,
     "eval_trials": 2,
+    "test_trials": 2,
     "max_episode_steps": 120,
 }
-FLAGS = ("task", "base", "backend", "algo", "scale", "total_frames", "frames_per_batch", "workers", "eval_every",
-         "eval_trials", "max_episode_steps", "seed", "lr", "minibatch_size", "ppo_epochs")
+FLAGS = ("task", "base", "backend", "algo", "scale", "gripper_scale", "total_frames", "frames_per_batch", "workers",
+         "eval_every", "eval_trials", "test_trials", "max_episode_steps", "seed", "lr", "minibatch_size", "ppo_epochs")
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -51,12 +52,18 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         "(default runs/bc/<task>-vtwam, with --quick runs/bc/<task>-vtwam-quick)")
     parser.add_argument("--backend", default=None, choices=["torchrl", "sb3"], help="RL library (default torchrl)")
     parser.add_argument("--algo", default=None, choices=["ppo", "sac"], help="algorithm (default ppo; sac: sb3)")
-    parser.add_argument("--scale", type=float, default=None, help="residual scale, action units (default 0.1)")
+    parser.add_argument("--scale", type=float, default=None,
+                        help="residual scale of the six arm axes, action units (default 0.1)")
+    parser.add_argument("--gripper-scale", type=float, default=None,
+                        help="residual scale of the gripper command (default 0: the base holds the tool)")
     parser.add_argument("--total-frames", type=int, default=None, help="environment steps (default 60000)")
     parser.add_argument("--frames-per-batch", type=int, default=None, help="PPO batch, frames (default 2000)")
     parser.add_argument("--workers", type=int, default=None, help="collector worker processes (default 2)")
     parser.add_argument("--eval-every", type=int, default=None, help="frames between evaluations (default 20000)")
-    parser.add_argument("--eval-trials", type=int, default=None, help="evaluation trials (default 20; 0 skips)")
+    parser.add_argument("--eval-trials", type=int, default=None,
+                        help="validation trials of each periodic evaluation (default 20; 0 skips evaluation)")
+    parser.add_argument("--test-trials", type=int, default=None,
+                        help="test trials of the base and of the selected residual at the end (default 100)")
     parser.add_argument("--max-episode-steps", type=int, default=None, help="shorter episodes (smoke runs)")
     parser.add_argument("--minibatch-size", type=int, default=None, help="PPO minibatch (default 250)")
     parser.add_argument("--ppo-epochs", type=int, default=None, help="PPO passes over each batch (default 5)")
@@ -64,6 +71,16 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--seed", type=int, default=None, help="seed (default 0)")
     parser.add_argument("--out", default=None, help="run folder (default runs/residual_rl/<task>-<backend>...)")
     parser.add_argument("--resume", default=None, metavar="RUN", help="continue the run in RUN")
+    parser.add_argument("--tasks", nargs="+", default=None, metavar="TASK",
+                        help="sweep mode: these tasks ('all': the six) on their Table I VT-WAM bases and scales, "
+                        "resumable, with results/residual_rl/summary.{json,md,png}")
+    parser.add_argument("--summarise", action="store_true",
+                        help="with --tasks: only collect the finished runs and write the summary")
+    parser.add_argument("--runs", default="runs/residual_rl", help="sweep mode: run folders (default runs/residual_rl)")
+    parser.add_argument("--results", default="results/residual_rl",
+                        help="sweep mode: results folder (default results/residual_rl)")
+    parser.add_argument("--table1", default="results/paper/table1.json",
+                        help="sweep mode: the Table I results that name the bases (default results/paper/table1.json)")
     parser.add_argument("--quick", action="store_true", help="smoke run of about 3 minutes")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     return parser.parse_args(argv)
@@ -84,9 +101,37 @@ def resolve_config(args: argparse.Namespace) -> tuple[ResidualConfig, Path]:
     return config, Path(args.out or f"runs/residual_rl/{name}{'-quick' if args.quick else ''}")
 
 
+def run_sweep_mode(args: argparse.Namespace) -> dict:
+    """``--tasks``: the resumable six-task sweep (vtwam_policy/residual_sweep.py); prints its summary."""
+    import vtwam_gym
+    from vtwam_policy.residual_sweep import run_sweep, summary_markdown
+
+    for flag in ("task", "base", "out", "resume"):
+        if getattr(args, flag) is not None:
+            raise ValueError(f"--{flag} does not go with --tasks (the sweep picks each task's base and run folder)")
+    if args.quick:
+        raise ValueError("--quick does not go with --tasks")
+    if args.tasks == ["all"]:
+        tasks = list(vtwam_gym.TASK_NAMES)
+    else:
+        tasks = [vtwam_gym.task_name(vtwam_gym.task_id(task)) for task in args.tasks]
+    overrides = {name: getattr(args, name) for name in FLAGS if getattr(args, name) is not None}
+    summary = run_sweep(tasks, overrides | {"progress": not args.no_progress}, Path(args.table1), Path(args.runs),
+                        Path(args.results), train=not args.summarise)
+    print(summary_markdown(summary))
+    return summary
+
+
 def main(argv: list[str] | None = None) -> dict:
     started = time.perf_counter()
     args = parse_args(argv)
+    if args.tasks is not None:
+        try:
+            return run_sweep_mode(args)
+        except ValueError as error:
+            raise SystemExit(f"error: {error}") from error
+    if args.summarise:
+        raise SystemExit("error: --summarise goes with --tasks")
     try:
         config, run_dir = resolve_config(args)
         if not Path(config.base).exists():

@@ -104,6 +104,37 @@ def test_wrapper_applies_scaled_clipped_residual_and_reports_base_action():
     env.close()
 
 
+def test_gripper_scale_zero_leaves_the_grip_to_the_base_and_none_follows_the_arm_scale():
+    env = gym.make("VTWAM/WipeVase-v0", camera=False, max_episode_steps=5)
+    base = _ConstantBase([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.9])
+    held = ResidualActionWrapper(env, base, scale=0.25, gripper_scale=0.0)
+    held.reset(seed=1)
+    _, _, _, _, info = held.step(np.array([1.0, 0, -1.0, 0, 0, 0, -1.0]))
+    np.testing.assert_allclose(info["applied_action"], [0.25, 0, -0.25, 0, 0, 0, 0.9], atol=1e-6)
+    follows = ResidualActionWrapper(env, base, scale=0.25)
+    assert follows.gripper_scale == 0.25
+    follows.reset(seed=1)
+    _, _, _, _, info = follows.step(np.array([0, 0, 0, 0, 0, 0, -1.0]))
+    assert info["applied_action"][6] == pytest.approx(0.65)
+    with pytest.raises(ValueError, match="gripper_scale"):
+        ResidualActionWrapper(env, base, gripper_scale=-0.1)
+    env.close()
+
+
+def test_residual_config_reads_runs_saved_before_gripper_scale_and_test_trials_as_they_ran():
+    from vtwam_policy.residual import ResidualConfig
+
+    saved = ResidualConfig().to_dict()
+    for name in ("gripper_scale", "test_trials"):
+        saved.pop(name)
+    old = ResidualConfig.from_dict(saved | {"scale": 0.2, "eval_trials": 20})
+    assert (old.gripper_scale, old.test_trials) == (0.2, 20)  # the old wrapper scaled the grip like the arm
+    fresh = ResidualConfig()
+    assert (fresh.gripper_scale, fresh.test_trials) == (0.0, 100)
+    with pytest.raises(ValueError, match="test_trials"):
+        ResidualConfig.from_dict(ResidualConfig().to_dict() | {"test_trials": 0})
+
+
 def test_wrapper_passes_sb3_and_gymnasium_env_checkers():
     from gymnasium.utils.env_checker import check_env as gym_check_env
     from stable_baselines3.common.env_checker import check_env as sb3_check_env
@@ -245,7 +276,8 @@ def _check_eval(run: Path, frames: int) -> dict:
 def test_cli_torchrl_tiny_run_and_resume(base_checkpoint, tmp_path):
     run = tmp_path / "run"
     args = ["--base", str(base_checkpoint), "--total-frames", "48", "--frames-per-batch", "24", "--minibatch-size",
-            "12", "--ppo-epochs", "1", "--workers", "1", "--eval-trials", "1", "--eval-every", "48",
+            "12", "--ppo-epochs", "1", "--workers", "1", "--eval-trials", "1", "--test-trials", "1",
+            "--eval-every", "48",
             "--max-episode-steps", "16", "--out", str(run)]
     done = _run_cli(args, timeout=400)
     assert done.returncode == 0, done.stderr[-3000:]

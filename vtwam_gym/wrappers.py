@@ -102,9 +102,12 @@ class ResidualActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             environment's observation; if it has ``reset(seed)`` it is called at every episode start (with the
             reset's seed, or a seed drawn from the wrapper's own generator for unseeded resets), which is how a
             chunked policy (:class:`vtwam_policy.rollout.ChunkExecutor`) empties its queue.
-        scale: size of the largest correction, in the action's own units: the applied action is
-            ``clip(base + scale * residual, -1, 1)``; the default 0.1 is 10 % of each command's full scale
-            (0.5 mm / step, 5 mrad / step, 0.1 of the gripper command).
+        scale: size of the largest correction of the six arm axes, in the action's own units: the applied
+            action is ``clip(base + scale * residual, -1, 1)``; the default 0.1 is 10 % of each command's full
+            scale (0.5 mm / step, 5 mrad / step).
+        gripper_scale: the same for the gripper command (7-D actions only; ignored with ``hold_tool=True``).
+            ``None``: ``scale``. 0 leaves the grip to the base: the residual then cannot loosen a held tool,
+            which on these tasks ends the episode (exploration noise on the grip only risks drops).
         privileged: also put the simulator's privileged state into the observation (key ``privileged``) for an
             asymmetric critic; a deployed policy must not read it.  Sizing it resets ``env`` once
             (:func:`_privileged_dim`).
@@ -122,19 +125,30 @@ class ResidualActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         base_policy: Callable[[Mapping[str, np.ndarray]], np.ndarray],
         scale: float = DEFAULT_RESIDUAL_SCALE,
         privileged: bool = False,
+        gripper_scale: float | None = None,
     ) -> None:
-        gym.utils.RecordConstructorArgs.__init__(self, base_policy=base_policy, scale=scale, privileged=privileged)
+        gym.utils.RecordConstructorArgs.__init__(
+            self, base_policy=base_policy, scale=scale, privileged=privileged, gripper_scale=gripper_scale
+        )
         gym.Wrapper.__init__(self, env)
         if not callable(base_policy):
             raise ValueError(f"base_policy must be callable obs -> action, got {type(base_policy).__name__}")
         if not (isinstance(scale, (int, float)) and np.isfinite(scale) and 0.0 < scale <= 2.0):
             raise ValueError(f"scale must be a finite number in (0, 2], got {scale!r}")
+        gripper_scale = scale if gripper_scale is None else gripper_scale
+        if not (isinstance(gripper_scale, (int, float)) and np.isfinite(gripper_scale) and 0.0 <= gripper_scale <= 2.0):
+            raise ValueError(f"gripper_scale must be a finite number in [0, 2], got {gripper_scale!r}")
         inner = env.observation_space
         if not isinstance(inner, spaces.Dict) or "tactile" not in inner.spaces or "proprio" not in inner.spaces:
             raise ValueError("ResidualActionWrapper needs a Dict observation with 'tactile' and 'proprio'")
         self.base_policy, self.scale, self.privileged = base_policy, float(scale), bool(privileged)
         # The inner env's action size: 7, or 6 with hold_tool=True (the base policy then acts in that space).
         self._action_shape = tuple(env.action_space.shape)
+        self.gripper_scale = float(gripper_scale) if self._action_shape[0] == 7 else None
+        #: the per-axis scale (action shape,): the arm's six axes, then the gripper's
+        self.scales = np.full(self._action_shape, self.scale)
+        if self.gripper_scale is not None:
+            self.scales[6] = self.gripper_scale
         extra = {
             "base_action": spaces.Box(-1.0, 1.0, self._action_shape, np.float32),
             "tactile_features": spaces.Box(-np.inf, np.inf, (TACTILE_FEATURE_DIM,), np.float32),
@@ -169,8 +183,8 @@ class ResidualActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         return self._augment(observation), reward, terminated, truncated, info
 
     def apply_residual(self, base_action: np.ndarray, residual: np.ndarray) -> np.ndarray:
-        """``clip(base + scale * clip(residual, -1, 1), -1, 1)`` as float32, the env's action shape."""
-        correction = self.scale * np.clip(residual, -1.0, 1.0)
+        """``clip(base + scales * clip(residual, -1, 1), -1, 1)`` as float32, the env's action shape."""
+        correction = self.scales * np.clip(residual, -1.0, 1.0)
         return np.clip(np.asarray(base_action, np.float64) + correction, -1.0, 1.0).astype(np.float32)
 
     def _augment(self, observation: dict[str, np.ndarray]) -> dict[str, Any]:

@@ -97,6 +97,7 @@ class ResidualConfig:
     backend: str = "torchrl"
     algo: str = "ppo"
     scale: float = 0.1
+    gripper_scale: float = 0.0
     total_frames: int = 60_000
     frames_per_batch: int = 2_000
     workers: int = 2
@@ -112,6 +113,7 @@ class ResidualConfig:
     initial_std: float = 0.5
     eval_every: int = 20_000
     eval_trials: int = 20
+    test_trials: int = 100
     max_episode_steps: int | None = None
     execute_steps: int = DEFAULT_EXECUTE_STEPS
     seed: int = 0
@@ -131,8 +133,14 @@ class ResidualConfig:
             raise ValueError(f"frames_per_batch ({self.frames_per_batch}) must be a multiple of workers")
         if self.minibatch_size > self.frames_per_batch:
             raise ValueError("minibatch_size must not exceed frames_per_batch")
-        if not isinstance(self.eval_trials, int) or self.eval_trials < 0:
-            raise ValueError(f"eval_trials must be a non-negative int, got {self.eval_trials!r}")
+        for name in ("eval_trials", "test_trials"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 0:
+                raise ValueError(f"{name} must be a non-negative int, got {value!r}")
+        if self.eval_trials and not self.test_trials:
+            raise ValueError("test_trials must be positive when eval_trials is (the selected residual is tested)")
+        if not (isinstance(self.gripper_scale, (int, float)) and 0 <= self.gripper_scale <= 2):
+            raise ValueError(f"gripper_scale must be a number in [0, 2], got {self.gripper_scale!r}")
         if self.max_episode_steps is not None and self.max_episode_steps <= 0:
             raise ValueError(f"max_episode_steps must be positive or None, got {self.max_episode_steps!r}")
         for name in ("scale", "lr", "clip_epsilon", "max_grad_norm", "initial_std"):
@@ -148,6 +156,10 @@ class ResidualConfig:
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> ResidualConfig:
         reject_unknown_fields(cls, values, "residual config fields")
+        # Runs saved before these fields existed scaled the gripper like the arm and tested on the validation
+        # trial count: read them as what they ran, so that --resume does not change them.
+        values = {"gripper_scale": values.get("scale", cls.scale), "test_trials": values.get("eval_trials",
+                  cls.eval_trials)} | values
         config = cls(**values)
         config.validate()
         return config
@@ -172,6 +184,7 @@ def make_residual_gym_env(
     disturbance: bool = True,
     max_episode_steps: int | None = None,
     execute_steps: int = DEFAULT_EXECUTE_STEPS,
+    gripper_scale: float | None = None,
 ):
     """``ResidualActionWrapper(gym.make(task, disturbance=...), ChunkExecutor(base), scale)``: the residual
     environment (``base`` a loaded model or a checkpoint / run folder, loaded here)."""
@@ -184,7 +197,15 @@ def make_residual_gym_env(
     kwargs = {"max_episode_steps": max_episode_steps} if max_episode_steps is not None else {}
     env = gym.make(vtwam_gym.task_id(task), disturbance=disturbance, **kwargs)
     executor = ChunkExecutor(model, execute_steps=execute_steps, instruction=env.unwrapped.instruction)
-    return ResidualActionWrapper(env, executor, scale=scale, privileged=privileged)
+    return ResidualActionWrapper(env, executor, scale=scale, privileged=privileged, gripper_scale=gripper_scale)
+
+
+def config_env(config: ResidualConfig, base: str | os.PathLike | VTWAM, privileged: bool = False):
+    """The residual gym env of a run: :func:`make_residual_gym_env` with the config's task, scales, episode
+    length and chunk execution."""
+    return make_residual_gym_env(config.task, base, config.scale, privileged=privileged,
+                                 max_episode_steps=config.max_episode_steps, execute_steps=config.execute_steps,
+                                 gripper_scale=config.gripper_scale)
 
 
 def make_torchrl_env(config: ResidualConfig):
@@ -194,10 +215,7 @@ def make_torchrl_env(config: ResidualConfig):
     from torchrl.envs import Compose, ExcludeTransform, GymWrapper, RewardSum, TransformedEnv
 
     torch.set_num_threads(1)  # one core per worker; the machine's cores are the workers
-    gym_env = make_residual_gym_env(
-        config.task, config.base, config.scale, privileged=True,
-        max_episode_steps=config.max_episode_steps, execute_steps=config.execute_steps,
-    )
+    gym_env = config_env(config, config.base, privileged=True)
     env = GymWrapper(gym_env, device="cpu")
     env.set_info_dict_reader(_score_reader())
     return TransformedEnv(env, Compose(ExcludeTransform("wrist_rgb", "tactile"), RewardSum()))
@@ -279,6 +297,7 @@ def evaluate_residual(env, residual_fn, trials: int, label: str, checkpoint: str
         "disturbance": bool(env.unwrapped.disturbance),
         "checkpoint": checkpoint,
         "residual_scale": env.scale,
+        "residual_gripper_scale": env.gripper_scale,
         "execute_steps": env.base_policy.execute_steps,
         "success_rate": float(np.mean([s >= 1.0 for s in scores])),
         "per_trial": records,
@@ -346,8 +365,9 @@ def prepare_run(config, run_dir: Path, resume: bool) -> None:
     path = run_dir / CONFIG_FILE
     if resume:
         saved = read_run_config(run_dir, type(config))
+        free = ("progress", "eval_every", "eval_trials", "test_trials", "workers")  # not part of what is learnt
         changed = {k: (v, config.to_dict()[k]) for k, v in saved.to_dict().items()
-                   if k not in ("progress", "eval_every", "eval_trials", "workers") and config.to_dict()[k] != v}
+                   if k not in free and config.to_dict()[k] != v}
         if changed:
             raise ValueError(f"--resume of {run_dir} with changed settings (saved, given): {changed}")
         return
@@ -380,11 +400,12 @@ def check_positive_ints(config, names: tuple[str, ...]) -> None:
 def base_evaluation(env, config: ResidualConfig, run_dir: Path, validation: bool = False) -> dict[str, Any]:
     """The base's evaluation on the test (or validation) seeds, computed once per run and reused."""
     path = run_dir / (BASE_VALIDATION_FILE if validation else BASE_EVAL_FILE)
+    trials = config.eval_trials if validation else config.test_trials
     if path.is_file():
         result = read_eval(path)
-        if result["trials"] == config.eval_trials:
+        if result["trials"] == trials:
             return result
-    result = evaluate_residual(env, None, config.eval_trials, "base (validation)" if validation else "base",
+    result = evaluate_residual(env, None, trials, "base (validation)" if validation else "base",
                                config.base, progress=config.progress,
                                seed_base=VALIDATION_SEED_BASE if validation else EVAL_SEED_BASE)
     write_eval(path, result)
@@ -512,8 +533,7 @@ def train_torchrl(config: ResidualConfig, run_dir: Path, resume: bool = False) -
     from vtwam_policy.actor import deterministic_residual, make_critic, make_residual_actor
 
     torch.manual_seed(config.seed)
-    eval_env = make_residual_gym_env(config.task, config.base, config.scale, privileged=True,
-                                     max_episode_steps=config.max_episode_steps, execute_steps=config.execute_steps)
+    eval_env = config_env(config, config.base, privileged=True)
     dims = observation_dims(eval_env)
     actor = make_residual_actor(dims, initial_std=config.initial_std)
     critic = make_critic(dims)
@@ -617,7 +637,7 @@ class Validator:
     def finish(self, selected_residual_fn, frames: int, wall_s: float) -> dict[str, Any]:
         """The base and the selected residual (``selected_residual_fn``) on the test seeds -> eval.json."""
         base = base_evaluation(self.env, self.config, self.run_dir)
-        test = evaluate_residual(self.env, selected_residual_fn, self.config.eval_trials, "selected residual",
+        test = evaluate_residual(self.env, selected_residual_fn, self.config.test_trials, "selected residual",
                                  str(self.selection.folder), progress=self.config.progress)
         return finish_run(self.run_dir, base, test, frames, wall_s, self.selection)
 
@@ -656,8 +676,7 @@ def make_sb3_env(config: ResidualConfig, base: VTWAM):
 
     from vtwam_policy.actor import RESIDUAL_OBS_KEYS
 
-    env = make_residual_gym_env(config.task, base, config.scale, max_episode_steps=config.max_episode_steps,
-                                execute_steps=config.execute_steps)
+    env = config_env(config, base)
     scores = EpisodeScores(env)
     return scores, Monitor(FilterObservation(scores, list(RESIDUAL_OBS_KEYS)))
 
@@ -719,8 +738,7 @@ def train_sb3(config: ResidualConfig, run_dir: Path, resume: bool = False) -> di
     from stable_baselines3 import PPO, SAC
 
     base = load_base(config.base)
-    eval_env = make_residual_gym_env(config.task, base, config.scale, max_episode_steps=config.max_episode_steps,
-                                     execute_steps=config.execute_steps)
+    eval_env = config_env(config, base)
     recorder, train_env = make_sb3_env(config, base)
     algo = {"ppo": PPO, "sac": SAC}[config.algo]
     folder = run_dir / CHECKPOINT_DIR

@@ -1,0 +1,108 @@
+"""The six-task residual sweep (vtwam_policy/residual_sweep.py): bases from Table I, resume rules, the summary.
+
+Run folders here are written by hand (a finished run is its config.json and eval.json), so nothing trains; the
+training itself is tested end to end in tests/test_residual.py.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from vtwam_policy.residual import ResidualConfig
+from vtwam_policy.residual_sweep import (
+    SWEEP_DEFAULTS,
+    TASK_SCALES,
+    run_sweep,
+    run_task,
+    summarise,
+    sweep_config,
+    table1_base,
+)
+
+
+def _table1(tmp_path: Path, tasks: list[str]) -> Path:
+    cells = []
+    for task in tasks:
+        run = tmp_path / "runs" / f"{task}-vtwam-s0-abc"
+        (run / "checkpoints" / "step_0003000").mkdir(parents=True)
+        cells.append({"task": task, "variant": "vtwam", "seed": 0, "checkpoint": str(run / "checkpoints" /
+                                                                                     "step_0003000")})
+        cells.append({"task": task, "variant": "fastwam", "seed": 0, "checkpoint": "elsewhere"})
+    path = tmp_path / "table1.json"
+    path.write_text(json.dumps({"cells": cells}))
+    return path
+
+
+def _payload(base_scores: list[float], residual_scores: list[float], frames: int = 120_000) -> dict:
+    seeds = [100_000 + i for i in range(len(base_scores))]
+
+    def side(scores):
+        return {"scores": scores, "seeds": seeds, "trials": len(scores), "mean_score": float(np.mean(scores)),
+                "residual_scale": 0.25}
+
+    return {"base": side(base_scores), "residual": side(residual_scores), "frames": frames, "wall_s": 1800.0,
+            "improvement": float(np.mean(residual_scores) - np.mean(base_scores)), "selected_frames": 40_000,
+            "selected_validation_score": 0.8,
+            "curve": [{"frames": 20_000, "validation_score": 0.6, "base_validation_score": 0.35}]}
+
+
+def _finished_run(runs: Path, config: ResidualConfig, payload: dict) -> Path:
+    run = runs / f"{config.task}-torchrl"
+    run.mkdir(parents=True)
+    (run / "config.json").write_text(json.dumps(config.to_dict()))
+    (run / "eval.json").write_text(json.dumps(payload))
+    (run / "curve.jsonl").write_text(json.dumps(payload["curve"][0]) + "\n")
+    return run
+
+
+def test_table1_base_is_the_vtwam_seed_0_cell_and_missing_cells_name_the_command(tmp_path):
+    table1 = _table1(tmp_path, ["PeelCucumber"])
+    assert table1_base("PeelCucumber", table1) == str(tmp_path / "runs" / "PeelCucumber-vtwam-s0-abc")
+    with pytest.raises(ValueError, match="reproduce.py table1 --tasks WipeBoard"):
+        table1_base("WipeBoard", table1)
+    with pytest.raises(ValueError, match="does not exist"):
+        table1_base("PeelCucumber", tmp_path / "absent.json")
+
+
+def test_sweep_config_takes_the_task_scale_and_explicit_flags_win(tmp_path):
+    table1 = _table1(tmp_path, ["PeelCucumber"])
+    config = sweep_config("PeelCucumber", table1, {})
+    assert config.scale == TASK_SCALES["PeelCucumber"] and config.total_frames == SWEEP_DEFAULTS["total_frames"]
+    assert config.gripper_scale == 0.0 and config.test_trials == 100
+    assert sweep_config("PeelCucumber", table1, {"scale": 0.5}).scale == 0.5
+
+
+def test_summary_pairs_base_and_residual_on_the_same_seeds():
+    summary = summarise({"PeelCucumber": _payload([0.0, 0.5] * 50, [1.0, 0.5] * 50),
+                         "WipeVase": _payload([1.0] * 100, [1.0] * 100)})
+    peel, vase = summary["rows"]
+    assert peel["improvement"] == pytest.approx(0.5)
+    low, high = peel["improvement_ci95"]
+    assert 0.35 < low <= 0.5 <= high < 0.65  # a paired difference: half the trials gain 1.0, half gain 0
+    assert vase["improvement_ci95"] == (0.0, 0.0)
+    assert summary["mean"]["base"] == pytest.approx(0.625) and summary["mean"]["residual"] == pytest.approx(0.875)
+    mismatched = _payload([0.0] * 4, [1.0] * 4)
+    mismatched["residual"]["seeds"] = [200_000 + i for i in range(4)]
+    with pytest.raises(ValueError, match="different seeds"):
+        summarise({"PeelCucumber": mismatched})
+
+
+def test_sweep_collects_finished_runs_copies_results_and_refuses_changed_settings(tmp_path):
+    table1 = _table1(tmp_path, ["PeelCucumber", "WipeBoard"])
+    runs, results = tmp_path / "residual_runs", tmp_path / "results"
+    config = sweep_config("PeelCucumber", table1, {})
+    _finished_run(runs, config, _payload([0.0] * 10, [1.0] * 10))
+    summary = run_sweep(["PeelCucumber", "WipeBoard"], {}, table1, runs, results, train=False)
+    assert [row["task"] for row in summary["rows"]] == ["PeelCucumber"]  # WipeBoard has no finished run
+    assert (results / "PeelCucumber" / "eval.json").is_file() and (results / "PeelCucumber" / "curve.jsonl").is_file()
+    markdown = (results / "summary.md").read_text()
+    assert "| PeelCucumber | 0.25 | 0.000 [0.000, 0.000] | 1.000 [1.000, 1.000] | +1.000" in markdown
+    assert json.loads((results / "summary.json").read_text())["rows"][0]["frames"] == 120_000
+    assert (results / "summary.png").stat().st_size > 1000
+    assert run_task(config, runs) == runs / "PeelCucumber-torchrl"  # finished: read, not trained again
+    with pytest.raises(ValueError, match="other settings"):
+        run_task(sweep_config("PeelCucumber", table1, {"scale": 0.5}), runs)

@@ -1,0 +1,237 @@
+"""Residual RL on every task: one resumable sweep over the Table I VT-WAM bases, and its summary.
+
+For each task the base is the task's Table I VT-WAM cell (training seed 0, read from
+``results/paper/table1.json``), the residual scale is the task's entry of :data:`TASK_SCALES` (unless one is
+given), and the run is an ordinary :func:`~vtwam_policy.residual.train_residual` run folder under
+``runs/residual_rl/<task>-<backend>[-<algo>]``: a finished run (its ``eval.json`` exists) is read, a started one
+resumed, a missing one started. Each finished run's result files (not its weights) are copied to
+``results/residual_rl/<task>/``, and the sweep writes ``results/residual_rl/summary.{json,md,png}``: per task the
+base and base + residual on the same disturbed test seeds with 95 % intervals, their paired difference, frames,
+wall time and the validation learning curve.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from vtwam_policy.residual import (
+    BASE_EVAL_FILE,
+    BASE_VALIDATION_FILE,
+    CONFIG_FILE,
+    CURVE_FILE,
+    EVAL_FILE,
+    METRICS_FILE,
+    PLOT_FILE,
+    ResidualConfig,
+    read_run_config,
+    train_residual,
+)
+
+#: residual scale of the arm axes per task (action units; 1 = the command's full step). The surface tasks fail
+#: by pressing too hard (results/paper/README.md), and a force correction must outweigh the base's push there:
+#: on PeelCucumber the expert's force rule as a residual at 0.1 still leaves a jam in 1 of 4 validation trials
+#: and at 0.25 in none (``scripts/residual_capacity.py``). The other tasks keep the 0.1 of the first runs.
+TASK_SCALES: dict[str, float] = {
+    "WipeBoard": 0.25,
+    "WipeVase": 0.1,
+    "PeelCucumber": 0.25,
+    "InsertPlug": 0.1,
+    "SwipeCard": 0.25,
+    "InsertTube": 0.1,
+}
+#: files of a run folder that are results (copied to results/residual_rl/<task>/); weights stay in runs/
+RESULT_FILES = (CONFIG_FILE, METRICS_FILE, CURVE_FILE, BASE_EVAL_FILE, BASE_VALIDATION_FILE, EVAL_FILE, PLOT_FILE)
+SUMMARY_NAME = "summary"
+#: the sweep's settings beside ResidualConfig's defaults: within the issue's 200 k frames and 1 h per task
+SWEEP_DEFAULTS: dict[str, Any] = {"total_frames": 120_000}
+
+
+def table1_base(task: str, table1_file: Path, seed: int = 0) -> str:
+    """The run folder of ``task``'s Table I VT-WAM cell of training ``seed`` (the base the table reports)."""
+    if not table1_file.is_file():
+        raise ValueError(f"{table1_file} does not exist: run `python finetune/reproduce.py table1 --variants vtwam` "
+                         "first (the residual's bases are its cells)")
+    for cell in json.loads(table1_file.read_text())["cells"]:
+        if cell["task"] == task and cell["variant"] == "vtwam" and cell["seed"] == seed:
+            run_dir = Path(cell["checkpoint"]).parent.parent  # <run>/checkpoints/step_N
+            if not run_dir.is_dir():
+                raise ValueError(f"the Table I VT-WAM cell of {task} lists {cell['checkpoint']}, which is not here")
+            return str(run_dir)
+    raise ValueError(f"{table1_file} has no finished VT-WAM cell of {task} with training seed {seed}: run "
+                     f"`python finetune/reproduce.py table1 --tasks {task} --variants vtwam --seeds {seed}`")
+
+
+def run_name(config: ResidualConfig) -> str:
+    """``<task>-<backend>`` (torchrl) or ``<task>-sb3-<algo>``: the run folder's name."""
+    return f"{config.task}-{config.backend}" + (f"-{config.algo}" if config.backend == "sb3" else "")
+
+
+def sweep_config(task: str, table1_file: Path, overrides: dict[str, Any]) -> ResidualConfig:
+    """The task's run: its Table I base and scale, then ``overrides`` (explicit command-line settings)."""
+    values = {"task": task, "base": table1_base(task, table1_file), "scale": TASK_SCALES[task]} | SWEEP_DEFAULTS
+    values |= overrides
+    config = ResidualConfig(**values)
+    config.validate()
+    return config
+
+
+def run_task(config: ResidualConfig, runs_root: Path) -> Path:
+    """Finish ``config``'s run folder under ``runs_root`` (read a finished one, resume a started one); returns it."""
+    run_dir = runs_root / run_name(config)
+    if (run_dir / EVAL_FILE).is_file():
+        saved = read_run_config(run_dir).to_dict()
+        ignored = ("progress", "workers", "eval_every")
+        given = config.to_dict()
+        changed = {k: (v, given[k]) for k, v in saved.items() if k not in ignored and given[k] != v}
+        if changed:
+            raise ValueError(f"{run_dir} finished with other settings (saved, given): {changed}; choose another "
+                             "--runs folder or move it away")
+        return run_dir
+    train_residual(config, run_dir, resume=(run_dir / CONFIG_FILE).is_file())
+    return run_dir
+
+
+def copy_results(run_dir: Path, results_root: Path, task: str) -> Path:
+    """Copy the run's result files (not its weights) to ``results_root/<task>/``."""
+    target = results_root / task
+    target.mkdir(parents=True, exist_ok=True)
+    for name in RESULT_FILES:
+        if (run_dir / name).is_file():
+            shutil.copy2(run_dir / name, target / name)
+    return target
+
+
+def summarise(payloads: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """The summary of finished runs (``task -> eval.json payload``): per task base and residual on the same test
+    seeds with bootstrap intervals and the paired difference, and the means over the tasks."""
+    from vtwam_policy.stats import paired_task_draws, percentile_interval
+
+    for task, payload in payloads.items():
+        if payload["base"]["seeds"] != payload["residual"]["seeds"]:
+            raise ValueError(f"{task}: base and residual were evaluated on different seeds")
+    task_runs = {task: {"base": np.asarray([p["base"]["scores"]], float),
+                        "residual": np.asarray([p["residual"]["scores"]], float)} for task, p in payloads.items()}
+    draws = paired_task_draws(task_runs)
+    rows = []
+    for task, payload in payloads.items():
+        base, residual = draws[task]["base"], draws[task]["residual"]
+        rows.append({
+            "task": task,
+            "trials": payload["base"]["trials"],
+            "base": payload["base"]["mean_score"],
+            "base_ci95": percentile_interval(base),
+            "residual": payload["residual"]["mean_score"],
+            "residual_ci95": percentile_interval(residual),
+            "improvement": payload["improvement"],
+            "improvement_ci95": percentile_interval(residual - base),
+            "scale": payload["residual"].get("residual_scale"),
+            "frames": payload["frames"],
+            "wall_min": payload["wall_s"] / 60,
+            "selected_frames": payload["selected_frames"],
+            "selected_validation_score": payload["selected_validation_score"],
+            "base_validation_score": (payload["curve"][0]["base_validation_score"] if payload["curve"] else None),
+            "curve": [{"frames": r["frames"], "validation_score": r["validation_score"]} for r in payload["curve"]],
+        })
+    summary: dict[str, Any] = {"rows": rows}
+    if rows:
+        tasks = list(payloads)
+        base_mean = np.mean([draws[t]["base"] for t in tasks], axis=0)
+        residual_mean = np.mean([draws[t]["residual"] for t in tasks], axis=0)
+        summary["mean"] = {
+            "tasks": tasks,
+            "base": float(np.mean([r["base"] for r in rows])),
+            "residual": float(np.mean([r["residual"] for r in rows])),
+            "improvement_ci95": percentile_interval(residual_mean - base_mean),
+        }
+    return summary
+
+
+def summary_markdown(summary: dict[str, Any]) -> str:
+    """The summary as Markdown: one row per task, then the mean over the tasks."""
+    if not summary["rows"]:
+        return "No residual run has finished yet.\n"
+    lines = ["| task | scale | base | base + residual | difference | frames | wall (min) | selected at (validation) |",
+             "|---|---|---|---|---|---|---|---|"]
+
+    def interval(value: float, ci: list | tuple, signed: bool = False) -> str:
+        form = "{:+.3f}" if signed else "{:.3f}"
+        return f"{form.format(value)} [{form.format(ci[0])}, {form.format(ci[1])}]"
+
+    for row in summary["rows"]:
+        lines.append(
+            f"| {row['task']} | {row['scale']} | {interval(row['base'], row['base_ci95'])} | "
+            f"{interval(row['residual'], row['residual_ci95'])} | "
+            f"{interval(row['improvement'], row['improvement_ci95'], signed=True)} | {row['frames']} | "
+            f"{row['wall_min']:.0f} | {row['selected_frames']} ({row['selected_validation_score']:.3f}, base "
+            f"{row['base_validation_score']}) |")
+    if "mean" in summary:
+        mean = summary["mean"]
+        difference = interval(mean["residual"] - mean["base"], mean["improvement_ci95"], signed=True)
+        lines += ["", f"Mean over {len(mean['tasks'])} tasks: base {mean['base']:.3f}, base + residual "
+                  f"{mean['residual']:.3f}, difference {difference}."]
+    trials = sorted({row["trials"] for row in summary["rows"]})
+    lines += ["", f"Disturbed test trials ({', '.join(map(str, trials))} per task, seeds 100000+), the same seeds for "
+              "base and base + residual; 95 % paired-bootstrap intervals over trials (one training seed each). The "
+              "residual is selected on 20 disturbed validation seeds (200000+) every evaluation; frames 0 = the base."]
+    return "\n".join(lines) + "\n"
+
+
+def plot_summary(summary: dict[str, Any], path: Path) -> Path:
+    """Left: base and base + residual per task with their intervals. Right: each task's validation curve."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from vtwam_policy.model import save_figure
+
+    rows = summary["rows"]
+    figure, (bars, curves) = plt.subplots(1, 2, figsize=(12, 4))
+    for offset, key, label in ((-0.2, "base", "base (VT-WAM, Table I)"), (0.2, "residual", "base + residual")):
+        values = [row[key] for row in rows]
+        errors = [[row[key] - row[f"{key}_ci95"][0] for row in rows],
+                  [row[f"{key}_ci95"][1] - row[key] for row in rows]]
+        bars.bar(np.arange(len(rows)) + offset, values, 0.4, yerr=errors, capsize=3, label=label)
+    bars.set_xticks(range(len(rows)), [row["task"] for row in rows], fontsize=8)
+    bars.set(ylabel="score (disturbed test trials)", ylim=(0, 1.1), title="residual RL on the Table I bases")
+    bars.legend(fontsize=8)
+    for row in rows:
+        frames = [0] + [point["frames"] for point in row["curve"]]
+        scores = [row["base_validation_score"]] + [point["validation_score"] for point in row["curve"]]
+        curves.plot(frames, scores, "o-", label=row["task"])
+    curves.set(xlabel="frames", ylabel="validation score", ylim=(-0.05, 1.05), title="validation (20 seeds)")
+    curves.legend(fontsize=8)
+    return save_figure(figure, path)
+
+
+def write_summary(payloads: dict[str, dict[str, Any]], results_root: Path) -> dict[str, Any]:
+    """Write ``summary.{json,md,png}`` under ``results_root``; returns the summary."""
+    from vtwam_policy.model import _atomic_write
+
+    summary = summarise(payloads)
+    results_root.mkdir(parents=True, exist_ok=True)
+    _atomic_write(results_root / f"{SUMMARY_NAME}.json", lambda p: p.write_text(json.dumps(summary, indent=2)))
+    markdown = "# Residual RL on the Table I bases\n\n" + summary_markdown(summary)
+    _atomic_write(results_root / f"{SUMMARY_NAME}.md", lambda p: p.write_text(markdown))
+    if summary["rows"]:
+        plot_summary(summary, results_root / f"{SUMMARY_NAME}.png")
+    return summary
+
+
+def run_sweep(tasks: list[str], overrides: dict[str, Any], table1_file: Path, runs_root: Path, results_root: Path,
+              train: bool = True) -> dict[str, Any]:
+    """Run (``train``) or only collect each task's residual run, copy its results, write the summary of the
+    finished ones. A task whose run is not finished is left out of the summary (``train=False``)."""
+    payloads = {}
+    for task in tasks:
+        config = sweep_config(task, table1_file, overrides)
+        run_dir = run_task(config, runs_root) if train else runs_root / run_name(config)
+        if (run_dir / EVAL_FILE).is_file():
+            copy_results(run_dir, results_root, task)
+            payloads[task] = json.loads((run_dir / EVAL_FILE).read_text())
+    return write_summary(payloads, results_root)
