@@ -2,15 +2,24 @@
 
 With no arguments: WipeVase, the default bc.py run as base (runs/bc/WipeVase-vtwam; make it with
 ``python finetune/bc.py --task WipeVase``), PPO in torchrl over 2 collector workers, 60 000 frames with the
-standard contact disturbances, evaluation of base and base+residual on the same 20 disturbed validation seeds
-(200000+) every 20 000 frames, keeping the best residual, and at the end base and that residual on the 20
+standard contact disturbances, evaluation of base + residual on the same 20 disturbed validation seeds
+(200000+) every 20 000 frames, keeping the best residual, and at the end base and that residual on 100
 disturbed test seeds (100000+); run folder runs/residual_rl/WipeVase-torchrl (eval.json, learning_curve.png,
-metrics.jsonl, curve.jsonl, tensorboard/, checkpoint/, best/).
+metrics.jsonl, curve.jsonl, tensorboard/, checkpoint/, best/). The residual moves the six arm axes by at most
+``--scale`` (0.1 = 0.5 mm and 5 mrad a step) and leaves the grip to the base (``--gripper-scale 0``).
 
     MUJOCO_GL=egl python finetune/residual_rl.py [--task WipeVase] [--base RUN_OR_CKPT] [--scale 0.1]
-        [--backend torchrl|sb3] [--algo ppo|sac] [--total-frames N] [--frames-per-batch N] [--workers 2]
-        [--eval-every N] [--eval-trials 20] [--out RUN] [--quick]
+        [--gripper-scale 0] [--backend torchrl|sb3] [--algo ppo|sac] [--total-frames N] [--frames-per-batch N]
+        [--workers 2] [--eval-every N] [--eval-trials 20] [--test-trials 100] [--out RUN] [--quick]
     MUJOCO_GL=egl python finetune/residual_rl.py --resume RUN   # continue a killed run from its checkpoint
+
+Sweep mode (vtwam_policy/residual_sweep.py): every task on its Table I VT-WAM base (results/paper/table1.json)
+with its own scale (``TASK_SCALES``) and 120 000 frames, run folders runs/residual_rl/<task>-torchrl; finished
+runs are read, started ones resumed, so the same command continues a killed sweep. It copies each run's result
+files to results/residual_rl/<task>/ and writes results/residual_rl/summary.{json,md,png}:
+
+    MUJOCO_GL=egl python finetune/residual_rl.py --tasks all [--workers 1] [--total-frames N]
+    MUJOCO_GL=egl python finetune/residual_rl.py --tasks all --summarise   # only the summary of finished runs
 
 ``--quick``: the quick bc run as base (runs/bc/<task>-vtwam-quick, from ``python finetune/bc.py --quick``),
 1 200 frames of 120-step episodes, 2 evaluation trials: an end-to-end smoke run of about 3 minutes.

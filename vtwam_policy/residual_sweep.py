@@ -34,8 +34,9 @@ from vtwam_policy.residual import (
 
 #: residual scale of the arm axes per task (action units; 1 = the command's full step). The surface tasks fail
 #: by pressing too hard (results/paper/README.md), and a force correction must outweigh the base's push there:
-#: on PeelCucumber the expert's force rule as a residual at 0.1 still leaves a jam in 1 of 4 validation trials
-#: and at 0.25 in none (``scripts/residual_capacity.py``). The other tasks keep the 0.1 of the first runs.
+#: the expert's force rule as a residual (``scripts/residual_capacity.py``, 20 disturbed validation seeds) lifts
+#: the PeelCucumber base from 0.350 to 0.700 at scale 0.1, 0.775 at 0.25 and 0.750 at 0.5
+#: (results/residual_rl/capacity/). The tasks that fail elsewhere keep the 0.1 of the first runs.
 TASK_SCALES: dict[str, float] = {
     "WipeBoard": 0.25,
     "WipeVase": 0.1,
