@@ -36,7 +36,9 @@ from vtwam_policy.residual import (
 #: by pressing too hard (results/paper/README.md), and a force correction must outweigh the base's push there:
 #: the expert's force rule as a residual (``scripts/residual_capacity.py``, 20 disturbed validation seeds) lifts
 #: the PeelCucumber base from 0.350 to 0.700 at scale 0.1, 0.775 at 0.25 and 0.750 at 0.5
-#: (results/residual_rl/capacity/). The tasks that fail elsewhere keep the 0.1 of the first runs.
+#: (results/residual_rl/capacity/). On WipeBoard the same rule moves the base only from 0.150 to 0.200 / 0.200 /
+#: 0.250: its trials also miss a third of the board, which force alone does not fix. The tasks that fail
+#: elsewhere (the insertions' approach, WipeVase's high base) keep the 0.1 of the first runs.
 TASK_SCALES: dict[str, float] = {
     "WipeBoard": 0.25,
     "WipeVase": 0.1,
