@@ -106,3 +106,33 @@ def test_sweep_collects_finished_runs_copies_results_and_refuses_changed_setting
     assert run_task(config, runs) == runs / "PeelCucumber-torchrl"  # finished: read, not trained again
     with pytest.raises(ValueError, match="other settings"):
         run_task(sweep_config("PeelCucumber", table1, {"scale": 0.5}), runs)
+
+
+def test_a_locked_run_is_refused_and_the_sweep_comes_back_to_it(tmp_path, monkeypatch):
+    from vtwam_policy import residual_sweep
+    from vtwam_policy.data import LockedError, process_lock
+    from vtwam_policy.residual import train_residual
+
+    config = ResidualConfig(task="PeelCucumber", base=str(tmp_path / "base"))
+    with process_lock(tmp_path / "run.lock", "another sweep's run"):
+        with pytest.raises(LockedError, match="residual run .* is being worked on"):
+            train_residual(config, tmp_path / "run")
+    assert not (tmp_path / "run").exists()  # nothing was written into the held folder
+
+    table1 = _table1(tmp_path, ["WipeBoard", "PeelCucumber"])
+    runs, results = tmp_path / "residual_runs", tmp_path / "results"
+    for task in ("WipeBoard", "PeelCucumber"):
+        _finished_run(runs, sweep_config(task, table1, {}), _payload([0.0] * 4, [0.5] * 4))
+    calls = []
+
+    def held_once(config, runs_root):
+        calls.append(config.task)
+        if config.task == "WipeBoard" and calls.count("WipeBoard") == 1:
+            raise LockedError("held by another sweep")
+        return runs_root / residual_sweep.run_name(config)
+
+    monkeypatch.setattr(residual_sweep, "run_task", held_once)
+    monkeypatch.setattr(residual_sweep, "LOCK_POLL_S", 0.0)
+    summary = run_sweep(["WipeBoard", "PeelCucumber"], {}, table1, runs, results)
+    assert calls == ["WipeBoard", "PeelCucumber", "WipeBoard"]
+    assert [row["task"] for row in summary["rows"]] == ["WipeBoard", "PeelCucumber"]  # the sweep's order

@@ -788,9 +788,16 @@ def train_sb3(config: ResidualConfig, run_dir: Path, resume: bool = False) -> di
 
 
 def train_residual(config: ResidualConfig, run_dir: str | os.PathLike, resume: bool = False) -> dict[str, Any]:
-    """Run (or, with ``resume``, continue) residual fine-tuning into ``run_dir``; returns the eval.json payload."""
+    """Run (or, with ``resume``, continue) residual fine-tuning into ``run_dir``; returns the eval.json payload.
+
+    The run holds the lock file ``<run_dir>.lock`` beside its folder while it trains: a second process asking
+    for the same run folder meanwhile gets :class:`~vtwam_policy.data.LockedError` instead of writing into it."""
+    from vtwam_policy.data import process_lock
+
     config.validate()
     run_dir = Path(run_dir)
-    prepare_run(config, run_dir, resume)
-    trainer = train_torchrl if config.backend == "torchrl" else train_sb3
-    return trainer(config, run_dir, resume)
+    run_dir.parent.mkdir(parents=True, exist_ok=True)
+    with process_lock(run_dir.parent / f"{run_dir.name}.lock", f"the residual run {run_dir}"):
+        prepare_run(config, run_dir, resume)
+        trainer = train_torchrl if config.backend == "torchrl" else train_sb3
+        return trainer(config, run_dir, resume)

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import shutil
+import time
 from pathlib import Path
 from typing import Any
 
@@ -50,6 +51,7 @@ TASK_SCALES: dict[str, float] = {
 #: files of a run folder that are results (copied to results/residual_rl/<task>/); weights stay in runs/
 RESULT_FILES = (CONFIG_FILE, METRICS_FILE, CURVE_FILE, BASE_EVAL_FILE, BASE_VALIDATION_FILE, EVAL_FILE, PLOT_FILE)
 SUMMARY_NAME = "summary"
+LOCK_POLL_S = 60.0  # how often a sweep looks again at the runs another sweep holds
 #: the sweep's settings beside ResidualConfig's defaults: within the issue's 200 k frames and 1 h per task
 SWEEP_DEFAULTS: dict[str, Any] = {"total_frames": 120_000}
 
@@ -229,12 +231,27 @@ def write_summary(payloads: dict[str, dict[str, Any]], results_root: Path) -> di
 def run_sweep(tasks: list[str], overrides: dict[str, Any], table1_file: Path, runs_root: Path, results_root: Path,
               train: bool = True) -> dict[str, Any]:
     """Run (``train``) or only collect each task's residual run, copy its results, write the summary of the
-    finished ones. A task whose run is not finished is left out of the summary (``train=False``)."""
-    payloads = {}
-    for task in tasks:
-        config = sweep_config(task, table1_file, overrides)
-        run_dir = run_task(config, runs_root) if train else runs_root / run_name(config)
-        if (run_dir / EVAL_FILE).is_file():
-            copy_results(run_dir, results_root, task)
-            payloads[task] = json.loads((run_dir / EVAL_FILE).read_text())
-    return write_summary(payloads, results_root)
+    finished ones after each task (so a killed sweep leaves the summary of what it finished). A task whose run is
+    not finished is left out of the summary (``train=False``)."""
+    from vtwam_policy.data import LockedError
+
+    payloads: dict[str, dict[str, Any]] = {}
+    waiting = list(tasks)
+    while waiting:
+        passed_over = []
+        for task in waiting:
+            config = sweep_config(task, table1_file, overrides)
+            try:
+                run_dir = run_task(config, runs_root) if train else runs_root / run_name(config)
+            except LockedError as error:  # another sweep trains it: come back once the others are done
+                print(f"[{task}] {error}; later", flush=True)
+                passed_over.append(task)
+                continue
+            if (run_dir / EVAL_FILE).is_file():
+                copy_results(run_dir, results_root, task)
+                payloads[task] = json.loads((run_dir / EVAL_FILE).read_text())
+                write_summary({t: payloads[t] for t in tasks if t in payloads}, results_root)
+        if passed_over:
+            time.sleep(LOCK_POLL_S)
+        waiting = passed_over
+    return write_summary({t: payloads[t] for t in tasks if t in payloads}, results_root)
