@@ -136,3 +136,34 @@ def test_a_locked_run_is_refused_and_the_sweep_comes_back_to_it(tmp_path, monkey
     summary = run_sweep(["WipeBoard", "PeelCucumber"], {}, table1, runs, results)
     assert calls == ["WipeBoard", "PeelCucumber", "WipeBoard"]
     assert [row["task"] for row in summary["rows"]] == ["WipeBoard", "PeelCucumber"]  # the sweep's order
+
+
+def test_capacity_force_rule_presses_less_above_target_more_below_and_nothing_in_free_space():
+    import importlib.util
+
+    import gymnasium as gym
+
+    script = Path(__file__).resolve().parents[1] / "scripts" / "residual_capacity.py"
+    spec = importlib.util.spec_from_file_location("residual_capacity", script)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    env = gym.make("VTWAM/PeelCucumber-v0", camera=False, max_episode_steps=5)
+    observation, _ = env.reset(seed=3)
+    assert module.expert_target(env) == 4.0
+    rule = module.force_rule(env, target=4.0, gain=0.15)
+    free = {"tactile": np.zeros_like(observation["tactile"])}
+    assert np.all(rule(free) == 0)  # step 0: tares at zero load
+    env.step(np.zeros(7, np.float32))
+    stiffness = env.unwrapped.sensor_config.taxel_shear_stiffness
+    taxels = observation["tactile"][0].size
+
+    def pressing(newtons: float) -> dict:
+        tactile = np.zeros_like(observation["tactile"])
+        tactile[0] = -newtons / (stiffness * taxels)  # the left pad's shear along the fingers carries the load
+        return {"tactile": tactile}
+
+    assert rule(pressing(14.0))[2] == pytest.approx(1.0)  # 10 N too hard: full upward correction
+    assert rule(pressing(2.0))[2] == pytest.approx(-0.3)  # 2 N too light: press down
+    assert np.all(rule(pressing(0.2)) == 0)  # below the contact threshold: free space
+    assert np.count_nonzero(rule(pressing(2.0))) == 1  # only the height
+    env.close()
