@@ -322,9 +322,19 @@ def cell_entries(cells: list[dict], paper: dict[str, dict[str, float]]) -> tuple
     return entries, runs, draws
 
 
+def ordered_pairs(entries: dict) -> list[tuple[str, str]]:
+    """The (better, worse) variant pairs whose difference the table reports: VT-WAM against every other variant
+    that has cells, then the paper's second ordering, Fast-WAM against DP + Tactile."""
+    pairs = [("vtwam", variant) for variant in entries if variant != "vtwam" and "vtwam" in entries]
+    if "fastwam" in entries and "dp_tactile" in entries:
+        pairs.append(("fastwam", "dp_tactile"))
+    return pairs
+
+
 def summarise_table1(cells: list[dict], results: Path) -> dict:
     """Means and paired-bootstrap intervals per (task, variant), per variant over tasks, and VT-WAM's
-    differences from each baseline; then write table1.json, table1.md and table1.png."""
+    differences from each baseline and Fast-WAM's from DP + Tactile (:func:`ordered_pairs`); then write
+    table1.json, table1.md and table1.png."""
     entries, runs, draws = cell_entries(cells, PAPER_TABLE1)
     averages = {}
     for variant, tasks in entries.items():
@@ -339,21 +349,16 @@ def summarise_table1(cells: list[dict], results: Path) -> dict:
                     "tasks": members,
                 }
     differences = {}
-    if "vtwam" in entries:
-        for baseline in entries:
-            if baseline == "vtwam":
-                continue
-            shared = [t for t in entries["vtwam"] if t in entries[baseline]]
-            if shared:
-                delta = np.mean([draws[t]["vtwam"] - draws[t][baseline] for t in shared], axis=0)
-                differences[f"vtwam-{baseline}"] = {
-                    "tasks": shared,
-                    "mean": float(
-                        np.mean([entries["vtwam"][t]["mean"] - entries[baseline][t]["mean"] for t in shared])
-                    ),
-                    "ci95": percentile_interval(delta),
-                    "share_of_draws_above_zero": float(np.mean(delta > 0)),
-                }
+    for better, worse in ordered_pairs(entries):
+        shared = [t for t in entries[better] if t in entries[worse]]
+        if shared:
+            delta = np.mean([draws[t][better] - draws[t][worse] for t in shared], axis=0)
+            differences[f"{better}-{worse}"] = {
+                "tasks": shared,
+                "mean": float(np.mean([entries[better][t]["mean"] - entries[worse][t]["mean"] for t in shared])),
+                "ci95": percentile_interval(delta),
+                "share_of_draws_above_zero": float(np.mean(delta > 0)),
+            }
     summary = {"entries": entries, "averages": averages, "differences": differences, "cells": cells}
     results.mkdir(parents=True, exist_ok=True)
     _atomic_write(results / "table1.json", lambda temporary: temporary.write_text(json.dumps(summary, indent=2)))
@@ -417,7 +422,8 @@ def table1_markdown(summary: dict) -> str:
         ]
         lines.append("| " + " | ".join([METHOD_NAMES[variant]] + cell[:3] + [""] + cell[3:] + ["", ""]) + " |")
     if summary["differences"]:
-        lines += ["", "VT-WAM minus each baseline, mean over the tasks both have (paired bootstrap):", ""]
+        lines += ["", "The paper's order as differences (first minus second), mean over the tasks both have (paired "
+                  "bootstrap):", ""]
         for name, diff in summary["differences"].items():
             low, high = diff["ci95"]
             lines.append(

@@ -125,11 +125,15 @@ def test_summary_lays_out_the_papers_table(reproduce, tmp_path):
     tasks = reproduce.SURFACE_TASKS + reproduce.INSERTION_TASKS
     cells = [_fake_cell(t, "vtwam", 0, list(rng.choice([0.5, 1.0], 100))) for t in tasks]
     cells += [_fake_cell(t, "fastwam", 0, list(rng.choice([0.0, 0.5], 100))) for t in tasks[:3]]
+    cells += [_fake_cell(t, "dp_tactile", 0, [0.0] * 100) for t in tasks[1:3]]
     summary = reproduce.summarise_table1(cells, tmp_path)
     assert set(summary["averages"]["vtwam"]) == {"surface", "insertion", "all"}
     assert set(summary["averages"]["fastwam"]) == {"surface"}  # no six-task mean from three tasks
     difference = summary["differences"]["vtwam-fastwam"]
     assert difference["tasks"] == list(tasks[:3]) and difference["ci95"][0] > 0.3
+    baselines = summary["differences"]["fastwam-dp_tactile"]  # the paper's second ordering, on shared tasks
+    assert baselines["tasks"] == list(tasks[1:3]) and 0.15 < baselines["ci95"][0] < baselines["mean"] < 0.35
+    assert set(summary["differences"]) == {"vtwam-fastwam", "vtwam-dp_tactile", "fastwam-dp_tactile"}
     markdown = (tmp_path / "table1.md").read_text()
     vtwam_row = next(line for line in markdown.splitlines() if line.startswith("| VT-WAM |"))
     assert vtwam_row.count("[") == 6 + 3  # six tasks, two group means, the overall mean
