@@ -88,7 +88,8 @@ def main(argv: list[str] | None = None) -> dict:
         rule = None if scale is None else force_rule(env, target, args.gain)
         label = "base" if scale is None else f"scale {scale}"
         result = evaluate_residual(env, rule, args.trials, label, base_dir, seed_base=VALIDATION_SEED_BASE)
-        results["scales"][label] = {"mean_score": result["mean_score"], "scores": result["scores"]}
+        results["scales"][label] = {"mean_score": result["mean_score"], "scores": result["scores"],
+                                    "coverage": [trial.get("coverage") for trial in result["per_trial"]]}
         print(f"{args.task} {label}: {result['mean_score']:.3f} {result['scores']}", flush=True)
         env.close()
     if args.out:
