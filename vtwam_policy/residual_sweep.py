@@ -34,14 +34,14 @@ from vtwam_policy.residual import (
 )
 
 #: residual scale of the arm axes per task (action units; 1 = the command's full step). The surface tasks fail
-#: by pressing too hard (results/paper/README.md), and a force correction must outweigh the base's push there:
-#: the expert's force rule as a residual (``scripts/residual_capacity.py``, 20 disturbed validation seeds) lifts
-#: the PeelCucumber base from 0.350 to 0.700 at scale 0.1, 0.775 at 0.25 and 0.750 at 0.5
-#: (results/residual_rl/capacity/). On WipeBoard the same rule moves the base only from 0.150 to 0.200 / 0.200 /
-#: 0.250: no trial under the rule wipes the whole board (scores 0 or 0.5), which force alone does not fix. On SwipeCard the rule does
-#: nothing useful (0.100 -> 0.050 at every scale: the card is not on the slot's floor to be regulated); its 0.25
-#: is a choice, not a measurement, so that a learnt press can outweigh the base. The tasks that fail elsewhere
-#: (the insertions' approach, WipeVase's high base) keep the 0.1 of the first runs.
+#: by pressing too hard (results/paper/README.md), and a force correction must outweigh the base's push there.
+#: The expert's force rule as a residual (``scripts/residual_capacity.py``, 20 disturbed validation seeds,
+#: results/residual_rl/capacity/) lifts the PeelCucumber base from 0.350 to 0.700 at scale 0.1, 0.775 at 0.25
+#: and 0.750 at 0.5. On WipeBoard it moves the base only from 0.150 to 0.200 / 0.200 / 0.250: no trial under the
+#: rule wipes the whole board (scores 0 or 0.5), which force alone does not fix. On SwipeCard it does not help
+#: (0.100 -> 0.050 at every scale), so its 0.25 is a choice, not a measurement: room for a learnt press to
+#: outweigh the base. The tasks that fail elsewhere (the insertions' approach) or start high (WipeVase) keep
+#: the 0.1 of the first runs.
 TASK_SCALES: dict[str, float] = {
     "WipeBoard": 0.25,
     "WipeVase": 0.1,
