@@ -64,6 +64,7 @@ from vtwam_policy.evaluation import EVAL_SEED_BASE, evaluate_policy, write_eval 
 from vtwam_policy.model import VTWAM, _atomic_write, save_figure  # noqa: E402
 from vtwam_policy.stats import (  # noqa: E402
     bootstrap_mean_interval,
+    interval_bar_heights,
     paired_task_draws,
     percentile_interval,
     wilson_interval,
@@ -457,16 +458,6 @@ def _pyplot():
     return plt
 
 
-def _bar_heights(found: list[dict | None]) -> tuple[list[float], list[list[float]]]:
-    """Bar heights (%) and their asymmetric error bars (the 95 % interval) of table entries; NaN where absent."""
-    means = [100 * e["mean"] if e else np.nan for e in found]
-    errors = [
-        [100 * (e["mean"] - e["ci95"][0]) if e else 0 for e in found],
-        [100 * (e["ci95"][1] - e["mean"]) if e else 0 for e in found],
-    ]
-    return means, errors
-
-
 def plot_table1(summary: dict, path: Path) -> Path:
     plt = _pyplot()
     tasks = list(SURFACE_TASKS + INSERTION_TASKS)
@@ -476,7 +467,7 @@ def plot_table1(summary: dict, path: Path) -> Path:
     for offset, variant in enumerate(TABLE1_VARIANTS):
         entries = summary["entries"].get(variant, {})
         positions = [i + (offset - 1) * width for i in range(len(tasks))]
-        means, errors = _bar_heights([entries.get(t) for t in tasks])
+        means, errors = interval_bar_heights([entries.get(t) for t in tasks], scale=100)
         axis.bar(
             positions,
             means,
@@ -569,7 +560,7 @@ def plot_table2(summary: dict, path: Path) -> Path:
     figure, axes = plt.subplots(1, len(TABLE2_TASKS), figsize=(10, 3.6), sharey=True)
     for axis, task in zip(axes, TABLE2_TASKS, strict=True):
         labels = [VARIANTS[v].label for v in TABLE2_VARIANTS]
-        means, errors = _bar_heights([summary["entries"].get(v, {}).get(task) for v in TABLE2_VARIANTS])
+        means, errors = interval_bar_heights([summary["entries"].get(v, {}).get(task) for v in TABLE2_VARIANTS], 100)
         axis.bar(labels, means, yerr=errors, capsize=3, color="#2f6fdf", label="sim (100 test trials)")
         axis.scatter(
             labels, [PAPER_TABLE2[v][task] for v in TABLE2_VARIANTS], marker="_", s=300, color="black", zorder=3

@@ -365,9 +365,9 @@ def prepare_run(config, run_dir: Path, resume: bool) -> None:
     path = run_dir / CONFIG_FILE
     if resume:
         saved = read_run_config(run_dir, type(config))
-        free = ("progress", "eval_every", "eval_trials", "test_trials", "workers")  # not part of what is learnt
-        changed = {k: (v, config.to_dict()[k]) for k, v in saved.to_dict().items()
-                   if k not in free and config.to_dict()[k] != v}
+        # Settings that do not change what is learnt may differ on resume.
+        changed = changed_settings(saved, config, free=("progress", "eval_every", "eval_trials", "test_trials",
+                                                        "workers"))
         if changed:
             raise ValueError(f"--resume of {run_dir} with changed settings (saved, given): {changed}")
         return
@@ -375,6 +375,13 @@ def prepare_run(config, run_dir: Path, resume: bool) -> None:
         raise ValueError(f"{run_dir} already holds a run; continue it with --resume or choose another --out")
     run_dir.mkdir(parents=True, exist_ok=True)
     _atomic_write(path, lambda p: p.write_text(json.dumps(config.to_dict(), indent=2)))
+
+
+def changed_settings(saved, given, free: tuple[str, ...]) -> dict[str, tuple[Any, Any]]:
+    """``{field: (saved value, given value)}`` for every field of two configs (``to_dict()``) that differs,
+    the fields in ``free`` left out."""
+    given_values = given.to_dict()
+    return {k: (v, given_values[k]) for k, v in saved.to_dict().items() if k not in free and given_values[k] != v}
 
 
 def read_run_config(run_dir: str | os.PathLike, config_class=None):

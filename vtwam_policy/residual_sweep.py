@@ -29,6 +29,7 @@ from vtwam_policy.residual import (
     METRICS_FILE,
     PLOT_FILE,
     ResidualConfig,
+    changed_settings,
     read_run_config,
     train_residual,
 )
@@ -91,10 +92,8 @@ def run_task(config: ResidualConfig, runs_root: Path) -> Path:
     """Finish ``config``'s run folder under ``runs_root`` (read a finished one, resume a started one); returns it."""
     run_dir = runs_root / run_name(config)
     if (run_dir / EVAL_FILE).is_file():
-        saved = read_run_config(run_dir).to_dict()
-        ignored = ("progress", "workers", "eval_every")
-        given = config.to_dict()
-        changed = {k: (v, given[k]) for k, v in saved.items() if k not in ignored and given[k] != v}
+        # A finished run's test evaluation is part of its result, so only how it ran may differ.
+        changed = changed_settings(read_run_config(run_dir), config, free=("progress", "workers", "eval_every"))
         if changed:
             raise ValueError(f"{run_dir} finished with other settings (saved, given): {changed}; choose another "
                              "--runs folder or move it away")
@@ -196,14 +195,13 @@ def plot_summary(summary: dict[str, Any], path: Path) -> Path:
     import matplotlib.pyplot as plt
 
     from vtwam_policy.model import save_figure
+    from vtwam_policy.stats import interval_bar_heights
 
     rows = summary["rows"]
     figure, (bars, curves) = plt.subplots(1, 2, figsize=(12, 4))
     for offset, key, label in ((-0.2, "base", "base (VT-WAM, Table I)"), (0.2, "residual", "base + residual")):
-        values = [row[key] for row in rows]
-        errors = [[row[key] - row[f"{key}_ci95"][0] for row in rows],
-                  [row[f"{key}_ci95"][1] - row[key] for row in rows]]
-        bars.bar(np.arange(len(rows)) + offset, values, 0.4, yerr=errors, capsize=3, label=label)
+        heights, errors = interval_bar_heights([{"mean": row[key], "ci95": row[f"{key}_ci95"]} for row in rows])
+        bars.bar(np.arange(len(rows)) + offset, heights, 0.4, yerr=errors, capsize=3, label=label)
     bars.set_xticks(range(len(rows)), [row["task"] for row in rows], fontsize=8)
     bars.set(ylabel="score (disturbed test trials)", ylim=(0, 1.1), title="residual RL on the Table I bases")
     bars.legend(fontsize=8)
@@ -238,6 +236,10 @@ def run_sweep(tasks: list[str], overrides: dict[str, Any], table1_file: Path, ru
     from vtwam_policy.data import LockedError
 
     payloads: dict[str, dict[str, Any]] = {}
+
+    def finished_in_order() -> dict[str, dict[str, Any]]:
+        return {task: payloads[task] for task in tasks if task in payloads}
+
     waiting = list(tasks)
     while waiting:
         passed_over = []
@@ -252,8 +254,8 @@ def run_sweep(tasks: list[str], overrides: dict[str, Any], table1_file: Path, ru
             if (run_dir / EVAL_FILE).is_file():
                 copy_results(run_dir, results_root, task)
                 payloads[task] = json.loads((run_dir / EVAL_FILE).read_text())
-                write_summary({t: payloads[t] for t in tasks if t in payloads}, results_root)
+                write_summary(finished_in_order(), results_root)
         if passed_over:
             time.sleep(LOCK_POLL_S)
         waiting = passed_over
-    return write_summary({t: payloads[t] for t in tasks if t in payloads}, results_root)
+    return write_summary(finished_in_order(), results_root)

@@ -466,19 +466,14 @@ def plot_summary(summary: dict[str, Any], path: Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from vtwam_policy.stats import interval_bar_heights
+
     rows = summary["rows"]
     width = 0.8 / len(SUMMARY_COLUMNS)
     figure, axis = plt.subplots(figsize=(11, 4))
     for column, (key, title) in enumerate(SUMMARY_COLUMNS):
-        positions, heights, errors = [], [], [[], []]
-        for index, row in enumerate(rows):
-            cell = row["cells"].get(key)
-            if cell is None:
-                continue
-            positions.append(index + (column - (len(SUMMARY_COLUMNS) - 1) / 2) * width)
-            heights.append(cell["mean"])
-            errors[0].append(cell["mean"] - cell["ci95"][0])
-            errors[1].append(cell["ci95"][1] - cell["mean"])
+        positions = np.arange(len(rows)) + (column - (len(SUMMARY_COLUMNS) - 1) / 2) * width
+        heights, errors = interval_bar_heights([row["cells"].get(key) for row in rows])
         axis.bar(positions, heights, width, yerr=errors, capsize=2, label=title)
     axis.set_xticks(range(len(rows)), [row["task"] for row in rows])
     axis.set(ylabel="score", ylim=(0, 1.22), yticks=np.linspace(0, 1, 6),

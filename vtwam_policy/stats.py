@@ -104,3 +104,17 @@ def paired_task_draws(
                 shared[trials] = rng.integers(trials, size=(resamples, trials))
             draws[task][variant] = bootstrap_draws(runs, shared[trials])
     return draws
+
+
+def interval_bar_heights(
+    entries: Sequence[Mapping | None], scale: float = 1.0
+) -> tuple[list[float], list[list[float]]]:
+    """Bar heights and asymmetric error bars (the 95 % interval) of entries with ``mean`` and ``ci95``, times
+    ``scale`` (100 for %): ``(heights, [below, above])`` for matplotlib's ``bar(..., yerr=)``. A missing entry
+    (None) gets a NaN height, which draws no bar."""
+    heights = [scale * entry["mean"] if entry else float("nan") for entry in entries]
+    errors = [
+        [scale * (entry["mean"] - entry["ci95"][0]) if entry else 0.0 for entry in entries],
+        [scale * (entry["ci95"][1] - entry["mean"]) if entry else 0.0 for entry in entries],
+    ]
+    return heights, errors
