@@ -1,13 +1,14 @@
 """Training throughput of the imitation job: windows/s and where a step's time goes, on a real dataset.
 
 Runs the training step of ``vtwam_policy.train`` (batch from the dataset, the model's joint loss, backward,
-gradient clipping, AdamW) in two ways, alternated in rounds in one process so that the shared machine's load
-falls on both alike:
+gradient clipping, fused AdamW) in three ways, alternated in rounds in one process so that the shared machine's
+load falls on all alike:
 
-- ``frames``: the window's frames are gathered and encoded by the frozen VAEs inside every step (the job
+- ``frames``: fp32, the window's frames gathered and encoded by the frozen VAEs inside every step (the job
   before the latent table);
-- ``latents``: the frames are encoded once (``vtwam_policy.latents.encode_dataset_frames``) and every step
-  gathers tokens (what ``train()`` does).
+- ``latents_fp32``: the frames encoded once (``vtwam_policy.latents.encode_dataset_frames``), every step
+  gathers tokens (what ``train()`` does), no autocast (``TrainConfig.precision="fp32"``);
+- ``latents_bf16``: the same under bf16 autocast (``precision="bf16"``, the default).
 
 Each step is cut into sample / encode / forward / backward / optimiser (clip + AdamW) with wall clocks.
 The report also gives the projected minutes of the default job's 3000 steps at the measured rate.
@@ -40,7 +41,7 @@ from vtwam_policy import VTWAM, VTWAMConfig  # noqa: E402
 from vtwam_policy.config import config_override_argument  # noqa: E402
 from vtwam_policy.data import DemoDataset, ensure_demonstrations  # noqa: E402
 from vtwam_policy.latents import FrameLatents, encode_dataset_frames  # noqa: E402
-from vtwam_policy.train import TrainConfig, make_optimizer  # noqa: E402
+from vtwam_policy.train import TrainConfig, make_optimizer, training_autocast  # noqa: E402
 
 PHASES = ("sample", "encode", "forward", "backward", "optimizer")
 DEFAULT_STEPS = TrainConfig.steps
@@ -54,8 +55,9 @@ def timed_steps(
     steps: int,
     batch_size: int,
     generator: torch.Generator,
+    precision: str = "fp32",
 ) -> dict[str, list[float]]:
-    """``steps`` training steps; per phase the wall seconds of each step."""
+    """``steps`` training steps in ``precision``; per phase the wall seconds of each step."""
     trainable = [p for p in model.parameters() if p.requires_grad]
     times: dict[str, list[float]] = {phase: [] for phase in PHASES}
     for _ in range(steps):
@@ -67,7 +69,8 @@ def timed_steps(
             if model.tactile_vae is not None:
                 batch["tactile_tokens"] = model.encode_tactile(batch["tactile"])
         encoded = time.perf_counter()
-        losses = model.loss(batch, generator=generator)
+        with training_autocast(torch.device("cpu"), precision):
+            losses = model.loss(batch, generator=generator)
         forwarded = time.perf_counter()
         optimizer.zero_grad(set_to_none=True)
         losses["loss"].backward()
@@ -134,18 +137,20 @@ def main(argv: list[str] | None = None) -> dict:
     model.train()
     optimizer = make_optimizer(model, 1e-4, 1e-2)
     generator = torch.Generator().manual_seed(0)
-    timed_steps(model, dataset, optimizer, latents, 5, args.batch_size, generator)  # warm-up
-    ways: dict[str, dict[str, list[float]]] = {"frames": {p: [] for p in PHASES}, "latents": {p: [] for p in PHASES}}
+    for precision in ("fp32", "bf16"):  # warm-up
+        timed_steps(model, dataset, optimizer, latents, 5, args.batch_size, generator, precision)
+    settings = {"frames": (None, "fp32"), "latents_fp32": (latents, "fp32"), "latents_bf16": (latents, "bf16")}
+    ways: dict[str, dict[str, list[float]]] = {way: {p: [] for p in PHASES} for way in settings}
     for _ in range(args.rounds):
-        for way, table in (("frames", None), ("latents", latents)):
-            times = timed_steps(model, dataset, optimizer, table, args.steps, args.batch_size, generator)
+        for way, (table, precision) in settings.items():
+            times = timed_steps(model, dataset, optimizer, table, args.steps, args.batch_size, generator, precision)
             for phase in PHASES:
                 ways[way][phase] += times[phase]
     report["threads"] = args.threads
     report["ways"] = {way: summarise(times, args.batch_size) for way, times in ways.items()}
-    report["speedup_latents_vs_frames"] = round(
-        report["ways"]["frames"]["step_ms"] / report["ways"]["latents"]["step_ms"], 3
-    )
+    step_ms = {way: summary["step_ms"] for way, summary in report["ways"].items()}
+    report["speedup_latents_vs_frames"] = round(step_ms["frames"] / step_ms["latents_fp32"], 3)
+    report["speedup_bf16_vs_fp32"] = round(step_ms["latents_fp32"] / step_ms["latents_bf16"], 3)
     emit_report(report, args.out)
     return report
 

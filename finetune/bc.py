@@ -31,7 +31,14 @@ import torch.distributed as dist  # noqa: E402
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from vtwam_policy.config import PRESETS, VARIANTS, config_override_argument  # noqa: E402
-from vtwam_policy.train import TrainConfig, read_metrics, read_run_config, setup_distributed, train  # noqa: E402
+from vtwam_policy.train import (  # noqa: E402
+    PRECISIONS,
+    TrainConfig,
+    read_metrics,
+    read_run_config,
+    setup_distributed,
+    train,
+)
 
 DEFAULTS = {"eval_trials": 20}
 QUICK = {
@@ -51,6 +58,7 @@ TRAIN_FLAGS = (
     "steps",
     "batch_size",
     "device",
+    "precision",
     "seed",
     "start_steps",
     "start_share",
@@ -98,6 +106,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         "--batch-size", type=int, default=None, help=f"per-rank batch (default {TrainConfig.batch_size})"
     )
     parser.add_argument("--device", default=None, help="cpu or cuda (default cpu)")
+    parser.add_argument(
+        "--precision",
+        default=None,
+        choices=list(PRECISIONS),
+        help=f"training precision (default {TrainConfig.precision}: bf16 autocast; fp32 on a CPU without native bf16)",
+    )
     parser.add_argument("--seed", type=int, default=None, help="training seed (default 0)")
     parser.add_argument(
         "--tokenizer-steps",

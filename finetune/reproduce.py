@@ -73,6 +73,7 @@ from vtwam_policy.tactile_eval import predicts_touch, tactile_prediction_quality
 from vtwam_policy.train import (  # noqa: E402
     CHECKPOINTS_DIR,
     LATEST_FILE,
+    PRECISIONS,
     RESUMABLE_CHANGES,
     TOKENIZER_METRICS_FILE,
     TrainConfig,
@@ -192,6 +193,7 @@ def cell_train_config(cell: Cell, args: argparse.Namespace) -> TrainConfig:
         model_overrides=dict(args.model or []),
         tactile_vae_steps=args.tokenizer_steps,
         visual_vae_steps=args.tokenizer_steps,
+        precision=args.precision,
         progress=not args.no_progress,
     )
     config.validate()
@@ -200,7 +202,7 @@ def cell_train_config(cell: Cell, args: argparse.Namespace) -> TrainConfig:
 
 #: training fields added after cells were run, with the value every earlier cell trained with: left out of a cell's
 #: settings at that value, so the finished cells (and their run folders' hashes) stay what they were
-FIELDS_ADDED_LATER = {"start_steps": 16, "start_share": 0.0}
+FIELDS_ADDED_LATER = {"start_steps": 16, "start_share": 0.0, "precision": "fp32"}
 
 
 def cell_settings(config: TrainConfig, trials: int) -> dict:
@@ -611,6 +613,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     )
     parser.add_argument(
         "--tokenizer-steps", type=int, default=TrainConfig.tactile_vae_steps, help="steps of each tokenizer VAE"
+    )
+    parser.add_argument(
+        "--precision",
+        default="fp32",
+        choices=list(PRECISIONS),
+        help="training precision of every cell (default fp32, what the committed tables were trained with; "
+        "bc.py's default is bf16)",
     )
     parser.add_argument("--data-root", default="data", help="datasets live in <data-root>/<task>")
     parser.add_argument(

@@ -104,6 +104,18 @@ def _modulate(normed: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) ->
     return normed * (1 + scale) + shift
 
 
+def attention(query: torch.Tensor, key: torch.Tensor, value: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+    """Scaled dot-product attention, (B, H, N_q, Dh) x (B, H, N_k, Dh) -> (B, H, N_q, Dh); ``mask`` True = may attend.
+
+    Under CPU bf16 autocast it runs in fp32: PyTorch's CPU flash-attention backward is ~3x slower in bf16 than
+    in fp32 at these head sizes (measured here, 16 x 4 heads x 238 tokens x 16), so only the linear layers, where
+    bf16 pays, run in bf16. On CUDA autocast is left to do what it does."""
+    if query.device.type == "cpu" and torch.is_autocast_enabled("cpu"):
+        with torch.autocast("cpu", enabled=False):
+            return F.scaled_dot_product_attention(query.float(), key.float(), value.float(), attn_mask=mask)
+    return F.scaled_dot_product_attention(query, key, value, attn_mask=mask)
+
+
 def _heads(x: torch.Tensor, num_heads: int) -> torch.Tensor:
     """(B, N, H * Dh) -> (B, H, N, Dh)."""
     batch, tokens, _ = x.shape
@@ -166,7 +178,7 @@ class ExpertLayer(nn.Module):
         x = x + gate_attention * self.attention_out(attended)
         query = _heads(self.cross_query(self.cross_norm(x)), self.num_heads)
         key, value = context_key_value
-        cross = F.scaled_dot_product_attention(query, key, value, attn_mask=context_mask)
+        cross = attention(query, key, value, context_mask)
         x = x + self.cross_out(_merge_heads(cross))
         return x + gate_ffn * self.ffn(_modulate(self.ffn_norm(x), shift_ffn, scale_ffn))
 
@@ -312,7 +324,7 @@ class MoTBackbone(nn.Module):
                         key[:, :, probe.tactile_columns],
                     )
                 )
-            attended = _merge_heads(F.scaled_dot_product_attention(query, key, value, attn_mask=mask))
+            attended = _merge_heads(attention(query, key, value, mask))
             for name, piece in zip(names, attended.split(sizes, dim=1), strict=True):
                 gate_attention, shift_ffn, scale_ffn, gate_ffn = modulations[name][6 * index + 2 : 6 * index + 6]
                 hidden[name] = layer[name].finish(

@@ -4,7 +4,7 @@ One entry point, :func:`train`: pretrain and freeze the tokenizers on the datase
 encode every stored frame once with them (:mod:`vtwam_policy.latents`), then train the model's
 joint flow-matching loss on the cached tokens with the paper's optimiser (AdamW, lr 1e-4, weight
 decay 1e-2, linear warmup over the first 5 % of the steps then cosine decay to zero, gradient
-clipping at norm 1.0; bf16 autocast on CUDA).
+clipping at norm 1.0; bf16 mixed precision, as the paper trains: ``TrainConfig.precision``).
 
 Run folder (``out``)::
 
@@ -66,6 +66,7 @@ TRAIN_STATE_FILE = "train_state.pt"
 LOSS_KEYS = ("loss", "loss_v", "loss_t", "loss_a", "loss_avtag")
 #: training fields that may change on resume (they do not change what the run computes)
 RESUMABLE_CHANGES = ("device", "checkpoint_every", "keep_checkpoints", "progress")
+PRECISIONS = ("bf16", "fp32")
 
 
 @dataclass
@@ -100,6 +101,11 @@ class TrainConfig:
     checkpoint_every: int = 250
     keep_checkpoints: int = 2
     device: str = "cpu"
+    # "bf16": autocast the linear layers to bfloat16 (the paper's mixed precision; weights and optimiser state stay
+    # fp32, and so does attention on CPU: mot.attention); "fp32": no autocast. On a CPU with native bf16 dot
+    # products (AVX512-BF16 / AMX) bf16 makes a tiny-preset step ~25 % shorter (benchmarks/train_throughput.py);
+    # elsewhere it is slower, use fp32
+    precision: str = "bf16"
     progress: bool = True
 
     def validate(self) -> None:
@@ -136,6 +142,8 @@ class TrainConfig:
         if not self.grad_clip > 0:
             raise ValueError(f"grad_clip must be positive, got {self.grad_clip!r}")
         torch.device(self.device)  # raises RuntimeError naming a malformed device string
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
 
     def model_config(self, instruction: str | None = None) -> VTWAMConfig:
         """The model this run trains: ``preset`` of ``variant`` with ``model_overrides`` (and the task's
@@ -149,6 +157,8 @@ class TrainConfig:
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> TrainConfig:
         reject_unknown_fields(cls, values, "training config fields")
+        if "precision" not in values:  # a run from before the field: bf16 autocast on CUDA only
+            values = values | {"precision": "bf16" if str(values.get("device", "cpu")).startswith("cuda") else "fp32"}
         config = cls(**values)
         config.validate()
         return config
@@ -164,9 +174,15 @@ class TrainConfig:
 
 def make_optimizer(model: nn.Module, lr: float, weight_decay: float) -> torch.optim.AdamW:
     """AdamW over the trainable parameters (the frozen tokenizers are left out)."""
-    # foreach: one fused kernel per op over all tensors (PyTorch uses it by default on CUDA only).
+    # fused: one kernel for the whole update of every tensor (CPU and CUDA), ~4 % of a tiny CPU step shorter than
+    # foreach's one kernel per op (benchmarks/train_throughput.py); PyTorch's default is neither on CPU.
     parameters = [p for p in model.parameters() if p.requires_grad]
-    return torch.optim.AdamW(parameters, lr=lr, weight_decay=weight_decay, foreach=True)
+    return torch.optim.AdamW(parameters, lr=lr, weight_decay=weight_decay, fused=True)
+
+
+def training_autocast(device: torch.device, precision: str) -> torch.autocast:
+    """The autocast context of a training step's forward pass (``precision`` of :data:`PRECISIONS`)."""
+    return torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bf16")
 
 
 def warmup_cosine(step: int, total_steps: int, warmup_fraction: float) -> float:
@@ -544,7 +560,7 @@ def train(
     if checkpoint is None:
         checkpoint = checkpoint_now(0)  # the pretrained tokenizers: a resume never redoes them
     logger = _RunLogger(run_dir, context, start_step, config) if context.is_main else None
-    autocast = torch.autocast("cuda", dtype=torch.bfloat16, enabled=context.device.type == "cuda")
+    autocast = training_autocast(context.device, config.precision)
     started, last_path = time.perf_counter(), checkpoint
     trainable = [p for p in model.parameters() if p.requires_grad]
     module.train()
