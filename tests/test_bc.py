@@ -163,6 +163,27 @@ def test_training_refuses_bad_input(dataset, tmp_path):
         resolve_checkpoint(tmp_path / "missing")
 
 
+def test_precision_is_checked_and_old_runs_read_as_they_ran(dataset):
+    with pytest.raises(ValueError, match="precision must be one of"):
+        tiny_config(dataset.path, precision="fp16").validate()
+    saved = tiny_config(dataset.path).to_dict()
+    del saved["precision"]  # a run folder written before the field: bf16 autocast ran on CUDA only
+    assert TrainConfig.from_dict(saved).precision == "fp32"
+    assert TrainConfig.from_dict(saved | {"device": "cuda"}).precision == "bf16"
+    assert TrainConfig().precision == "bf16"  # the paper's mixed precision
+
+
+def test_native_bf16_is_read_from_the_cpu_flags(tmp_path):
+    from vtwam_policy.train import cpu_has_native_bf16
+
+    cpuinfo = tmp_path / "cpuinfo"
+    cpuinfo.write_text("processor : 0\nflags : fpu sse2 avx2 avx512f avx512bw\n")
+    assert cpu_has_native_bf16(cpuinfo) is False
+    cpuinfo.write_text("processor : 0\nflags : fpu avx512f avx512_bf16\n")
+    assert cpu_has_native_bf16(cpuinfo) is True
+    assert cpu_has_native_bf16(tmp_path / "missing") is None
+
+
 def _bc_cli():
     """finetune/bc.py as a module (it is a script, not part of the package)."""
     spec = importlib.util.spec_from_file_location("bc_cli", REPO / "finetune" / "bc.py")

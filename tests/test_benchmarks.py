@@ -140,7 +140,7 @@ def test_island_cost_compares_both_settings_from_the_same_states():
     assert result["end_states_bitwise_identical"] is True
 
 
-def test_train_throughput_times_both_ways_of_the_step_and_every_phase(tmp_path):
+def test_train_throughput_times_every_way_of_the_step_and_every_phase(tmp_path):
     from vtwam_policy.data import collect_demonstrations
 
     data = tmp_path / "WipeVase"
@@ -151,9 +151,11 @@ def test_train_throughput_times_both_ways_of_the_step_and_every_phase(tmp_path):
     )
     assert report["model_overrides"] == {"visual_patch": 4}
     assert report["latent_table"]["frames"] == int(report["latent_table"]["frames"]) > 10
-    for way in ("frames", "latents"):
-        timings = report["ways"][way]
+    assert set(report["ways"]) == {"frames", "latents_fp32", "latents_bf16"}
+    for timings in report["ways"].values():
         assert timings["steps"] == 2 and set(timings["median_ms"]) == set(benchmark.PHASES)
         assert timings["median_ms"]["forward"] > 0 and timings["windows_per_s"] > 0
-    assert report["ways"]["frames"]["median_ms"]["encode"] > 0 == report["ways"]["latents"]["median_ms"]["encode"]
-    assert report["speedup_latents_vs_frames"] > 0
+    assert report["ways"]["frames"]["median_ms"]["encode"] > 0 == report["ways"]["latents_fp32"]["median_ms"]["encode"]
+    ways = report["ways"]
+    assert report["speedup_latents_vs_frames"] == round(ways["frames"]["step_ms"] / ways["latents_fp32"]["step_ms"], 3)
+    assert report["speedup_bf16_vs_fp32"] == round(ways["latents_fp32"]["step_ms"] / ways["latents_bf16"]["step_ms"], 3)

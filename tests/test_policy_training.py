@@ -6,6 +6,8 @@ import torch
 
 from vtwam_policy import VARIANTS, VTWAM, VTWAMConfig, compute_normalization
 from vtwam_policy.model import make_synthetic_batch
+from vtwam_policy.mot import attention
+from vtwam_policy.train import training_autocast
 
 LOSS_KEYS = {"loss", "loss_v", "loss_t", "loss_a", "loss_avtag"}
 
@@ -54,10 +56,28 @@ def test_normalization_stats():
         model.set_normalization({"proprio": {"mean": torch.zeros(3), "std": torch.ones(3)}})
 
 
-def test_tiny_model_overfits_small_set():
+def test_attention_runs_in_fp32_under_cpu_bf16_autocast():
+    """The linear layers run in bf16 under training's autocast, the attention in fp32 (mot.attention): its
+    output is fp32 and equals the fp32 attention of the same inputs, where bf16 attention would be off by ~1e-2."""
+    generator = torch.Generator().manual_seed(0)
+    query, key, value = (torch.randn(2, 4, 30, 16, generator=generator) for _ in range(3))
+    mask = torch.rand(30, 30, generator=generator) > 0.3
+    mask[:, 0] = True  # every row attends to something
+    reference = attention(query, key, value, mask)
+    with training_autocast(torch.device("cpu"), "bf16"):
+        assert torch.nn.functional.linear(query, torch.eye(16)).dtype == torch.bfloat16  # autocast is on
+        mixed = attention(query, key, value, mask)
+    assert mixed.dtype == torch.float32
+    torch.testing.assert_close(mixed, reference)
+    with training_autocast(torch.device("cpu"), "fp32"):
+        assert torch.nn.functional.linear(query, torch.eye(16)).dtype == torch.float32
+
+
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_tiny_model_overfits_small_set(precision):
     """Fixed noise and flow times (same generator seed each step) turn the objective into
-    regression on a fixed set; the tiny model must cut it by 10x within 300 steps (about 6 s on an idle
-    core — a speed figure, so it is not asserted here: timing belongs to benchmarks/policy_latency.py)."""
+    regression on a fixed set; the tiny model must cut it by 10x within 300 steps, in both training precisions
+    (about 6 s on an idle core — a speed figure, so it is not asserted here: timing belongs to benchmarks/)."""
     torch.manual_seed(0)
     model = VTWAM(VTWAMConfig.tiny())
     batch = make_synthetic_batch(model.config, 4, seed=3)
@@ -66,7 +86,8 @@ def test_tiny_model_overfits_small_set():
     optimizer = torch.optim.AdamW(trainable, lr=2e-3, weight_decay=0.0)
     history = []
     for _ in range(300):
-        losses = model.loss(batch, generator=torch.Generator().manual_seed(0))
+        with training_autocast(torch.device("cpu"), precision):
+            losses = model.loss(batch, generator=torch.Generator().manual_seed(0))
         optimizer.zero_grad()
         losses["loss"].backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)

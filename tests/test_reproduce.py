@@ -171,6 +171,18 @@ def test_table2_defaults_to_its_tasks_variants_and_two_seeds(reproduce):
     assert reproduce.parse_args(["table1"]).seeds is None  # Table I's own seed rule
 
 
+def test_committed_cells_stay_finished_and_bf16_is_another_run(reproduce):
+    """The committed Table I cells were trained in fp32 before TrainConfig had a precision: the sweep's default
+    settings still match them (so they are not retrained), and --precision bf16 names other cells."""
+    committed = json.loads((REPO / "results" / "paper" / "table1" / "cells" / "WipeVase-vtwam-s0.json").read_text())
+    cell = reproduce.Cell("WipeVase", "vtwam", 0)
+    args = reproduce.parse_args(["table1"])
+    assert args.precision == "fp32"
+    assert reproduce.cell_settings(reproduce.cell_train_config(cell, args), 100) == committed["settings"]
+    bf16 = reproduce.cell_train_config(cell, reproduce.parse_args(["table1", "--precision", "bf16"]))
+    assert reproduce.cell_settings(bf16, 100)["train"]["precision"] == "bf16"
+
+
 def test_sweep_skips_finished_cells_and_re_evaluates_without_retraining(reproduce, tmp_path, monkeypatch):
     from vtwam_policy.data import collect_demonstrations
 

@@ -185,6 +185,24 @@ def training_autocast(device: torch.device, precision: str) -> torch.autocast:
     return torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bf16")
 
 
+def cpu_has_native_bf16(cpuinfo: str | os.PathLike = "/proc/cpuinfo") -> bool | None:
+    """Whether this CPU computes bf16 dot products natively (AVX512-BF16 or AMX-BF16); None where unknown."""
+    try:
+        flags = Path(cpuinfo).read_text().split()
+    except OSError:
+        return None
+    return "avx512_bf16" in flags or "amx_bf16" in flags
+
+
+def _warn_about_slow_bf16(config: TrainConfig, device: torch.device) -> None:
+    if config.precision == "bf16" and device.type == "cpu" and cpu_has_native_bf16() is False:
+        print(
+            "warning: bf16 training on a CPU without native bf16 dot products (no avx512_bf16 / amx_bf16) is "
+            "slower than fp32; pass --precision fp32",
+            file=sys.stderr,
+        )
+
+
 def warmup_cosine(step: int, total_steps: int, warmup_fraction: float) -> float:
     """LR multiplier at optimiser step ``step`` (0-based): linear warmup to 1 over the first
     ``warmup_fraction`` of ``total_steps``, then cosine decay to 0 at ``total_steps``."""
@@ -560,6 +578,7 @@ def train(
     if checkpoint is None:
         checkpoint = checkpoint_now(0)  # the pretrained tokenizers: a resume never redoes them
     logger = _RunLogger(run_dir, context, start_step, config) if context.is_main else None
+    _warn_about_slow_bf16(config, context.device)
     autocast = training_autocast(context.device, config.precision)
     started, last_path = time.perf_counter(), checkpoint
     trainable = [p for p in model.parameters() if p.requires_grad]
