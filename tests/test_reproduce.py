@@ -259,3 +259,25 @@ def test_sweep_skips_finished_cells_and_re_evaluates_without_retraining(reproduc
     assert reproduce.cell_steps("WipeVase", args) == -(-windows // 32)
     with pytest.raises(ValueError, match="--epochs needs"):
         reproduce.cell_steps("WipeBoard", args)  # no data collected for it
+
+
+def test_compare_evals_pairs_the_trials_and_refuses_other_seeds(tmp_path):
+    spec = importlib.util.spec_from_file_location("compare_evals", REPO / "scripts" / "compare_evals.py")
+    compare_evals = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(compare_evals)
+    scene = np.random.default_rng(0).integers(0, 3, 100) / 2  # per-trial difficulty both sides share
+    better = np.minimum(scene + 0.5 * (np.arange(100) % 10 == 0), 1.0)  # +0.05 on average, on the same trials
+    evaluation = {"task": "WipeVase", "variant": "vtwam", "mode": "visual_cache", "trials": 100,
+                  "seeds": list(range(100000, 100100)), "mean_score": float(better.mean()), "disturbance": False,
+                  "checkpoint": "x", "scores": better.tolist()}
+    (tmp_path / "a.json").write_text(json.dumps(evaluation))
+    (tmp_path / "b.json").write_text(json.dumps({"trial_seeds": [100000, 100099], "scores": scene.tolist()}))
+    summary = compare_evals.main(["--a", str(tmp_path / "a.json"), "--b", str(tmp_path / "b.json"),
+                                  "--out", str(tmp_path / "out.json")])
+    low, high = summary["difference"]["ci95"]
+    assert summary["difference"]["mean"] == pytest.approx(better.mean() - scene.mean()) and 0 < low <= high
+    assert summary["identical_trial_scores"] == np.mean(better == scene)
+    assert json.loads((tmp_path / "out.json").read_text())["trials"] == 100
+    (tmp_path / "c.json").write_text(json.dumps({"trial_seeds": [200000, 200099], "scores": scene.tolist()}))
+    with pytest.raises(ValueError, match="other trial seeds"):
+        compare_evals.compare([str(tmp_path / "a.json")], [str(tmp_path / "c.json")])
