@@ -110,7 +110,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         "--precision",
         default=None,
         choices=list(PRECISIONS),
-        help=f"training precision (default {TrainConfig.precision}: bf16 autocast; fp32 on a CPU without native bf16)",
+        help=f"training precision (default {TrainConfig.precision}: bf16 autocast; fp32 is faster on a CPU "
+        "without native bf16)",
     )
     parser.add_argument("--seed", type=int, default=None, help="training seed (default 0)")
     parser.add_argument(

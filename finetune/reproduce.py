@@ -619,7 +619,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         default="fp32",
         choices=list(PRECISIONS),
         help="training precision of every cell (default fp32, what the committed tables were trained with; "
-        "bc.py's default is bf16)",
+        "bc.py's default is bf16). Cells of other settings replace the committed cells' JSON: give --results too",
     )
     parser.add_argument("--data-root", default="data", help="datasets live in <data-root>/<task>")
     parser.add_argument(

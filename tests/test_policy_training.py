@@ -73,6 +73,21 @@ def test_attention_runs_in_fp32_under_cpu_bf16_autocast():
         assert torch.nn.functional.linear(query, torch.eye(16)).dtype == torch.float32
 
 
+def test_bf16_losses_are_fp32_and_close_to_the_fp32_losses():
+    """Under bf16 autocast the linear layers compute in bf16, but every loss term (the masked MSEs, AVTAG's hinge on
+    p_v, p_t) is reduced in fp32, so the terms match the fp32 forward's to bf16's rounding of the activations."""
+    torch.manual_seed(0)
+    model = VTWAM(VTWAMConfig.tiny())
+    batch = make_synthetic_batch(model.config, 4, seed=3)
+    model.set_normalization(compute_normalization(batch))
+    reference = model.loss(batch, generator=torch.Generator().manual_seed(0))
+    with training_autocast(torch.device("cpu"), "bf16"):
+        mixed = model.loss(batch, generator=torch.Generator().manual_seed(0))
+    for key in LOSS_KEYS:
+        assert mixed[key].dtype == torch.float32, key
+        assert mixed[key].item() == pytest.approx(reference[key].item(), rel=0.05, abs=1e-3), key
+
+
 @pytest.mark.parametrize("precision", ["fp32", "bf16"])
 def test_tiny_model_overfits_small_set(precision):
     """Fixed noise and flow times (same generator seed each step) turn the objective into

@@ -173,7 +173,7 @@ def test_table2_defaults_to_its_tasks_variants_and_two_seeds(reproduce):
 
 def test_committed_cells_stay_finished_and_bf16_is_another_run(reproduce):
     """The committed Table I cells were trained in fp32 before TrainConfig had a precision: the sweep's default
-    settings still match them (so they are not retrained), and --precision bf16 names other cells."""
+    settings still match them (so they are not retrained), and --precision bf16 has other settings (a new run)."""
     committed = json.loads((REPO / "results" / "paper" / "table1" / "cells" / "WipeVase-vtwam-s0.json").read_text())
     cell = reproduce.Cell("WipeVase", "vtwam", 0)
     args = reproduce.parse_args(["table1"])
@@ -281,3 +281,9 @@ def test_compare_evals_pairs_the_trials_and_refuses_other_seeds(tmp_path):
     (tmp_path / "c.json").write_text(json.dumps({"trial_seeds": [200000, 200099], "scores": scene.tolist()}))
     with pytest.raises(ValueError, match="other trial seeds"):
         compare_evals.compare([str(tmp_path / "a.json")], [str(tmp_path / "c.json")])
+    other_task = {"trial_seeds": [100000, 100099], "scores": scene.tolist(), "task": "InsertPlug"}
+    (tmp_path / "d.json").write_text(json.dumps(other_task))
+    with pytest.raises(ValueError, match="task='InsertPlug'"):
+        compare_evals.compare([str(tmp_path / "a.json")], [str(tmp_path / "d.json")])
+    two_seeds = compare_evals.compare([str(tmp_path / "a.json")] * 2, [str(tmp_path / "b.json")] * 2)
+    assert [d["mean"] for d in two_seeds["seed_differences"]] == [summary["difference"]["mean"]] * 2

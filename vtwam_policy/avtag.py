@@ -29,8 +29,16 @@ def relative_attention(
     action_queries: (B, H, S_a, Dh); visual_keys: (B, H, N_v', Dh); tactile_keys: (B, H, N_t', Dh).
     Returns ``p_v, p_t``: (B, H, S_a) each, ``p_v + p_t = 1``. The keys are detached (the
     paper's stop-gradient), so gradients of anything computed from the result reach the queries
-    only.
+    only. Computed in fp32 on every device, autocast or not: the hinge compares p_t with p_v to finer than bf16's
+    three significant digits, and CPU autocast would otherwise run this softmax in bf16.
     """
+    with torch.autocast(action_queries.device.type, enabled=False):
+        return _relative_attention_fp32(action_queries.float(), visual_keys.float(), tactile_keys.float())
+
+
+def _relative_attention_fp32(
+    action_queries: torch.Tensor, visual_keys: torch.Tensor, tactile_keys: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
     keys = torch.cat([visual_keys, tactile_keys], dim=2).detach()
     scale = action_queries.shape[-1] ** -0.5
     probabilities = torch.softmax(action_queries @ keys.transpose(-1, -2) * scale, dim=-1)

@@ -59,8 +59,9 @@ def masked_mse(prediction: torch.Tensor, target: torch.Tensor, token_is_valid: t
     """Mean squared error over valid tokens only.
 
     prediction, target: (B, N, D); token_is_valid: (B, N) bool. Returns a scalar; zero (still in
-    the graph) when no token is valid, so a batch of pure padding contributes nothing."""
-    weights = token_is_valid.to(prediction.dtype).unsqueeze(-1)
-    squared = (prediction - target).pow(2) * weights
+    the graph) when no token is valid, so a batch of pure padding contributes nothing. Computed in fp32 whatever
+    the prediction's dtype: under bf16 autocast a bf16 sum would round the token count (3240 -> 3232)."""
+    weights = token_is_valid.to(torch.float32).unsqueeze(-1)
+    squared = (prediction.float() - target.float()).pow(2) * weights
     denominator = weights.sum() * prediction.shape[-1]
     return squared.sum() / denominator.clamp_min(1.0)

@@ -157,7 +157,9 @@ class TrainConfig:
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> TrainConfig:
         reject_unknown_fields(cls, values, "training config fields")
-        if "precision" not in values:  # a run from before the field: bf16 autocast on CUDA only
+        # A run from before the field: bf16 autocast ran on CUDA only. (Its saved device decides, so such a run
+        # resumed on another device keeps the precision it started with.)
+        if "precision" not in values:
             values = values | {"precision": "bf16" if str(values.get("device", "cpu")).startswith("cuda") else "fp32"}
         config = cls(**values)
         config.validate()
@@ -194,8 +196,10 @@ def cpu_has_native_bf16(cpuinfo: str | os.PathLike = "/proc/cpuinfo") -> bool | 
     return "avx512_bf16" in flags or "amx_bf16" in flags
 
 
-def _warn_about_slow_bf16(config: TrainConfig, device: torch.device) -> None:
-    if config.precision == "bf16" and device.type == "cpu" and cpu_has_native_bf16() is False:
+def _warn_about_slow_bf16(config: TrainConfig, context: DistributedContext) -> None:
+    if not context.is_main or config.precision != "bf16" or context.device.type != "cpu":
+        return
+    if cpu_has_native_bf16() is False:
         print(
             "warning: bf16 training on a CPU without native bf16 dot products (no avx512_bf16 / amx_bf16) is "
             "slower than fp32; pass --precision fp32",
@@ -578,7 +582,7 @@ def train(
     if checkpoint is None:
         checkpoint = checkpoint_now(0)  # the pretrained tokenizers: a resume never redoes them
     logger = _RunLogger(run_dir, context, start_step, config) if context.is_main else None
-    _warn_about_slow_bf16(config, context.device)
+    _warn_about_slow_bf16(config, context)
     autocast = training_autocast(context.device, config.precision)
     started, last_path = time.perf_counter(), checkpoint
     trainable = [p for p in model.parameters() if p.requires_grad]
