@@ -363,11 +363,40 @@ def summarise_table1(cells: list[dict], results: Path) -> dict:
                 "share_of_draws_above_zero": float(np.mean(delta > 0)),
             }
     summary = {"entries": entries, "averages": averages, "differences": differences, "cells": cells}
+    summary["training_seeds"] = training_seed_spread(cells)
     results.mkdir(parents=True, exist_ok=True)
     _atomic_write(results / "table1.json", lambda temporary: temporary.write_text(json.dumps(summary, indent=2)))
     _atomic_write(results / "table1.md", lambda temporary: temporary.write_text(table1_markdown(summary)))
     plot_table1(summary, results / "table1.png")
     return summary
+
+
+def training_seed_spread(cells: list[dict]) -> dict:
+    """How far training seeds move a cell, beside how far its trials do.
+
+    For every (task, variant) with two or more seeds: each seed's mean, their range, the variance of the seed means
+    and the trial-sampling variance of one seed's mean (the trials' variance / their number, averaged over seeds).
+    ``training_sd`` pools the groups: the square root of the mean over groups of (seed-mean variance − trial
+    variance), floored at 0, i.e. the spread that retraining adds on top of what 100 trials already carry."""
+    groups: dict[tuple[str, str], list[dict]] = {}
+    for cell in cells:
+        groups.setdefault((cell["task"], cell["variant"]), []).append(cell)
+    rows, excess = [], []
+    for (task, variant), group in sorted(groups.items()):
+        if len(group) < 2:
+            continue
+        runs = _runs_matrix(group)
+        seed_means = runs.mean(axis=1)
+        seed_variance = float(seed_means.var(ddof=1))
+        trial_variance = float(np.mean(runs.var(axis=1, ddof=1) / runs.shape[1]))
+        excess.append(seed_variance - trial_variance)
+        rows.append({
+            "task": task, "variant": variant, "seeds": sorted(c["seed"] for c in group),
+            "seed_means": seed_means.round(4).tolist(), "range": float(np.ptp(seed_means)),
+            "seed_mean_sd": seed_variance**0.5, "trial_sd_of_one_mean": trial_variance**0.5,
+        })
+    training_sd = float(max(0.0, float(np.mean(excess))) ** 0.5) if excess else None
+    return {"groups": rows, "training_sd": training_sd}
 
 
 def _runs_matrix(group: list[dict]) -> np.ndarray:
@@ -433,6 +462,23 @@ def table1_markdown(summary: dict) -> str:
                 f"- {name}: {100 * diff['mean']:+.1f} points [{100 * low:+.1f}, {100 * high:+.1f}] over "
                 f"{len(diff['tasks'])} tasks; share of bootstrap draws above 0: {diff['share_of_draws_above_zero']:.3f}"
             )
+    spread = summary.get("training_seeds", {})
+    if spread.get("groups"):
+        lines += [
+            "",
+            "Training seeds (`reproduce.training_seed_spread`): how far retraining moves a cell, beside the standard "
+            "error the trials give one seed's mean.",
+            "",
+            "| task | method | seed means | range | SD of the seed means | trial SE of one mean |",
+            "|---|---|---|---|---|---|",
+        ]
+        for group in spread["groups"]:
+            lines.append(
+                f"| {group['task']} | {METHOD_NAMES.get(group['variant'], group['variant'])} | "
+                f"{', '.join(f'{m:.3f}' for m in group['seed_means'])} | {group['range']:.3f} | "
+                f"{group['seed_mean_sd']:.3f} | {group['trial_sd_of_one_mean']:.3f} |"
+            )
+        lines += ["", f"Pooled training SD beyond the trials' own noise: {spread['training_sd']:.3f} (score units)."]
     lines += [
         "",
         "Cells:",

@@ -120,6 +120,24 @@ def _fake_cell(task: str, variant: str, seed: int, scores: list[float]) -> dict:
     }
 
 
+def test_training_seed_spread_separates_retraining_from_trial_noise(reproduce, tmp_path):
+    rng = np.random.default_rng(1)
+    # Deterministic trials (no trial noise): all the spread is training. Then two seeds of the same noisy scores:
+    # seed means equal, so retraining adds nothing and the pooled SD is floored at 0.
+    cells = [_fake_cell("WipeVase", "vtwam", 0, [0.8] * 100), _fake_cell("WipeVase", "vtwam", 1, [0.6] * 100)]
+    spread = reproduce.training_seed_spread(cells + [_fake_cell("WipeBoard", "vtwam", 0, [0.0] * 100)])
+    (group,) = spread["groups"]  # WipeBoard has one seed: no spread to measure
+    assert group["range"] == pytest.approx(0.2) and group["trial_sd_of_one_mean"] == pytest.approx(0, abs=1e-12)
+    assert spread["training_sd"] == pytest.approx(group["seed_mean_sd"]) == pytest.approx(0.2 / 2**0.5)
+    noisy = list(rng.choice([0.0, 1.0], 100))
+    same = reproduce.training_seed_spread([_fake_cell("InsertPlug", "fastwam", s, noisy) for s in (0, 1)])
+    assert same["groups"][0]["range"] == 0 and same["training_sd"] == 0
+    assert same["groups"][0]["trial_sd_of_one_mean"] == pytest.approx(np.std(noisy, ddof=1) / 10)
+    summary = reproduce.summarise_table1(cells, tmp_path)
+    assert "Pooled training SD beyond the trials' own noise: 0.141" in (tmp_path / "table1.md").read_text()
+    assert summary["training_seeds"]["groups"][0]["seed_means"] == [0.8, 0.6]
+
+
 def test_summary_lays_out_the_papers_table(reproduce, tmp_path):
     rng = np.random.default_rng(0)
     tasks = reproduce.SURFACE_TASKS + reproduce.INSERTION_TASKS
