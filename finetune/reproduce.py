@@ -399,6 +399,26 @@ def training_seed_spread(cells: list[dict]) -> dict:
     return {"groups": rows, "training_sd": training_sd}
 
 
+def training_seed_lines(spread: dict) -> list[str]:
+    """Markdown lines of :func:`training_seed_spread` (none when no cell has two seeds)."""
+    if not spread.get("groups"):
+        return []
+    lines = [
+        "",
+        "Training seeds (`reproduce.training_seed_spread`): how far retraining moves a cell, beside the standard "
+        "error the trials give one seed's mean.",
+        "",
+        "| task | variant | seed means | range | SD of the seed means | trial SE of one mean |",
+        "|---|---|---|---|---|---|",
+    ]
+    for group in spread["groups"]:
+        lines.append(
+            f"| {group['task']} | {group['variant']} | {', '.join(f'{m:.3f}' for m in group['seed_means'])} | "
+            f"{group['range']:.3f} | {group['seed_mean_sd']:.3f} | {group['trial_sd_of_one_mean']:.3f} |"
+        )
+    return lines + ["", f"Pooled training SD beyond the trials' own noise: {spread['training_sd']:.3f} (score units)."]
+
+
 def _runs_matrix(group: list[dict]) -> np.ndarray:
     """Scores (training runs, trials) of one (task, variant): runs with fewer trials are cut to the fewest."""
     trials = min(len(c["scores"]) for c in group)
@@ -462,23 +482,7 @@ def table1_markdown(summary: dict) -> str:
                 f"- {name}: {100 * diff['mean']:+.1f} points [{100 * low:+.1f}, {100 * high:+.1f}] over "
                 f"{len(diff['tasks'])} tasks; share of bootstrap draws above 0: {diff['share_of_draws_above_zero']:.3f}"
             )
-    spread = summary.get("training_seeds", {})
-    if spread.get("groups"):
-        lines += [
-            "",
-            "Training seeds (`reproduce.training_seed_spread`): how far retraining moves a cell, beside the standard "
-            "error the trials give one seed's mean.",
-            "",
-            "| task | method | seed means | range | SD of the seed means | trial SE of one mean |",
-            "|---|---|---|---|---|---|",
-        ]
-        for group in spread["groups"]:
-            lines.append(
-                f"| {group['task']} | {METHOD_NAMES.get(group['variant'], group['variant'])} | "
-                f"{', '.join(f'{m:.3f}' for m in group['seed_means'])} | {group['range']:.3f} | "
-                f"{group['seed_mean_sd']:.3f} | {group['trial_sd_of_one_mean']:.3f} |"
-            )
-        lines += ["", f"Pooled training SD beyond the trials' own noise: {spread['training_sd']:.3f} (score units)."]
+    lines += training_seed_lines(summary.get("training_seeds", {}))
     lines += [
         "",
         "Cells:",
@@ -562,6 +566,7 @@ def summarise_table2(cells: list[dict], results: Path) -> dict:
                     "paper": PAPER_TABLE2[better][task] - PAPER_TABLE2[worse][task],
                 }
     summary = {"entries": entries, "orderings": orderings, "cells": chosen}
+    summary["training_seeds"] = training_seed_spread(chosen)
     results.mkdir(parents=True, exist_ok=True)
     _atomic_write(results / "table2.json", lambda temporary: temporary.write_text(json.dumps(summary, indent=2)))
     _atomic_write(results / "table2.md", lambda temporary: temporary.write_text(table2_markdown(summary)))
@@ -600,6 +605,7 @@ def table2_markdown(summary: dict) -> str:
                 f"[{100 * low:+.1f}, {100 * high:+.1f}] (paper {diff['paper']:+d}); share of draws above 0: "
                 f"{diff['share_of_draws_above_zero']:.3f}"
             )
+    lines += training_seed_lines(summary.get("training_seeds", {}))
     return "\n".join(lines) + "\n"
 
 
