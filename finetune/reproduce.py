@@ -351,19 +351,24 @@ def summarise_table1(cells: list[dict], results: Path) -> dict:
                     "ci95": percentile_interval(stacked),
                     "tasks": members,
                 }
+    spread = training_seed_spread(cells)
     differences = {}
     for better, worse in ordered_pairs(entries):
         shared = [t for t in entries[better] if t in entries[worse]]
         if shared:
             delta = np.mean([draws[t][better] - draws[t][worse] for t in shared], axis=0)
+            mean = float(np.mean([entries[better][t]["mean"] - entries[worse][t]["mean"] for t in shared]))
             differences[f"{better}-{worse}"] = {
                 "tasks": shared,
-                "mean": float(np.mean([entries[better][t]["mean"] - entries[worse][t]["mean"] for t in shared])),
+                "mean": mean,
                 "ci95": percentile_interval(delta),
                 "share_of_draws_above_zero": float(np.mean(delta > 0)),
+                "ci95_with_training": _interval_with_training(
+                    mean, delta, spread["training_sd"], entries, better, worse, shared
+                ),
             }
     summary = {"entries": entries, "averages": averages, "differences": differences, "cells": cells}
-    summary["training_seeds"] = training_seed_spread(cells)
+    summary["training_seeds"] = spread
     results.mkdir(parents=True, exist_ok=True)
     _atomic_write(results / "table1.json", lambda temporary: temporary.write_text(json.dumps(summary, indent=2)))
     _atomic_write(results / "table1.md", lambda temporary: temporary.write_text(table1_markdown(summary)))
@@ -397,6 +402,20 @@ def training_seed_spread(cells: list[dict]) -> dict:
         })
     training_sd = float(max(0.0, float(np.mean(excess))) ** 0.5) if excess else None
     return {"groups": rows, "training_sd": training_sd}
+
+
+def _interval_with_training(
+    mean: float, delta_draws: np.ndarray, training_sd: float | None, entries: dict, better: str, worse: str,
+    tasks: list[str],
+) -> tuple[float, float] | None:
+    """A normal-approximation 95 % interval of a mean-over-tasks difference that adds the pooled training variance
+    (:func:`training_seed_spread`) to the trials' (the bootstrap draws' variance): each cell's mean carries
+    training_sd² / its number of seeds. None until some cell has two seeds."""
+    if training_sd is None:
+        return None
+    seeds = sum(1 / len(entries[better][t]["seeds"]) + 1 / len(entries[worse][t]["seeds"]) for t in tasks)
+    sd = float(np.sqrt(np.var(delta_draws) + training_sd**2 * seeds / len(tasks) ** 2))
+    return mean - 1.96 * sd, mean + 1.96 * sd
 
 
 def training_seed_lines(spread: dict) -> list[str]:
@@ -482,6 +501,13 @@ def table1_markdown(summary: dict) -> str:
                 f"- {name}: {100 * diff['mean']:+.1f} points [{100 * low:+.1f}, {100 * high:+.1f}] over "
                 f"{len(diff['tasks'])} tasks; share of bootstrap draws above 0: {diff['share_of_draws_above_zero']:.3f}"
             )
+            if diff.get("ci95_with_training"):
+                wide_low, wide_high = diff["ci95_with_training"]
+                lines[-1] += f"; with the training seeds' spread: [{100 * wide_low:+.1f}, {100 * wide_high:+.1f}]"
+        if any(diff.get("ci95_with_training") for diff in summary["differences"].values()):
+            lines += ["", "(The second interval adds the pooled training SD below to every cell, a normal "
+                      "approximation; it is measured on the two-seed cells and likely too wide for cells that score "
+                      "near 0.)"]
     lines += training_seed_lines(summary.get("training_seeds", {}))
     lines += [
         "",

@@ -133,9 +133,14 @@ def test_training_seed_spread_separates_retraining_from_trial_noise(reproduce, t
     same = reproduce.training_seed_spread([_fake_cell("InsertPlug", "fastwam", s, noisy) for s in (0, 1)])
     assert same["groups"][0]["range"] == 0 and same["training_sd"] == 0
     assert same["groups"][0]["trial_sd_of_one_mean"] == pytest.approx(np.std(noisy, ddof=1) / 10)
+    cells.append(_fake_cell("WipeVase", "fastwam", 0, [0.5] * 100))
     summary = reproduce.summarise_table1(cells, tmp_path)
     assert "Pooled training SD beyond the trials' own noise: 0.141" in (tmp_path / "table1.md").read_text()
     assert summary["training_seeds"]["groups"][0]["seed_means"] == [0.8, 0.6]
+    # VT-WAM (two seeds) − Fast-WAM (one): no trial noise, so the interval is the training SD's alone,
+    # sqrt(0.02 * (1/2 + 1)) = 0.173 a side of the +0.2 difference
+    low, high = summary["differences"]["vtwam-fastwam"]["ci95_with_training"]
+    assert (low, high) == pytest.approx((0.2 - 1.96 * 0.03**0.5, 0.2 + 1.96 * 0.03**0.5))
 
 
 def test_summary_lays_out_the_papers_table(reproduce, tmp_path):
