@@ -59,6 +59,7 @@ TRAIN_FLAGS = (
     "batch_size",
     "device",
     "precision",
+    "ema_decay",
     "seed",
     "start_steps",
     "start_share",
@@ -112,6 +113,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         choices=list(PRECISIONS),
         help=f"training precision (default {TrainConfig.precision}: bf16 autocast; fp32 is faster on a CPU "
         "without native bf16)",
+    )
+    parser.add_argument(
+        "--ema-decay",
+        type=float,
+        default=None,
+        help="keep an exponential moving average of the weights with this decay (e.g. 0.999) and evaluate it "
+        "(default 0: none)",
     )
     parser.add_argument("--seed", type=int, default=None, help="training seed (default 0)")
     parser.add_argument(
@@ -239,14 +247,15 @@ def main(argv: list[str] | None = None) -> dict | None:
         from vtwam_policy.evaluation import evaluate_policy, write_eval
         from vtwam_policy.model import VTWAM
 
-        model = VTWAM.load(summary["checkpoint"], map_location=context.device).to(context.device)
+        evaluated = summary["checkpoint_ema"] or summary["checkpoint"]  # the averaged weights where kept
+        model = VTWAM.load(evaluated, map_location=context.device).to(context.device)
         result = evaluate_policy(
             model,
             config.task,
             trials=trials,
             mode=args.mode,
             disturbance=args.disturbance,
-            checkpoint=summary["checkpoint"],
+            checkpoint=evaluated,
             video_path=run_dir / "eval_video.mp4",
             progress=config.progress,
         )

@@ -202,7 +202,7 @@ def cell_train_config(cell: Cell, args: argparse.Namespace) -> TrainConfig:
 
 #: training fields added after cells were run, with the value every earlier cell trained with: left out of a cell's
 #: settings at that value, so the finished cells (and their run folders' hashes) stay what they were
-FIELDS_ADDED_LATER = {"start_steps": 16, "start_share": 0.0, "precision": "fp32"}
+FIELDS_ADDED_LATER = {"start_steps": 16, "start_share": 0.0, "precision": "fp32", "ema_decay": 0.0}
 
 
 def cell_settings(config: TrainConfig, trials: int) -> dict:

@@ -146,6 +146,51 @@ def test_training_writes_run_and_resume_continues_exactly(dataset, tmp_path, one
         assert torch.equal(value, resumed["model"].state_dict()[name]), name
 
 
+def test_weight_average_follows_its_recursion_and_swaps_back():
+    from vtwam_policy.train import WeightAverage
+
+    parameter = torch.nn.Parameter(torch.zeros(3))
+    average = WeightAverage([parameter], decay=0.9)
+    expected = torch.zeros(3)
+    for step, value in enumerate((1.0, 2.0, 4.0, 4.0), start=1):
+        parameter.data.fill_(value)
+        average.update(step)
+        weight = 1 - min(0.9, (1 + step) / (10 + step))  # the warm-up: 0.82, 0.75, 0.69, 0.64
+        expected += weight * (value - expected)
+        torch.testing.assert_close(average.average[0], expected)
+    with average.swapped_in():
+        torch.testing.assert_close(parameter.data, expected)
+    assert torch.equal(parameter.data, torch.full((3,), 4.0))
+    with pytest.raises(ValueError, match="2 tensors for 1 parameters"):
+        average.load_state_dict([torch.zeros(3)] * 2)
+
+
+def test_weight_average_is_checkpointed_loadable_and_resumed_exactly(dataset, tmp_path, one_intra_op_thread):
+    """With ema_decay every checkpoint holds the averaged weights as a model of its own (ema/), and a run killed
+    after step 3 resumes to bitwise the same average as the uninterrupted run."""
+    from vtwam_policy.model import VTWAM
+    from vtwam_policy.train import resolve_checkpoint
+
+    config = tiny_config(dataset.path, ema_decay=0.5)
+    full = train(config, tmp_path / "full", dataset=dataset)
+    averaged = VTWAM.load(resolve_checkpoint(full["checkpoint_ema"]))
+    raw = full["model"].state_dict()
+    changed = [n for n, v in averaged.state_dict().items() if not torch.equal(v, raw[n])]
+    assert changed and all("vae" not in name for name in changed)  # the frozen tokenizers are not averaged
+
+    def crash_after_step_3(step: int, row: dict) -> None:
+        if step == 3:
+            raise _Crash("simulated kill")
+
+    with pytest.raises(_Crash):
+        train(config, tmp_path / "crashed", dataset=dataset, on_step=crash_after_step_3)
+    resumed = train(config, tmp_path / "crashed", dataset=dataset, resume=True)
+    again = VTWAM.load(resumed["checkpoint_ema"])
+    for name, value in averaged.state_dict().items():
+        assert torch.equal(value, again.state_dict()[name]), name
+    assert train(tiny_config(dataset.path, steps=1), tmp_path / "plain", dataset=dataset)["checkpoint_ema"] is None
+
+
 def test_training_refuses_bad_input(dataset, tmp_path):
     with pytest.raises(ValueError, match="steps"):
         tiny_config(dataset.path, steps=0).validate()
@@ -166,6 +211,8 @@ def test_training_refuses_bad_input(dataset, tmp_path):
 def test_precision_is_checked_and_old_runs_read_as_they_ran(dataset):
     with pytest.raises(ValueError, match="precision must be one of"):
         tiny_config(dataset.path, precision="fp16").validate()
+    with pytest.raises(ValueError, match="ema_decay must be in"):
+        tiny_config(dataset.path, ema_decay=1.0).validate()
     saved = tiny_config(dataset.path).to_dict()
     del saved["precision"]  # a run folder written before the field: bf16 autocast ran on CUDA only
     assert TrainConfig.from_dict(saved).precision == "fp32"

@@ -32,6 +32,7 @@ weights explicitly, buffers included) and writes every file.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import datetime
 import json
@@ -63,6 +64,7 @@ LOSS_PLOT_FILE = "loss_curve.png"
 CHECKPOINTS_DIR = "checkpoints"
 LATEST_FILE = "LATEST"
 TRAIN_STATE_FILE = "train_state.pt"
+EMA_DIR = "ema"  # <checkpoint>/ema/: the averaged weights as a model of their own (VTWAM.load reads it)
 LOSS_KEYS = ("loss", "loss_v", "loss_t", "loss_a", "loss_avtag")
 #: training fields that may change on resume (they do not change what the run computes)
 RESUMABLE_CHANGES = ("device", "checkpoint_every", "keep_checkpoints", "progress")
@@ -106,6 +108,9 @@ class TrainConfig:
     # products (AVX512-BF16 / AMX) bf16 makes a tiny-preset step ~25 % shorter (benchmarks/train_throughput.py);
     # elsewhere it is slower, use fp32
     precision: str = "bf16"
+    # exponential moving average of the trained weights (0: none). Kept beside the raw weights: every checkpoint
+    # also holds them as a loadable model in <checkpoint>/ema/; bc.py evaluates those when the average is on
+    ema_decay: float = 0.0
     progress: bool = True
 
     def validate(self) -> None:
@@ -144,6 +149,8 @@ class TrainConfig:
         torch.device(self.device)  # raises RuntimeError naming a malformed device string
         if self.precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
+        if not 0 <= self.ema_decay < 1:
+            raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay!r}")
 
     def model_config(self, instruction: str | None = None) -> VTWAMConfig:
         """The model this run trains: ``preset`` of ``variant`` with ``model_overrides`` (and the task's
@@ -333,6 +340,43 @@ class _LossForward(nn.Module):
         return dict(self.model.loss(batch, generator=generator).items())
 
 
+class WeightAverage:
+    """Exponential moving average of parameters: after optimiser step ``k`` (1-based),
+    ``average <- average + (1 - d_k) (weight - average)`` with ``d_k = min(decay, (1 + k) / (10 + k))``, the usual
+    warm-up that keeps the first steps' random weights from dominating. The averaged tensors are fp32 copies."""
+
+    def __init__(self, parameters: list[nn.Parameter], decay: float):
+        self.parameters = parameters
+        self.decay = decay
+        self.average = [p.detach().clone() for p in parameters]
+
+    @torch.no_grad()
+    def update(self, step: int) -> None:
+        weight = 1 - min(self.decay, (1 + step) / (10 + step))
+        for average, parameter in zip(self.average, self.parameters, strict=True):
+            average.lerp_(parameter, weight)
+
+    @contextlib.contextmanager
+    def swapped_in(self):
+        """The averaged weights in the model's parameters for the duration (e.g. to save or evaluate them)."""
+        for average, parameter in zip(self.average, self.parameters, strict=True):
+            parameter.data, average.data = average.data, parameter.data
+        try:
+            yield
+        finally:
+            for average, parameter in zip(self.average, self.parameters, strict=True):
+                parameter.data, average.data = average.data, parameter.data
+
+    def state_dict(self) -> list[torch.Tensor]:
+        return [average.clone() for average in self.average]
+
+    def load_state_dict(self, state: list[torch.Tensor]) -> None:
+        if len(state) != len(self.average):
+            raise ValueError(f"weight average of {len(state)} tensors for {len(self.average)} parameters")
+        for average, saved in zip(self.average, state, strict=True):
+            average.copy_(saved)
+
+
 # ------------------------------------------------------------------------- checkpoints
 
 
@@ -358,15 +402,25 @@ def resolve_checkpoint(path: str | os.PathLike) -> Path:
     return latest_checkpoint(path)
 
 
-def save_checkpoint(run_dir: Path, model: VTWAM, train_state: dict[str, Any], step: int, keep: int) -> Path:
-    """Write ``checkpoints/step_<step>/`` under a temporary name, rename it, then point LATEST at it
-    and delete all but the ``keep`` newest checkpoints."""
+def save_checkpoint(
+    run_dir: Path,
+    model: VTWAM,
+    train_state: dict[str, Any],
+    step: int,
+    keep: int,
+    average: WeightAverage | None = None,
+) -> Path:
+    """Write ``checkpoints/step_<step>/`` (and its ``ema/`` model when ``average`` is given) under a temporary
+    name, rename it, then point LATEST at it and delete all but the ``keep`` newest checkpoints."""
     root = run_dir / CHECKPOINTS_DIR
     root.mkdir(parents=True, exist_ok=True)
     final = root / f"step_{step:07d}"
     temporary = root / f".tmp-{final.name}-{os.getpid()}"
     shutil.rmtree(temporary, ignore_errors=True)
     model.save(temporary)
+    if average is not None:
+        with average.swapped_in():
+            model.save(temporary / EMA_DIR)
     _atomic_write(temporary / TRAIN_STATE_FILE, lambda path: torch.save(train_state, path))
     if final.exists():  # a rerun of the same step after a crash between rename and LATEST
         shutil.rmtree(final)
@@ -558,9 +612,13 @@ def train(
     encode_wall = time.perf_counter() - encode_started
     optimizer = make_optimizer(model, config.lr, config.weight_decay)
     scheduler = make_scheduler(optimizer, config.steps, config.warmup_fraction)
+    trainable = [p for p in model.parameters() if p.requires_grad]
+    average = WeightAverage(trainable, config.ema_decay) if config.ema_decay > 0 else None
     if state is not None:
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])
+        if average is not None:
+            average.load_state_dict(state["ema"])
 
     def checkpoint_now(step: int) -> Path | None:
         generators = [generator.get_state()]
@@ -577,7 +635,9 @@ def train(
             "generators": generators,
             "world_size": context.world_size,
         }
-        return save_checkpoint(run_dir, model, train_state, step, config.keep_checkpoints)
+        if average is not None:
+            train_state["ema"] = average.state_dict()
+        return save_checkpoint(run_dir, model, train_state, step, config.keep_checkpoints, average)
 
     if checkpoint is None:
         checkpoint = checkpoint_now(0)  # the pretrained tokenizers: a resume never redoes them
@@ -585,7 +645,6 @@ def train(
     _warn_about_slow_bf16(config, context)
     autocast = training_autocast(context.device, config.precision)
     started, last_path = time.perf_counter(), checkpoint
-    trainable = [p for p in model.parameters() if p.requires_grad]
     module.train()
     try:
         for step in range(start_step + 1, config.steps + 1):
@@ -597,6 +656,8 @@ def train(
             losses["loss"].backward()
             grad_norm = nn.utils.clip_grad_norm_(trainable, config.grad_clip, foreach=True)
             optimizer.step()
+            if average is not None:
+                average.update(step)
             lr = scheduler.get_last_lr()[0]
             scheduler.step()
             values = _all_mean(torch.stack([losses[k].detach().float() for k in LOSS_KEYS]), context).tolist()
@@ -615,6 +676,7 @@ def train(
     summary = {
         "run_dir": str(run_dir),
         "checkpoint": str(last_path) if last_path else None,
+        "checkpoint_ema": str(last_path / EMA_DIR) if last_path and average is not None else None,
         "steps": config.steps,
         "resumed_from_step": start_step,
         "train_wall_s": wall,
