@@ -418,6 +418,14 @@ def _interval_with_training(
     return mean - 1.96 * sd, mean + 1.96 * sd
 
 
+def _with_training_text(difference: dict) -> str:
+    """The markdown tail of a difference's :func:`_interval_with_training` interval ("" when there is none)."""
+    if not difference.get("ci95_with_training"):
+        return ""
+    low, high = difference["ci95_with_training"]
+    return f"; with the training seeds' spread: [{100 * low:+.1f}, {100 * high:+.1f}]"
+
+
 def training_seed_lines(spread: dict) -> list[str]:
     """Markdown lines of :func:`training_seed_spread` (none when no cell has two seeds)."""
     if not spread.get("groups"):
@@ -501,9 +509,7 @@ def table1_markdown(summary: dict) -> str:
                 f"- {name}: {100 * diff['mean']:+.1f} points [{100 * low:+.1f}, {100 * high:+.1f}] over "
                 f"{len(diff['tasks'])} tasks; share of bootstrap draws above 0: {diff['share_of_draws_above_zero']:.3f}"
             )
-            if diff.get("ci95_with_training"):
-                wide_low, wide_high = diff["ci95_with_training"]
-                lines[-1] += f"; with the training seeds' spread: [{100 * wide_low:+.1f}, {100 * wide_high:+.1f}]"
+            lines[-1] += _with_training_text(diff)
         if any(diff.get("ci95_with_training") for diff in summary["differences"].values()):
             lines += ["", "(The second interval adds the pooled training SD below to every cell, a normal "
                       "approximation; it is measured on the two-seed cells and likely too wide for cells that score "
@@ -580,19 +586,23 @@ def summarise_table2(cells: list[dict], results: Path) -> dict:
     as a difference with its interval. Writes table2.json, table2.md and table2.png."""
     chosen = [c for c in cells if c["task"] in TABLE2_TASKS and c["variant"] in TABLE2_VARIANTS]
     entries, runs, draws = cell_entries(chosen, PAPER_TABLE2)
+    spread = training_seed_spread(chosen)
     orderings: dict[str, dict[str, dict]] = {}
     for task, variants in runs.items():
         for better, worse in TABLE2_ORDER:
             if better in variants and worse in variants and len(draws[task][better]) == len(draws[task][worse]):
                 delta = draws[task][better] - draws[task][worse]
+                mean = float(runs[task][better].mean() - runs[task][worse].mean())
                 orderings.setdefault(task, {})[f"{better}>{worse}"] = {
-                    "mean": float(runs[task][better].mean() - runs[task][worse].mean()),
+                    "mean": mean,
                     "ci95": percentile_interval(delta),
                     "share_of_draws_above_zero": float(np.mean(delta > 0)),
                     "paper": PAPER_TABLE2[better][task] - PAPER_TABLE2[worse][task],
+                    "ci95_with_training": _interval_with_training(
+                        mean, delta, spread["training_sd"], entries, better, worse, [task]
+                    ),
                 }
-    summary = {"entries": entries, "orderings": orderings, "cells": chosen}
-    summary["training_seeds"] = training_seed_spread(chosen)
+    summary = {"entries": entries, "orderings": orderings, "cells": chosen, "training_seeds": spread}
     results.mkdir(parents=True, exist_ok=True)
     _atomic_write(results / "table2.json", lambda temporary: temporary.write_text(json.dumps(summary, indent=2)))
     _atomic_write(results / "table2.md", lambda temporary: temporary.write_text(table2_markdown(summary)))
@@ -631,6 +641,7 @@ def table2_markdown(summary: dict) -> str:
                 f"[{100 * low:+.1f}, {100 * high:+.1f}] (paper {diff['paper']:+d}); share of draws above 0: "
                 f"{diff['share_of_draws_above_zero']:.3f}"
             )
+            lines[-1] += _with_training_text(diff)
     lines += training_seed_lines(summary.get("training_seeds", {}))
     return "\n".join(lines) + "\n"
 
