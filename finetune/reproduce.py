@@ -265,6 +265,24 @@ def run_cell(cell: Cell, args: argparse.Namespace, cell_path: Path) -> dict:
     return record
 
 
+def rebuild_weights(cell: Cell, args: argparse.Namespace) -> Path | None:
+    """Train a finished cell's run again where its weights are not on disk (they are never committed), into the
+    run folder its JSON names, without evaluating: the committed scores stay those of the original run. On CPU with
+    one thread the rebuilt weights are the original's up to the last bits that code changes since (e.g. the fused
+    AdamW) may move. Returns the run folder it trained, or None when the weights were there."""
+    config = cell_train_config(cell, args)
+    run_dir = cell_run_dir(cell, config, args)
+    done = trained_steps(run_dir)
+    if done is not None and done >= config.steps:
+        return None
+    data = cell_data_dir(cell.task, args)
+    ensure_demonstrations(cell.task, data, DEMONSTRATIONS, progress=not args.no_progress, noise=action_noise(args))
+    print(f"[{cell.name}] rebuilding its weights: training from step {done or 0} to {config.steps} in {run_dir}",
+          flush=True)
+    train(config, run_dir, resume=done is not None)
+    return run_dir
+
+
 def cell_record(cell: Cell, config: TrainConfig, run_dir: Path, result: dict, trials: int) -> dict:
     scores = result["scores"]
     rows = read_metrics(run_dir)
@@ -722,6 +740,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--results", default="results/paper", help="tables and cell JSONs go under here")
     parser.add_argument("--summarise", action="store_true", help="only rebuild the table from finished cells")
     parser.add_argument(
+        "--rebuild-weights",
+        action="store_true",
+        help="also retrain finished cells whose weights are not on disk (a fresh clone has none), keeping their "
+        "committed scores: what residual_rl.py --tasks all and table3 need",
+    )
+    parser.add_argument(
         "--workers",
         type=int,
         default=1,
@@ -762,7 +786,8 @@ def run_plan(plan: list[Cell], args: argparse.Namespace, cells_dir: Path, result
         passed_over = []
         for cell in waiting:
             path = cells_dir / f"{cell.name}.json"
-            if _is_finished(path, cell, args):
+            finished = _is_finished(path, cell, args)
+            if finished and not args.rebuild_weights:
                 print(f"[{cell.name}] done ({read_cell(path)['mean']:.3f}), skipped", flush=True)
                 continue
             lock = Path(args.runs) / "table1" / f"{cell.name}.lock"
@@ -770,7 +795,9 @@ def run_plan(plan: list[Cell], args: argparse.Namespace, cells_dir: Path, result
             started = time.perf_counter()
             try:
                 with process_lock(lock, f"cell {cell.name}"):
-                    if _is_finished(path, cell, args):  # another worker finished it meanwhile
+                    if finished or _is_finished(path, cell, args):  # (or another worker finished it meanwhile)
+                        if args.rebuild_weights:
+                            rebuild_weights(cell, args)
                         continue
                     record = run_cell(cell, args, path)
             except LockedError as error:

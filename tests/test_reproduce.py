@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import shutil
 import subprocess
 import sys
 import time
@@ -282,6 +283,18 @@ def test_sweep_skips_finished_cells_and_re_evaluates_without_retraining(reproduc
     assert reproduce.cell_steps("WipeVase", args) == -(-windows // 32)
     with pytest.raises(ValueError, match="--epochs needs"):
         reproduce.cell_steps("WipeBoard", args)  # no data collected for it
+    # A fresh clone has the cells' JSON but not their weights: --rebuild-weights retrains the missing run into the
+    # folder the JSON names, and leaves the committed scores as they are.
+    record_path = cells / "WipeVase-dp_tactile-s0.json"
+    committed = record_path.read_text()
+    lost = Path(json.loads(committed)["checkpoint"]).parent.parent
+    shutil.rmtree(lost)
+    count = len(trainings)
+    reproduce.main([*command(steps=4), "--rebuild-weights"])
+    assert trainings[count:] == [(lost.name, False)] and reproduce.trained_steps(lost) == 4
+    assert record_path.read_text() == committed
+    reproduce.main([*command(steps=4), "--rebuild-weights"])  # nothing is missing now
+    assert len(trainings) == count + 1
 
 
 def test_compare_evals_pairs_the_trials_and_refuses_other_seeds(tmp_path):

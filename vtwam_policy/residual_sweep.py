@@ -68,7 +68,11 @@ def table1_base(task: str, table1_file: Path, seed: int = 0) -> str:
         if cell["task"] == task and cell["variant"] == "vtwam" and cell["seed"] == seed:
             run_dir = Path(cell["checkpoint"]).parent.parent  # <run>/checkpoints/step_N
             if not run_dir.is_dir():
-                raise ValueError(f"the Table I VT-WAM cell of {task} lists {cell['checkpoint']}, which is not here")
+                raise ValueError(
+                    f"the Table I VT-WAM cell of {task} lists {cell['checkpoint']}, which is not here (weights are "
+                    f"not committed): rebuild it with `python finetune/reproduce.py table1 --tasks {task} "
+                    f"--variants vtwam --seeds {seed} --rebuild-weights`"
+                )
             return str(run_dir)
     raise ValueError(f"{table1_file} has no finished VT-WAM cell of {task} with training seed {seed}: run "
                      f"`python finetune/reproduce.py table1 --tasks {task} --variants vtwam --seeds {seed}`")
