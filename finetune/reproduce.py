@@ -604,7 +604,7 @@ def summarise_table2(cells: list[dict], results: Path) -> dict:
     as a difference with its interval. Writes table2.json, table2.md and table2.png."""
     chosen = [c for c in cells if c["task"] in TABLE2_TASKS and c["variant"] in TABLE2_VARIANTS]
     entries, runs, draws = cell_entries(chosen, PAPER_TABLE2)
-    spread = training_seed_spread(chosen)
+    spread = training_seed_spread(cells)  # pooled over every two-seed cell, as Table I pools it
     orderings: dict[str, dict[str, dict]] = {}
     for task, variants in runs.items():
         for better, worse in TABLE2_ORDER:
