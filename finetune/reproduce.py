@@ -239,8 +239,9 @@ def trained_steps(run_dir: Path) -> int | None:
     return int(load_train_state(latest_checkpoint(run_dir))["step"])
 
 
-def run_cell(cell: Cell, args: argparse.Namespace, cell_path: Path) -> dict:
-    """Collect (if needed), train (or resume), evaluate one cell; write and return its JSON."""
+def train_cell(cell: Cell, args: argparse.Namespace) -> tuple[TrainConfig, Path]:
+    """Collect the task's demonstrations if needed, then train the cell's run to its last step (resuming a started
+    one; nothing when it is trained). Returns its training config and run folder."""
     data = cell_data_dir(cell.task, args)
     ensure_demonstrations(cell.task, data, DEMONSTRATIONS, progress=not args.no_progress, noise=action_noise(args))
     config = cell_train_config(cell, args)
@@ -255,6 +256,12 @@ def run_cell(cell: Cell, args: argparse.Namespace, cell_path: Path) -> dict:
     if done is None or done < config.steps:
         print(f"[{cell.name}] training from step {done or 0} to {config.steps} in {run_dir}", flush=True)
         train(config, run_dir, resume=done is not None)
+    return config, run_dir
+
+
+def run_cell(cell: Cell, args: argparse.Namespace, cell_path: Path) -> dict:
+    """Collect (if needed), train (or resume), evaluate one cell; write and return its JSON."""
+    config, run_dir = train_cell(cell, args)
     checkpoint = latest_checkpoint(run_dir)
     model = VTWAM.load(checkpoint)
     print(f"[{cell.name}] evaluating {args.trials} trials", flush=True)
@@ -263,24 +270,6 @@ def run_cell(cell: Cell, args: argparse.Namespace, cell_path: Path) -> dict:
     record = cell_record(cell, config, run_dir, result, args.trials)
     _atomic_write(cell_path, lambda temporary: temporary.write_text(json.dumps(record, indent=2)))
     return record
-
-
-def rebuild_weights(cell: Cell, args: argparse.Namespace) -> Path | None:
-    """Train a finished cell's run again where its weights are not on disk (they are never committed), into the
-    run folder its JSON names, without evaluating: the committed scores stay those of the original run. On CPU with
-    one thread the rebuilt weights are the original's up to the last bits that code changes since (e.g. the fused
-    AdamW) may move. Returns the run folder it trained, or None when the weights were there."""
-    config = cell_train_config(cell, args)
-    run_dir = cell_run_dir(cell, config, args)
-    done = trained_steps(run_dir)
-    if done is not None and done >= config.steps:
-        return None
-    data = cell_data_dir(cell.task, args)
-    ensure_demonstrations(cell.task, data, DEMONSTRATIONS, progress=not args.no_progress, noise=action_noise(args))
-    print(f"[{cell.name}] rebuilding its weights: training from step {done or 0} to {config.steps} in {run_dir}",
-          flush=True)
-    train(config, run_dir, resume=done is not None)
-    return run_dir
 
 
 def cell_record(cell: Cell, config: TrainConfig, run_dir: Path, result: dict, trials: int) -> dict:
@@ -385,8 +374,8 @@ def summarise_table1(cells: list[dict], results: Path) -> dict:
                     mean, delta, spread["training_sd"], entries, better, worse, shared
                 ),
             }
-    summary = {"entries": entries, "averages": averages, "differences": differences, "cells": cells}
-    summary["training_seeds"] = spread
+    summary = {"entries": entries, "averages": averages, "differences": differences, "cells": cells,
+               "training_seeds": spread}
     results.mkdir(parents=True, exist_ok=True)
     _atomic_write(results / "table1.json", lambda temporary: temporary.write_text(json.dumps(summary, indent=2)))
     _atomic_write(results / "table1.md", lambda temporary: temporary.write_text(table1_markdown(summary)))
@@ -797,7 +786,9 @@ def run_plan(plan: list[Cell], args: argparse.Namespace, cells_dir: Path, result
                 with process_lock(lock, f"cell {cell.name}"):
                     if finished or _is_finished(path, cell, args):  # (or another worker finished it meanwhile)
                         if args.rebuild_weights:
-                            rebuild_weights(cell, args)
+                            # weights are never committed: retrain a missing run into the folder the JSON names,
+                            # without evaluating, so the committed scores stay those of the original run
+                            train_cell(cell, args)
                         continue
                     record = run_cell(cell, args, path)
             except LockedError as error:
