@@ -16,9 +16,12 @@ metrics.jsonl, curve.jsonl, tensorboard/, checkpoint/, best/). The residual move
 Sweep mode (vtwam_policy/residual_sweep.py): every task on its Table I VT-WAM base (results/paper/table1.json)
 with its own scale (``TASK_SCALES``) and 120 000 frames, run folders runs/residual_rl/<task>-torchrl; finished
 runs are read, started ones resumed, so the same command continues a killed sweep. It copies each run's result
-files to results/residual_rl/<task>/ and writes results/residual_rl/summary.{json,md,png}:
+files to results/residual_rl/<task>/ and writes results/residual_rl/summary.{json,md,png}. Another learner
+(``--backend sb3 --algo sac``) keeps its own results (``<task>-sb3-sac/``, ``summary-sb3-sac.*``), and
+results/residual_rl/learners.{json,md} puts the learners side by side on the tasks both ran:
 
     MUJOCO_GL=egl python finetune/residual_rl.py --tasks all [--workers 1] [--total-frames N]
+    MUJOCO_GL=egl python finetune/residual_rl.py --tasks PeelCucumber WipeVase --backend sb3 --algo sac
     MUJOCO_GL=egl python finetune/residual_rl.py --tasks all --summarise   # only the summary of finished runs
 
 ``--quick``: the quick bc run as base (runs/bc/<task>-vtwam-quick, from ``python finetune/bc.py --quick``),
@@ -50,7 +53,8 @@ QUICK = {
     "max_episode_steps": 120,
 }
 FLAGS = ("task", "base", "backend", "algo", "scale", "gripper_scale", "total_frames", "frames_per_batch", "workers",
-         "eval_every", "eval_trials", "test_trials", "max_episode_steps", "seed", "lr", "minibatch_size", "ppo_epochs")
+         "eval_every", "eval_trials", "test_trials", "max_episode_steps", "seed", "lr", "minibatch_size", "ppo_epochs",
+         "reward_scale")
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -78,6 +82,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--ppo-epochs", type=int, default=None, help="PPO passes over each batch (default 5)")
     parser.add_argument("--lr", type=float, default=None, help="learning rate (default 3e-4)")
     parser.add_argument("--seed", type=int, default=None, help="seed (default 0)")
+    parser.add_argument("--reward-scale", type=float, default=None,
+                        help="multiplier of the reward the sb3 learner sees (default: SAC 20, PPO 1)")
     parser.add_argument("--out", default=None, help="run folder (default runs/residual_rl/<task>-<backend>...)")
     parser.add_argument("--resume", default=None, metavar="RUN", help="continue the run in RUN")
     parser.add_argument("--tasks", nargs="+", default=None, metavar="TASK",

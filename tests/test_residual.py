@@ -135,6 +135,21 @@ def test_residual_config_reads_runs_saved_before_gripper_scale_and_test_trials_a
         ResidualConfig.from_dict(ResidualConfig().to_dict() | {"test_trials": 0})
 
 
+def test_residual_reward_scale_is_sacs_twenty_ppos_one_and_old_runs_trained_unscaled():
+    from vtwam_policy.residual import ResidualConfig
+    from vtwam_policy.sb3_training import SAC_REWARD_SCALE
+
+    assert ResidualConfig(backend="sb3", algo="sac").reward_scale == SAC_REWARD_SCALE
+    assert ResidualConfig().reward_scale == ResidualConfig(backend="sb3", algo="ppo").reward_scale == 1.0
+    saved = ResidualConfig(backend="sb3", algo="sac").to_dict()
+    saved.pop("reward_scale")
+    assert ResidualConfig.from_dict(saved).reward_scale == 1.0  # a SAC run of before trained on the raw reward
+    with pytest.raises(ValueError, match="torchrl"):
+        ResidualConfig(reward_scale=2.0).validate()
+    with pytest.raises(ValueError, match="reward_scale"):
+        ResidualConfig(backend="sb3", algo="sac", reward_scale=-1.0).validate()
+
+
 def test_wrapper_passes_sb3_and_gymnasium_env_checkers():
     from gymnasium.utils.env_checker import check_env as gym_check_env
     from stable_baselines3.common.env_checker import check_env as sb3_check_env

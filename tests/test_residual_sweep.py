@@ -167,3 +167,47 @@ def test_capacity_force_rule_presses_less_above_target_more_below_and_nothing_in
     assert np.all(rule(pressing(0.2)) == 0)  # below the contact threshold: free space
     assert np.count_nonzero(rule(pressing(2.0))) == 1  # only the height
     env.close()
+
+
+def _finished_results(results: Path, config: ResidualConfig, payload: dict) -> None:
+    from vtwam_policy.residual_sweep import algorithm_suffix
+
+    folder = results / f"{config.task}{algorithm_suffix(config)}"
+    folder.mkdir(parents=True)
+    (folder / "config.json").write_text(json.dumps(config.to_dict()))
+    (folder / "eval.json").write_text(json.dumps(payload))
+
+
+def test_each_learner_keeps_its_results_and_the_learners_are_compared_per_task_on_shared_seeds(tmp_path):
+    from vtwam_policy.residual_sweep import LEARNERS_NAME, algorithm_label, algorithm_suffix, write_comparison
+
+    table1 = _table1(tmp_path, ["PeelCucumber", "WipeBoard"])
+    runs, results = tmp_path / "residual_runs", tmp_path / "results"
+    sac = sweep_config("PeelCucumber", table1, {"backend": "sb3", "algo": "sac"})
+    assert (algorithm_suffix(sac), algorithm_label(sac)) == ("-sb3-sac", "SB3 SAC") and sac.reward_scale == 20.0
+    ppo = sweep_config("PeelCucumber", table1, {})
+    assert (algorithm_suffix(ppo), algorithm_label(ppo)) == ("", "torchrl PPO")
+    run = runs / "PeelCucumber-sb3-sac"
+    run.mkdir(parents=True)
+    (run / "config.json").write_text(json.dumps(sac.to_dict()))
+    (run / "eval.json").write_text(json.dumps(_payload([0.0, 0.5] * 5, [1.0, 0.5] * 5)))
+    run_sweep(["PeelCucumber"], {"backend": "sb3", "algo": "sac"}, table1, runs, results, train=False)
+    assert (results / "PeelCucumber-sb3-sac" / "eval.json").is_file() and not (results / "PeelCucumber").exists()
+    assert "(SB3 SAC)" in (results / "summary-sb3-sac.md").read_text() and not (results / "summary.md").exists()
+    assert "No task has finished runs of two learners" in (results / f"{LEARNERS_NAME}.md").read_text()
+
+    _finished_results(results, ppo, _payload([0.0, 0.5] * 5, [0.5, 0.5] * 5))  # PPO gains 0.25, SAC 0.5
+    _finished_results(results, sweep_config("WipeBoard", table1, {}), _payload([0.0] * 10, [0.5] * 10))
+    comparison = write_comparison(results)
+    (block,) = comparison["tasks"]  # WipeBoard has one learner only
+    first, second = block["rows"]
+    assert block["task"] == "PeelCucumber" and [first["learner"], second["learner"]] == ["torchrl PPO", "SB3 SAC"]
+    assert "minus_first" not in first and second["minus_first"] == pytest.approx(0.25)
+    assert second["minus_first_ci95"][0] > 0  # every other trial gains 0.5, the rest are equal: paired
+    assert "| PeelCucumber | SB3 SAC | 0.25 | 120000 |" in (results / f"{LEARNERS_NAME}.md").read_text()
+
+    other = _payload([0.0] * 10, [1.0] * 10)
+    other["residual"]["seeds"] = [200_000 + i for i in range(10)]
+    (results / "PeelCucumber-sb3-sac" / "eval.json").write_text(json.dumps(other))
+    with pytest.raises(ValueError, match="different seeds"):
+        write_comparison(results)

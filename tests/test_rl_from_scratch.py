@@ -15,7 +15,6 @@ import vtwam_gym
 from vtwam_gym.wrappers import TACTILE_FEATURE_DIM, StateTouchObservation, _privileged_vector, tactile_features
 from vtwam_policy.evaluation import EVAL_KEYS, EVAL_SEED_BASE
 from vtwam_policy.rl_from_scratch import (
-    SAC_REWARD_SCALE,
     ScratchConfig,
     _make_vec_env,
     read_scratch_result,
@@ -23,6 +22,7 @@ from vtwam_policy.rl_from_scratch import (
     summary_markdown,
     train_scratch,
 )
+from vtwam_policy.sb3_training import SAC_REWARD_SCALE
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")  # conftest.py
 

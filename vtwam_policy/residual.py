@@ -36,7 +36,8 @@ Run folder::
                                   and the selected residual on the test seeds
     learning_curve.png            training score and validation score against frames, base as a line
     tensorboard/                  the metrics for TensorBoard
-    checkpoint/                   LATEST state (torchrl: state.pt; sb3: model.zip + state.json), atomic
+    checkpoint/                   LATEST state, swapped in atomically (torchrl: state.pt; sb3: model.zip,
+                                  SAC's replay_buffer.pkl, state.json)
     best/                         the selected residual (torchrl: actor.pt; sb3: model.zip) + state.json
 """
 
@@ -117,7 +118,16 @@ class ResidualConfig:
     max_episode_steps: int | None = None
     execute_steps: int = DEFAULT_EXECUTE_STEPS
     seed: int = 0
+    #: multiplier of the task's reward that the learner sees (SB3 only; None = the algorithm's default: SAC ×20,
+    #: see vtwam_policy.sb3_training.SAC_REWARD_SCALE; PPO ×1, its advantages are normalised per batch)
+    reward_scale: float | None = None
     progress: bool = True
+
+    def __post_init__(self) -> None:
+        if self.reward_scale is None:  # stored as a number so that config.json says what the run trained on
+            from vtwam_policy.sb3_training import default_reward_scale
+
+            self.reward_scale = default_reward_scale(self.algo)
 
     def validate(self) -> None:
         import vtwam_gym
@@ -149,6 +159,12 @@ class ResidualConfig:
                 raise ValueError(f"{name} must be a positive finite number, got {value!r}")
         if not (0 < self.gamma <= 1 and 0 <= self.gae_lambda <= 1):
             raise ValueError(f"gamma must be in (0, 1] and gae_lambda in [0, 1], got {self.gamma}, {self.gae_lambda}")
+        if not (isinstance(self.reward_scale, (int, float)) and math.isfinite(self.reward_scale)
+                and self.reward_scale > 0):
+            raise ValueError(f"reward_scale must be a positive finite number, got {self.reward_scale!r}")
+        if self.backend == "torchrl" and self.reward_scale != 1.0:
+            raise ValueError(f"reward_scale {self.reward_scale} is for the sb3 backend; torchrl's PPO trains on the "
+                             "task's reward (its advantages are normalised per batch)")
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -156,10 +172,11 @@ class ResidualConfig:
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> ResidualConfig:
         reject_unknown_fields(cls, values, "residual config fields")
-        # Runs saved before these fields existed scaled the gripper like the arm and tested on the validation
-        # trial count: read them as what they ran, so that --resume does not change them.
+        # Runs saved before these fields existed scaled the gripper like the arm, tested on the validation trial
+        # count and trained on the unscaled reward: read them as what they ran, so that --resume does not change
+        # them (and a SAC run of before is not resumed on another reward scale).
         values = {"gripper_scale": values.get("scale", cls.scale), "test_trials": values.get("eval_trials",
-                  cls.eval_trials)} | values
+                  cls.eval_trials), "reward_scale": 1.0} | values
         config = cls(**values)
         config.validate()
         return config
@@ -677,15 +694,19 @@ def ppo_update(batch, advantage, loss_module, optimizer, config: ResidualConfig)
 
 
 def make_sb3_env(config: ResidualConfig, base: VTWAM):
-    """The residual env with its observation filtered to the residual policy's inputs, in SB3's Monitor."""
+    """The residual env with its observation filtered to the residual policy's inputs, in SB3's Monitor, as the
+    one-env VecEnv SB3 trains on (its reward scaled by ``config.reward_scale``; the Monitor's returns are not).
+    Returns ``(scores, monitor, venv)``: the score recorder, the Monitor and the VecEnv."""
     from gymnasium.wrappers import FilterObservation
     from stable_baselines3.common.monitor import Monitor
+    from stable_baselines3.common.vec_env import DummyVecEnv
 
     from vtwam_policy.actor import RESIDUAL_OBS_KEYS
+    from vtwam_policy.sb3_training import with_reward_scale
 
-    env = config_env(config, base)
-    scores = EpisodeScores(env)
-    return scores, Monitor(FilterObservation(scores, list(RESIDUAL_OBS_KEYS)))
+    scores = EpisodeScores(config_env(config, base))
+    monitor = Monitor(FilterObservation(scores, list(RESIDUAL_OBS_KEYS)))
+    return scores, monitor, with_reward_scale(DummyVecEnv([lambda: monitor]), config.reward_scale)
 
 
 class EpisodeScores(gym.Wrapper):
@@ -741,19 +762,20 @@ def sb3_residual_fn(model):
 
 def train_sb3(config: ResidualConfig, run_dir: Path, resume: bool = False) -> dict[str, Any]:
     """SB3 PPO/SAC of the same residual, learning in chunks of ``eval_every`` frames; returns the eval.json
-    payload. One environment (SB3's PPO and SAC step it in this process)."""
+    payload. One environment (SB3's PPO and SAC step it in this process). A resumed run continues from its
+    checkpoint with SAC's replay buffer, reseeded with ``seed + frames``."""
     from stable_baselines3 import PPO, SAC
+
+    from vtwam_policy import sb3_training
 
     base = load_base(config.base)
     eval_env = config_env(config, base)
-    recorder, train_env = make_sb3_env(config, base)
+    recorder, monitor, train_env = make_sb3_env(config, base)
     algo = {"ppo": PPO, "sac": SAC}[config.algo]
     folder = run_dir / CHECKPOINT_DIR
     frames, wall_before = 0, 0.0
-    if resume and (folder / "model.zip").is_file():
-        model = algo.load(folder / "model.zip", env=train_env, device="cpu")
-        saved = json.loads((folder / "state.json").read_text())
-        frames, wall_before = saved["frames"], saved["wall_s"]
+    if resume and sb3_training.has_checkpoint(folder):
+        model, frames, wall_before = sb3_training.load_checkpoint(algo, folder, train_env, config.seed)
     else:
         model = make_sb3_model(config, train_env, run_dir / "tensorboard")
     started = time.perf_counter()
@@ -764,31 +786,29 @@ def train_sb3(config: ResidualConfig, run_dir: Path, resume: bool = False) -> di
     log = RunLog(run_dir, frames, config.total_frames, config.progress)
 
     def write_model(folder: Path) -> None:
-        model.save(folder / "model.zip")
+        model.save(folder / sb3_training.MODEL_FILE)
+
+    def write_checkpoint(target: Path) -> None:
+        sb3_training.write_checkpoint(model, target, frames, wall(), config.to_dict())
 
     validator = Validator(eval_env, config, run_dir, log, write_model) if config.eval_trials else None
     while frames < config.total_frames:
         chunk = min(config.eval_every, config.total_frames - frames)
         model.learn(total_timesteps=chunk, reset_num_timesteps=False)
         frames = int(model.num_timesteps)
-        recent_returns, recent_scores = train_env.get_episode_rewards()[-20:], recorder.scores[-20:]
+        recent_returns, recent_scores = monitor.get_episode_rewards()[-20:], recorder.scores[-20:]
         log.metrics({"frames": frames, "wall_s": wall(),
                      "episode_return": float(np.mean(recent_returns)) if recent_returns else None,
                      "episode_score": float(np.mean(recent_scores)) if recent_scores else None})
         if validator is not None:
-            validator.evaluate(sb3_residual_fn(model), frames, wall(), str(folder / "model.zip"))
-
-        def write(target: Path, frames=frames) -> None:
-            model.save(target / "model.zip")
-            (target / "state.json").write_text(json.dumps({"frames": frames, "wall_s": wall(),
-                                                           "config": config.to_dict()}))
-        save_state(run_dir, write)
+            validator.evaluate(sb3_residual_fn(model), frames, wall(), str(folder / sb3_training.MODEL_FILE))
+        save_state(run_dir, write_checkpoint)
     train_env.close()
     log.close()
     try:
         if validator is None:
             return {"frames": frames, "wall_s": wall()}
-        selected = algo.load(validator.selection.folder / "model.zip", device="cpu")
+        selected = algo.load(validator.selection.folder / sb3_training.MODEL_FILE, device="cpu")
         return validator.finish(sb3_residual_fn(selected), frames, wall())
     finally:
         eval_env.close()

@@ -54,6 +54,7 @@ TASK_SCALES: dict[str, float] = {
 #: files of a run folder that are results (copied to results/residual_rl/<task>/); weights stay in runs/
 RESULT_FILES = (CONFIG_FILE, METRICS_FILE, CURVE_FILE, BASE_EVAL_FILE, BASE_VALIDATION_FILE, EVAL_FILE, PLOT_FILE)
 SUMMARY_NAME = "summary"
+LEARNERS_NAME = "learners"  # the comparison of learners (PPO, SAC) on the tasks both ran
 LOCK_POLL_S = 60.0  # how often a sweep looks again at the runs another sweep holds
 #: the sweep's settings beside ResidualConfig's defaults: within the issue's 200 k frames and 1 h per task
 SWEEP_DEFAULTS: dict[str, Any] = {"total_frames": 120_000}
@@ -83,6 +84,17 @@ def run_name(config: ResidualConfig) -> str:
     return f"{config.task}-{config.backend}" + (f"-{config.algo}" if config.backend == "sb3" else "")
 
 
+def algorithm_suffix(config: ResidualConfig) -> str:
+    """``""`` for the sweep's default learner (torchrl PPO), else ``-sb3-<algo>``: what tells the results of one
+    learner from another's (``results/residual_rl/<task><suffix>/``, ``summary<suffix>.*``)."""
+    return "" if config.backend == "torchrl" else f"-{config.backend}-{config.algo}"
+
+
+def algorithm_label(config: ResidualConfig) -> str:
+    """``torchrl PPO`` or ``SB3 SAC``: the learner in a table."""
+    return f"{'SB3' if config.backend == 'sb3' else config.backend} {config.algo.upper()}"
+
+
 def sweep_config(task: str, table1_file: Path, overrides: dict[str, Any]) -> ResidualConfig:
     """The task's run: its Table I base and scale, then ``overrides`` (explicit command-line settings)."""
     values = {"task": task, "base": table1_base(task, table1_file), "scale": TASK_SCALES[task]} | SWEEP_DEFAULTS
@@ -106,9 +118,9 @@ def run_task(config: ResidualConfig, runs_root: Path) -> Path:
     return run_dir
 
 
-def copy_results(run_dir: Path, results_root: Path, task: str) -> Path:
-    """Copy the run's result files (not its weights) to ``results_root/<task>/``."""
-    target = results_root / task
+def copy_results(run_dir: Path, results_root: Path, name: str) -> Path:
+    """Copy the run's result files (not its weights) to ``results_root/<name>/``."""
+    target = results_root / name
     target.mkdir(parents=True, exist_ok=True)
     for name in RESULT_FILES:
         if (run_dir / name).is_file():
@@ -218,37 +230,133 @@ def plot_summary(summary: dict[str, Any], path: Path) -> Path:
     return save_figure(figure, path)
 
 
-def write_summary(payloads: dict[str, dict[str, Any]], results_root: Path) -> dict[str, Any]:
-    """Write ``summary.{json,md,png}`` under ``results_root``; returns the summary."""
+def write_summary(payloads: dict[str, dict[str, Any]], results_root: Path, suffix: str = "",
+                  learner: str = "torchrl PPO") -> dict[str, Any]:
+    """Write ``summary<suffix>.{json,md,png}`` under ``results_root`` (``suffix``: :func:`algorithm_suffix`,
+    ``learner``: :func:`algorithm_label` of the runs); returns the summary."""
     from vtwam_policy.model import _atomic_write
 
-    summary = summarise(payloads)
+    summary = summarise(payloads) | {"learner": learner}
     results_root.mkdir(parents=True, exist_ok=True)
-    _atomic_write(results_root / f"{SUMMARY_NAME}.json", lambda p: p.write_text(json.dumps(summary, indent=2)))
-    markdown = "# Residual RL on the Table I bases\n\n" + summary_markdown(summary)
-    _atomic_write(results_root / f"{SUMMARY_NAME}.md", lambda p: p.write_text(markdown))
+    stem = f"{SUMMARY_NAME}{suffix}"
+    _atomic_write(results_root / f"{stem}.json", lambda p: p.write_text(json.dumps(summary, indent=2)))
+    markdown = f"# Residual RL on the Table I bases ({learner})\n\n" + summary_markdown(summary)
+    _atomic_write(results_root / f"{stem}.md", lambda p: p.write_text(markdown))
     if summary["rows"]:
-        plot_summary(summary, results_root / f"{SUMMARY_NAME}.png")
+        plot_summary(summary, results_root / f"{stem}.png")
     return summary
+
+
+def finished_results(results_root: Path) -> list[tuple[ResidualConfig, dict[str, Any]]]:
+    """Every finished run copied under ``results_root`` (a ``<name>/`` holding config.json and eval.json):
+    ``(config, eval.json payload)`` pairs in folder order."""
+    found = []
+    for folder in sorted(path for path in results_root.iterdir() if path.is_dir()):
+        if (folder / CONFIG_FILE).is_file() and (folder / EVAL_FILE).is_file():
+            found.append((read_run_config(folder), json.loads((folder / EVAL_FILE).read_text())))
+    return found
+
+
+def compare_learners(results: list[tuple[ResidualConfig, dict[str, Any]]]) -> dict[str, Any]:
+    """Per task with runs of two or more learners: each learner's base and base + residual on the test seeds
+    (95 % bootstrap intervals), frames, wall time, and each learner's residual minus the first learner's, paired
+    over the shared test seeds. The bases of two runs may differ in their last bits (weights rebuilt by
+    ``reproduce.py --rebuild-weights``), so each row keeps its own base."""
+    from vtwam_policy.stats import bootstrap_mean_interval
+
+    by_task: dict[str, list[tuple[ResidualConfig, dict[str, Any]]]] = {}
+    for config, payload in results:
+        by_task.setdefault(config.task, []).append((config, payload))
+    tasks = []
+    for task, runs in by_task.items():
+        if len({algorithm_label(config) for config, _ in runs}) < 2:
+            continue
+        seeds = runs[0][1]["residual"]["seeds"]
+        if any(payload["residual"]["seeds"] != seeds for _, payload in runs):
+            raise ValueError(f"{task}: the learners' residuals were tested on different seeds")
+        reference = np.asarray(runs[0][1]["residual"]["scores"], float)
+        rows = []
+        for config, payload in runs:
+            base, residual = (np.asarray(payload[side]["scores"], float) for side in ("base", "residual"))
+            row = {"learner": algorithm_label(config), "scale": config.scale, "frames": payload["frames"],
+                   "wall_min": payload["wall_s"] / 60, "trials": len(residual),
+                   "base": float(base.mean()), "base_ci95": bootstrap_mean_interval(base),
+                   "residual": float(residual.mean()),
+                   "residual_ci95": bootstrap_mean_interval(residual),
+                   "improvement": float(residual.mean() - base.mean()),
+                   "improvement_ci95": bootstrap_mean_interval(residual - base),
+                   "selected_frames": payload["selected_frames"]}
+            if rows:
+                row["minus_first"] = float(residual.mean() - reference.mean())
+                row["minus_first_ci95"] = bootstrap_mean_interval(residual - reference)
+            rows.append(row)
+        tasks.append({"task": task, "rows": rows})
+    return {"tasks": tasks}
+
+
+def comparison_markdown(comparison: dict[str, Any]) -> str:
+    """The learners side by side, one block of rows per task."""
+    if not comparison["tasks"]:
+        return "No task has finished runs of two learners yet.\n"
+    lines = ["| task | learner | scale | frames | base | base + residual | difference | vs the first learner | "
+             "wall (min) | selected at |", "|---|---|---|---|---|---|---|---|---|---|"]
+
+    def interval(value: float, ci: list | tuple, signed: bool = False) -> str:
+        form = "{:+.3f}" if signed else "{:.3f}"
+        return f"{form.format(value)} [{form.format(ci[0])}, {form.format(ci[1])}]"
+
+    for block in comparison["tasks"]:
+        for row in block["rows"]:
+            versus = interval(row["minus_first"], row["minus_first_ci95"], signed=True) if "minus_first" in row \
+                else "–"
+            lines.append(f"| {block['task']} | {row['learner']} | {row['scale']} | {row['frames']} | "
+                         f"{interval(row['base'], row['base_ci95'])} | "
+                         f"{interval(row['residual'], row['residual_ci95'])} | "
+                         f"{interval(row['improvement'], row['improvement_ci95'], signed=True)} | {versus} | "
+                         f"{row['wall_min']:.0f} | {row['selected_frames']} |")
+    lines += ["", "Disturbed test trials (seeds 100000+), the same seeds for every learner; 95 % bootstrap intervals "
+              "over trials, paired where two columns are compared (one training seed each). \"vs the first learner\" "
+              "is this learner's base + residual minus the first row's, trial by trial."]
+    return "\n".join(lines) + "\n"
+
+
+def write_comparison(results_root: Path) -> dict[str, Any]:
+    """``learners.{json,md}`` under ``results_root``: :func:`compare_learners` of every finished run there."""
+    from vtwam_policy.model import _atomic_write
+
+    comparison = compare_learners(finished_results(results_root))
+    _atomic_write(results_root / f"{LEARNERS_NAME}.json", lambda p: p.write_text(json.dumps(comparison, indent=2)))
+    markdown = "# Residual RL: the learners compared at equal frames\n\n" + comparison_markdown(comparison)
+    _atomic_write(results_root / f"{LEARNERS_NAME}.md", lambda p: p.write_text(markdown))
+    return comparison
 
 
 def run_sweep(tasks: list[str], overrides: dict[str, Any], table1_file: Path, runs_root: Path, results_root: Path,
               train: bool = True) -> dict[str, Any]:
     """Run (``train``) or only collect each task's residual run, copy its results, write the summary of the
-    finished ones after each task (so a killed sweep leaves the summary of what it finished). A task whose run is
-    not finished is left out of the summary (``train=False``)."""
+    finished ones after each task (so a killed sweep leaves the summary of what it finished), and the
+    comparison of learners. A task whose run is not finished is left out of the summary (``train=False``).
+    The learner (``backend``, ``algo`` in ``overrides``) names the results: ``<task><suffix>/`` and
+    ``summary<suffix>.*`` (:func:`algorithm_suffix`)."""
     from vtwam_policy.data import LockedError
 
     payloads: dict[str, dict[str, Any]] = {}
+    suffix = learner = None
 
     def finished_in_order() -> dict[str, dict[str, Any]]:
         return {task: payloads[task] for task in tasks if task in payloads}
+
+    def write_all() -> dict[str, Any]:
+        summary = write_summary(finished_in_order(), results_root, suffix, learner)
+        write_comparison(results_root)
+        return summary
 
     waiting = list(tasks)
     while waiting:
         passed_over = []
         for task in waiting:
             config = sweep_config(task, table1_file, overrides)
+            suffix, learner = algorithm_suffix(config), algorithm_label(config)
             try:
                 run_dir = run_task(config, runs_root) if train else runs_root / run_name(config)
             except LockedError as error:  # another sweep trains it: come back once the others are done
@@ -256,10 +364,10 @@ def run_sweep(tasks: list[str], overrides: dict[str, Any], table1_file: Path, ru
                 passed_over.append(task)
                 continue
             if (run_dir / EVAL_FILE).is_file():
-                copy_results(run_dir, results_root, task)
+                copy_results(run_dir, results_root, f"{task}{suffix}")
                 payloads[task] = json.loads((run_dir / EVAL_FILE).read_text())
-                write_summary(finished_in_order(), results_root)
+                write_all()
         if passed_over:
             time.sleep(LOCK_POLL_S)
         waiting = passed_over
-    return write_summary(finished_in_order(), results_root)
+    return write_all()

@@ -39,8 +39,8 @@ from typing import Any
 
 import numpy as np
 import torch
-from stable_baselines3.common.vec_env import VecEnvWrapper
 
+from vtwam_policy import sb3_training
 from vtwam_policy.config import reject_unknown_fields
 from vtwam_policy.evaluation import EVAL_KEYS, EVAL_SEED_BASE, VALIDATION_SEED_BASE, evaluation_seeds, run_trial
 from vtwam_policy.model import _atomic_write, save_figure
@@ -60,13 +60,6 @@ from vtwam_policy.residual import (
 
 ALGOS = ("sac", "ppo")
 MODE = "state+touch"
-REPLAY_FILE = "replay_buffer.pkl"
-#: SAC's reward multiplier when ``reward_scale`` is None.  The dense reward pays ~0.01 a step, far below SAC's
-#: entropy bonus at its initial coefficient (1.0 · ~6 nats): unscaled, the soft Q-values are the entropy's
-#: (~38 at 30 k frames on WipeVase against returns of ~0-2), the entropy coefficient falls to 0.001 by 55 k frames
-#: and the policy never learns to wipe (score 0.000 after 200 k frames).  PPO's advantages are normalised per batch,
-#: so its reward scale does not matter (1.0).
-SAC_REWARD_SCALE = 20.0
 #: below any score (scores lie in [0, 1]): the untrained policy is the selection's first candidate, and the
 #: first validation evaluation always replaces it
 NO_SCORE = -1.0
@@ -106,7 +99,7 @@ class ScratchConfig:
 
     def __post_init__(self) -> None:
         if self.reward_scale is None:  # the algorithm's default, stored as a number so that config.json says it
-            self.reward_scale = SAC_REWARD_SCALE if self.algo == "sac" else 1.0
+            self.reward_scale = sb3_training.default_reward_scale(self.algo)
 
     def validate(self) -> None:
         import vtwam_gym
@@ -162,22 +155,7 @@ def _make_vec_env(config: ScratchConfig):
               else DummyVecEnv([factory]))
     vector.seed(config.seed)
     monitored = VecMonitor(vector, info_keywords=("score",))
-    return monitored if config.reward_scale == 1.0 else ScaledReward(monitored, config.reward_scale)
-
-
-class ScaledReward(VecEnvWrapper):
-    """Multiplies the rewards by ``scale`` above the VecMonitor (whose episode returns stay unscaled)."""
-
-    def __init__(self, venv, scale: float) -> None:
-        super().__init__(venv)
-        self.scale = scale
-
-    def reset(self):
-        return self.venv.reset()
-
-    def step_wait(self):
-        observations, rewards, dones, infos = self.venv.step_wait()
-        return observations, rewards * self.scale, dones, infos
+    return sb3_training.with_reward_scale(monitored, config.reward_scale)
 
 
 def make_model(config: ScratchConfig, env, tensorboard_dir: Path):
@@ -273,13 +251,8 @@ def train_scratch(config: ScratchConfig, run_dir: str | os.PathLike, resume: boo
     eval_env = make_state_touch_env(config.task, config.disturbance, config.max_episode_steps)
     folder = run_dir / CHECKPOINT_DIR
     frames, wall_before = 0, 0.0
-    if resume and (folder / "model.zip").is_file():
-        model = algo.load(folder / "model.zip", env=train_env, device="cpu")
-        if config.algo == "sac":
-            model.load_replay_buffer(folder / REPLAY_FILE)
-        saved = json.loads((folder / "state.json").read_text())
-        frames, wall_before = int(saved["frames"]), float(saved["wall_s"])
-        model.set_random_seed(config.seed + frames)  # also seeds train_env
+    if resume and sb3_training.has_checkpoint(folder):
+        model, frames, wall_before = sb3_training.load_checkpoint(algo, folder, train_env, config.seed)
     else:
         model = make_model(config, train_env, run_dir / "tensorboard")
     started = time.perf_counter()
@@ -288,14 +261,10 @@ def train_scratch(config: ScratchConfig, run_dir: str | os.PathLike, resume: boo
         return wall_before + time.perf_counter() - started
 
     def write_model(target: Path) -> None:
-        model.save(target / "model.zip")
+        model.save(target / sb3_training.MODEL_FILE)
 
     def write_checkpoint(target: Path) -> None:
-        model.save(target / "model.zip")
-        if config.algo == "sac":
-            model.save_replay_buffer(target / REPLAY_FILE)
-        (target / "state.json").write_text(json.dumps({"frames": frames, "wall_s": wall(),
-                                                       "config": config.to_dict()}))
+        sb3_training.write_checkpoint(model, target, frames, wall(), config.to_dict())
 
     log = RunLog(run_dir, frames, config.total_frames, config.progress, desc=f"{config.task} {config.algo}")
     selection = BestOnValidation(run_dir, NO_SCORE, write_model)
