@@ -8,13 +8,16 @@ load falls on all alike:
   before the latent table);
 - ``latents_fp32``: the frames encoded once (``vtwam_policy.latents.encode_dataset_frames``), every step
   gathers tokens (what ``train()`` does), no autocast (``TrainConfig.precision="fp32"``);
-- ``latents_bf16``: the same under bf16 autocast (``precision="bf16"``, the default).
+- ``latents_bf16``: the same under bf16 autocast (``precision="bf16"``, the default);
+- ``compare`` (only with ``--compare KEY=VALUE ...``): ``latents_bf16`` of a second model with those config
+  overrides on top of ``--model``'s (e.g. ``--compare 'visual_offsets=[16]'``), timed in the same rounds, so
+  that its speed-up over ``latents_bf16`` is a ratio of one run.
 
 Each step is cut into sample / encode / forward / backward / optimiser (clip + AdamW) with wall clocks.
 The report also gives the projected minutes of the default job's 3000 steps at the measured rate.
 
     MUJOCO_GL=egl .venv/bin/python benchmarks/train_throughput.py [--data data/WipeVase] [--variant vtwam]
-        [--steps 40] [--rounds 3] [--batch-size 16] [--threads N] [--model KEY=VALUE ...]
+        [--steps 40] [--rounds 3] [--batch-size 16] [--threads N] [--model KEY=VALUE ...] [--compare KEY=VALUE ...]
         [--out benchmarks/results/train_throughput.json]
 
 ``--data`` is collected (100 demonstrations, ~1 min) if absent.
@@ -100,6 +103,20 @@ def summarise(times: dict[str, list[float]], batch_size: int) -> dict:
     }
 
 
+def training_setup(data: str, variant: str, overrides: dict):
+    """The tiny ``variant`` with ``overrides`` on ``data``: ``(model, dataset, latents, optimizer, encode_s)``,
+    the model in train mode with the dataset's normalisation and its latent table."""
+    dataset = DemoDataset(data, VTWAMConfig.tiny(variant, **overrides))
+    torch.manual_seed(0)
+    model = VTWAM(VTWAMConfig.tiny(variant, default_instruction=dataset.metadata["instruction"], **overrides))
+    model.set_normalization(dataset.stats)
+    started = time.perf_counter()
+    latents = encode_dataset_frames(model, dataset)
+    encode_s = time.perf_counter() - started
+    model.train()
+    return model, dataset, latents, make_optimizer(model, 1e-4, 1e-2), encode_s
+
+
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--data", default="data/WipeVase")
@@ -116,6 +133,14 @@ def main(argv: list[str] | None = None) -> dict:
         metavar="KEY=VALUE",
         help="model config override, as in bc.py",
     )
+    parser.add_argument(
+        "--compare",
+        type=config_override_argument,
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="also time a second model with these overrides (way 'compare', bf16 on its own latents)",
+    )
     parser.add_argument("--out", default=None)
     args = parser.parse_args(argv)
     overrides = dict(args.model)
@@ -123,27 +148,32 @@ def main(argv: list[str] | None = None) -> dict:
     ensure_demonstrations("WipeVase", args.data, progress=False)  # 100 demonstrations if the folder has none
     report = report_header("train_throughput") | {"variant": args.variant, "batch_size": args.batch_size}
     report["model_overrides"] = overrides
-    dataset = DemoDataset(args.data, VTWAMConfig.tiny(args.variant, **overrides))
-    torch.manual_seed(0)
-    model = VTWAM(VTWAMConfig.tiny(args.variant, default_instruction=dataset.metadata["instruction"], **overrides))
-    model.set_normalization(dataset.stats)
-    started = time.perf_counter()
-    latents = encode_dataset_frames(model, dataset)
+    model, dataset, latents, optimizer, encode_s = training_setup(args.data, args.variant, overrides)
     report["latent_table"] = {
         "frames": latents.num_frames,
-        "encode_s": round(time.perf_counter() - started, 2),
+        "encode_s": round(encode_s, 2),
         "megabytes": round(latents.nbytes() / 2**20, 1),
     }
-    model.train()
-    optimizer = make_optimizer(model, 1e-4, 1e-2)
     generator = torch.Generator().manual_seed(0)
-    for precision in ("fp32", "bf16"):  # warm-up
-        timed_steps(model, dataset, optimizer, latents, 5, args.batch_size, generator, precision)
-    settings = {"frames": (None, "fp32"), "latents_fp32": (latents, "fp32"), "latents_bf16": (latents, "bf16")}
+    # way -> (model, dataset, latents or None, optimizer, precision)
+    settings = {
+        "frames": (model, dataset, None, optimizer, "fp32"),
+        "latents_fp32": (model, dataset, latents, optimizer, "fp32"),
+        "latents_bf16": (model, dataset, latents, optimizer, "bf16"),
+    }
+    if args.compare:
+        report["compare_overrides"] = dict(args.compare)
+        other, other_data, other_latents, other_optimizer, _ = training_setup(
+            args.data, args.variant, overrides | dict(args.compare)
+        )
+        settings["compare"] = (other, other_data, other_latents, other_optimizer, "bf16")
+    for way_model, way_data, table, way_optimizer, precision in settings.values():  # warm-up
+        timed_steps(way_model, way_data, way_optimizer, table, 5, args.batch_size, generator, precision)
     ways: dict[str, dict[str, list[float]]] = {way: {p: [] for p in PHASES} for way in settings}
     for _ in range(args.rounds):
-        for way, (table, precision) in settings.items():
-            times = timed_steps(model, dataset, optimizer, table, args.steps, args.batch_size, generator, precision)
+        for way, (way_model, way_data, table, way_optimizer, precision) in settings.items():
+            times = timed_steps(way_model, way_data, way_optimizer, table, args.steps, args.batch_size, generator,
+                                precision)
             for phase in PHASES:
                 ways[way][phase] += times[phase]
     report["threads"] = args.threads
@@ -151,6 +181,8 @@ def main(argv: list[str] | None = None) -> dict:
     step_ms = {way: summary["step_ms"] for way, summary in report["ways"].items()}
     report["speedup_latents_vs_frames"] = round(step_ms["frames"] / step_ms["latents_fp32"], 3)
     report["speedup_bf16_vs_fp32"] = round(step_ms["latents_fp32"] / step_ms["latents_bf16"], 3)
+    if args.compare:
+        report["speedup_compare_vs_bf16"] = round(step_ms["latents_bf16"] / step_ms["compare"], 3)
     emit_report(report, args.out)
     return report
 

@@ -159,3 +159,18 @@ def test_train_throughput_times_every_way_of_the_step_and_every_phase(tmp_path):
     ways = report["ways"]
     assert report["speedup_latents_vs_frames"] == round(ways["frames"]["step_ms"] / ways["latents_fp32"]["step_ms"], 3)
     assert report["speedup_bf16_vs_fp32"] == round(ways["latents_fp32"]["step_ms"] / ways["latents_bf16"]["step_ms"], 3)
+
+
+def test_train_throughput_times_a_second_model_in_the_same_rounds(tmp_path):
+    from vtwam_policy.data import collect_demonstrations
+
+    data = tmp_path / "WipeVase"
+    collect_demonstrations("WipeVase", 1, data, disturbed_fraction=0.0, workers=1)
+    benchmark = _load_benchmark("train_throughput")
+    report = benchmark.main(["--data", str(data), "--steps", "2", "--rounds", "1", "--batch-size", "2", "--model",
+                             "visual_patch=4", "--compare", "visual_offsets=[16]"])
+    assert report["compare_overrides"] == {"visual_offsets": [16]} and report["model_overrides"] == {"visual_patch": 4}
+    assert set(report["ways"]) == {"frames", "latents_fp32", "latents_bf16", "compare"}
+    assert report["ways"]["compare"]["steps"] == 2 and report["ways"]["compare"]["median_ms"]["encode"] == 0
+    ways = report["ways"]
+    assert report["speedup_compare_vs_bf16"] == round(ways["latents_bf16"]["step_ms"] / ways["compare"]["step_ms"], 3)
