@@ -7,6 +7,7 @@ training itself is tested end to end in tests/test_residual.py.
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -169,13 +170,17 @@ def test_capacity_force_rule_presses_less_above_target_more_below_and_nothing_in
     env.close()
 
 
-def _finished_results(results: Path, config: ResidualConfig, payload: dict) -> None:
+def _finished_results(results: Path, config: ResidualConfig, payload: dict | None) -> Path:
     from vtwam_policy.residual_sweep import algorithm_suffix
 
     folder = results / f"{config.task}{algorithm_suffix(config)}"
     folder.mkdir(parents=True)
     (folder / "config.json").write_text(json.dumps(config.to_dict()))
-    (folder / "eval.json").write_text(json.dumps(payload))
+    if payload is not None:
+        (folder / "eval.json").write_text(json.dumps(payload))
+        (folder / "curve.jsonl").write_text("".join(json.dumps(row | {"wall_s": 600.0}) + "\n"
+                                                    for row in payload["curve"]))
+    return folder
 
 
 def test_each_learner_keeps_its_results_and_the_learners_are_compared_per_task_on_shared_seeds(tmp_path):
@@ -194,13 +199,26 @@ def test_each_learner_keeps_its_results_and_the_learners_are_compared_per_task_o
     run_sweep(["PeelCucumber"], {"backend": "sb3", "algo": "sac"}, table1, runs, results, train=False)
     assert (results / "PeelCucumber-sb3-sac" / "eval.json").is_file() and not (results / "PeelCucumber").exists()
     assert "(SB3 SAC)" in (results / "summary-sb3-sac.md").read_text() and not (results / "summary.md").exists()
-    assert "No task has finished runs of two learners" in (results / f"{LEARNERS_NAME}.md").read_text()
+    assert "No task has runs of two learners" in (results / f"{LEARNERS_NAME}.md").read_text()
 
+    ppo_folder = _finished_results(results, ppo, None)  # started: its validation curve only
+    (ppo_folder / "curve.jsonl").write_text(json.dumps({"frames": 20_000, "wall_s": 300.0, "validation_score": 0.45})
+                                            + "\n")
+    (ppo_folder / "eval_base_validation.json").write_text(json.dumps({"mean_score": 0.35}))
+    (block,) = write_comparison(results)["tasks"]
+    assert [row["learner"] for row in block["test"]] == ["SB3 SAC"]  # only finished runs are tested
+    assert [(run["learner"], run["finished"]) for run in block["validation"]] == [("torchrl PPO", False),
+                                                                                  ("SB3 SAC", True)]
+    assert block["validation"][0]["curve"] == [{"frames": 20_000, "validation_score": 0.45, "wall_min": 5.0}]
+    markdown = (results / f"{LEARNERS_NAME}.md").read_text()
+    assert "| PeelCucumber | torchrl PPO (unfinished) | 0.350 | 0.450 |" in markdown
+
+    shutil.rmtree(ppo_folder)
     _finished_results(results, ppo, _payload([0.0, 0.5] * 5, [0.5, 0.5] * 5))  # PPO gains 0.25, SAC 0.5
     _finished_results(results, sweep_config("WipeBoard", table1, {}), _payload([0.0] * 10, [0.5] * 10))
     comparison = write_comparison(results)
     (block,) = comparison["tasks"]  # WipeBoard has one learner only
-    first, second = block["rows"]
+    first, second = block["test"]
     assert block["task"] == "PeelCucumber" and [first["learner"], second["learner"]] == ["torchrl PPO", "SB3 SAC"]
     assert "minus_first" not in first and second["minus_first"] == pytest.approx(0.25)
     assert second["minus_first_ci95"][0] > 0  # every other trial gains 0.5, the rest are equal: paired
@@ -211,3 +229,17 @@ def test_each_learner_keeps_its_results_and_the_learners_are_compared_per_task_o
     (results / "PeelCucumber-sb3-sac" / "eval.json").write_text(json.dumps(other))
     with pytest.raises(ValueError, match="different seeds"):
         write_comparison(results)
+
+
+def test_summarising_needs_no_weights_but_training_does(tmp_path):
+    table1 = _table1(tmp_path, ["PeelCucumber"])
+    runs, results = tmp_path / "residual_runs", tmp_path / "results"
+    _finished_run(runs, sweep_config("PeelCucumber", table1, {}), _payload([0.0] * 4, [0.5] * 4))
+    shutil.rmtree(tmp_path / "runs" / "PeelCucumber-vtwam-s0-abc")  # a fresh clone: weights are not committed
+    summary = run_sweep(["PeelCucumber"], {}, table1, runs, results, train=False)
+    assert [row["task"] for row in summary["rows"]] == ["PeelCucumber"]
+    shutil.rmtree(runs)  # nor the run folders: the results hold a copy of each finished run
+    again = run_sweep(["PeelCucumber"], {}, table1, runs, results, train=False)
+    assert again["rows"] == summary["rows"] and "| PeelCucumber |" in (results / "summary.md").read_text()
+    with pytest.raises(ValueError, match="--rebuild-weights"):
+        run_sweep(["PeelCucumber"], {}, table1, runs, results)

@@ -30,6 +30,7 @@ from vtwam_policy.residual import (
     PLOT_FILE,
     ResidualConfig,
     changed_settings,
+    read_jsonl,
     read_run_config,
     train_residual,
 )
@@ -60,15 +61,16 @@ LOCK_POLL_S = 60.0  # how often a sweep looks again at the runs another sweep ho
 SWEEP_DEFAULTS: dict[str, Any] = {"total_frames": 120_000}
 
 
-def table1_base(task: str, table1_file: Path, seed: int = 0) -> str:
-    """The run folder of ``task``'s Table I VT-WAM cell of training ``seed`` (the base the table reports)."""
+def table1_base(task: str, table1_file: Path, seed: int = 0, require_weights: bool = True) -> str:
+    """The run folder of ``task``'s Table I VT-WAM cell of training ``seed`` (the base the table reports);
+    ``require_weights``: refuse a folder that is not here (not needed to summarise finished runs)."""
     if not table1_file.is_file():
         raise ValueError(f"{table1_file} does not exist: run `python finetune/reproduce.py table1 --variants vtwam` "
                          "first (the residual's bases are its cells)")
     for cell in json.loads(table1_file.read_text())["cells"]:
         if cell["task"] == task and cell["variant"] == "vtwam" and cell["seed"] == seed:
             run_dir = Path(cell["checkpoint"]).parent.parent  # <run>/checkpoints/step_N
-            if not run_dir.is_dir():
+            if require_weights and not run_dir.is_dir():
                 raise ValueError(
                     f"the Table I VT-WAM cell of {task} lists {cell['checkpoint']}, which is not here (weights are "
                     f"not committed): rebuild it with `python finetune/reproduce.py table1 --tasks {task} "
@@ -95,9 +97,11 @@ def algorithm_label(config: ResidualConfig) -> str:
     return f"{'SB3' if config.backend == 'sb3' else config.backend} {config.algo.upper()}"
 
 
-def sweep_config(task: str, table1_file: Path, overrides: dict[str, Any]) -> ResidualConfig:
+def sweep_config(task: str, table1_file: Path, overrides: dict[str, Any],
+                 require_weights: bool = True) -> ResidualConfig:
     """The task's run: its Table I base and scale, then ``overrides`` (explicit command-line settings)."""
-    values = {"task": task, "base": table1_base(task, table1_file), "scale": TASK_SCALES[task]} | SWEEP_DEFAULTS
+    base = table1_base(task, table1_file, require_weights=require_weights)
+    values = {"task": task, "base": base, "scale": TASK_SCALES[task]} | SWEEP_DEFAULTS
     values |= overrides
     config = ResidualConfig(**values)
     config.validate()
@@ -247,76 +251,114 @@ def write_summary(payloads: dict[str, dict[str, Any]], results_root: Path, suffi
     return summary
 
 
-def finished_results(results_root: Path) -> list[tuple[ResidualConfig, dict[str, Any]]]:
-    """Every finished run copied under ``results_root`` (a ``<name>/`` holding config.json and eval.json):
-    ``(config, eval.json payload)`` pairs in folder order."""
+def learner_results(results_root: Path) -> list[dict[str, Any]]:
+    """Every run copied under ``results_root`` (a ``<name>/`` holding its config.json), finished or not, in folder
+    order: ``{"config", "eval"}`` (the eval.json payload, None while the run is unfinished), ``"curve"`` (its
+    validation rows) and ``"base_validation"`` (the base's validation score, None if not measured yet)."""
     found = []
     for folder in sorted(path for path in results_root.iterdir() if path.is_dir()):
-        if (folder / CONFIG_FILE).is_file() and (folder / EVAL_FILE).is_file():
-            found.append((read_run_config(folder), json.loads((folder / EVAL_FILE).read_text())))
+        if not (folder / CONFIG_FILE).is_file():
+            continue
+        payload = json.loads((folder / EVAL_FILE).read_text()) if (folder / EVAL_FILE).is_file() else None
+        curve = read_jsonl(folder / CURVE_FILE) if (folder / CURVE_FILE).is_file() else []
+        base_file = folder / BASE_VALIDATION_FILE
+        base = json.loads(base_file.read_text())["mean_score"] if base_file.is_file() else None
+        found.append({"config": read_run_config(folder), "eval": payload, "curve": curve, "base_validation": base})
     return found
 
 
-def compare_learners(results: list[tuple[ResidualConfig, dict[str, Any]]]) -> dict[str, Any]:
-    """Per task with runs of two or more learners: each learner's base and base + residual on the test seeds
-    (95 % bootstrap intervals), frames, wall time, and each learner's residual minus the first learner's, paired
-    over the shared test seeds. The bases of two runs may differ in their last bits (weights rebuilt by
-    ``reproduce.py --rebuild-weights``), so each row keeps its own base."""
+def _test_row(config: ResidualConfig, payload: dict[str, Any], reference: np.ndarray | None) -> dict[str, Any]:
+    """One finished learner on the test seeds, and its residual minus ``reference`` (the first learner's)."""
     from vtwam_policy.stats import bootstrap_mean_interval
 
-    by_task: dict[str, list[tuple[ResidualConfig, dict[str, Any]]]] = {}
-    for config, payload in results:
-        by_task.setdefault(config.task, []).append((config, payload))
+    base, residual = (np.asarray(payload[side]["scores"], float) for side in ("base", "residual"))
+    row = {"learner": algorithm_label(config), "scale": config.scale, "frames": payload["frames"],
+           "wall_min": payload["wall_s"] / 60, "trials": len(residual),
+           "base": float(base.mean()), "base_ci95": bootstrap_mean_interval(base),
+           "residual": float(residual.mean()), "residual_ci95": bootstrap_mean_interval(residual),
+           "improvement": float(residual.mean() - base.mean()),
+           "improvement_ci95": bootstrap_mean_interval(residual - base),
+           "selected_frames": payload["selected_frames"]}
+    if reference is not None:
+        row["minus_first"] = float(residual.mean() - reference.mean())
+        row["minus_first_ci95"] = bootstrap_mean_interval(residual - reference)
+    return row
+
+
+def compare_learners(results: list[dict[str, Any]]) -> dict[str, Any]:
+    """Per task with runs of two or more learners (:func:`learner_results`):
+
+    - ``test``: each finished learner's base and base + residual on the test seeds (95 % bootstrap intervals),
+      frames, wall time, and its residual minus the first finished learner's, paired over the shared test seeds.
+      The bases of two runs may differ in their last bits (weights rebuilt by ``reproduce.py
+      --rebuild-weights``), so each row keeps its own base.
+    - ``validation``: every learner's validation curve (finished or not), so that unfinished runs are compared
+      at equal frames too: the base's validation score and ``{frames, validation_score, wall_min}`` rows.
+    """
+    by_task: dict[str, list[dict[str, Any]]] = {}
+    for result in results:
+        by_task.setdefault(result["config"].task, []).append(result)
     tasks = []
     for task, runs in by_task.items():
-        if len({algorithm_label(config) for config, _ in runs}) < 2:
+        if len({algorithm_label(run["config"]) for run in runs}) < 2:
             continue
-        seeds = runs[0][1]["residual"]["seeds"]
-        if any(payload["residual"]["seeds"] != seeds for _, payload in runs):
+        finished = [run for run in runs if run["eval"] is not None]
+        if any(run["eval"]["residual"]["seeds"] != finished[0]["eval"]["residual"]["seeds"] for run in finished):
             raise ValueError(f"{task}: the learners' residuals were tested on different seeds")
-        reference = np.asarray(runs[0][1]["residual"]["scores"], float)
-        rows = []
-        for config, payload in runs:
-            base, residual = (np.asarray(payload[side]["scores"], float) for side in ("base", "residual"))
-            row = {"learner": algorithm_label(config), "scale": config.scale, "frames": payload["frames"],
-                   "wall_min": payload["wall_s"] / 60, "trials": len(residual),
-                   "base": float(base.mean()), "base_ci95": bootstrap_mean_interval(base),
-                   "residual": float(residual.mean()),
-                   "residual_ci95": bootstrap_mean_interval(residual),
-                   "improvement": float(residual.mean() - base.mean()),
-                   "improvement_ci95": bootstrap_mean_interval(residual - base),
-                   "selected_frames": payload["selected_frames"]}
-            if rows:
-                row["minus_first"] = float(residual.mean() - reference.mean())
-                row["minus_first_ci95"] = bootstrap_mean_interval(residual - reference)
-            rows.append(row)
-        tasks.append({"task": task, "rows": rows})
+        test = []
+        for run in finished:
+            reference = np.asarray(finished[0]["eval"]["residual"]["scores"], float) if test else None
+            test.append(_test_row(run["config"], run["eval"], reference))
+        validation = [{"learner": algorithm_label(run["config"]), "finished": run["eval"] is not None,
+                       "base_validation": run["base_validation"],
+                       "curve": [{"frames": row["frames"], "validation_score": row["validation_score"],
+                                  "wall_min": row["wall_s"] / 60} for row in run["curve"]]} for run in runs]
+        tasks.append({"task": task, "test": test, "validation": validation})
     return {"tasks": tasks}
 
 
 def comparison_markdown(comparison: dict[str, Any]) -> str:
-    """The learners side by side, one block of rows per task."""
+    """The learners side by side: the finished runs on the test seeds, then every run's validation curve."""
     if not comparison["tasks"]:
-        return "No task has finished runs of two learners yet.\n"
-    lines = ["| task | learner | scale | frames | base | base + residual | difference | vs the first learner | "
-             "wall (min) | selected at |", "|---|---|---|---|---|---|---|---|---|---|"]
+        return "No task has runs of two learners yet.\n"
 
     def interval(value: float, ci: list | tuple, signed: bool = False) -> str:
         form = "{:+.3f}" if signed else "{:.3f}"
         return f"{form.format(value)} [{form.format(ci[0])}, {form.format(ci[1])}]"
 
+    lines = ["## Test seeds (finished runs)", ""]
+    if any(block["test"] for block in comparison["tasks"]):
+        lines += ["| task | learner | scale | frames | base | base + residual | difference | vs the first learner | "
+                  "wall (min) | selected at |", "|---|---|---|---|---|---|---|---|---|---|"]
+        for block in comparison["tasks"]:
+            for row in block["test"]:
+                versus = (interval(row["minus_first"], row["minus_first_ci95"], signed=True)
+                          if "minus_first" in row else "–")
+                lines.append(f"| {block['task']} | {row['learner']} | {row['scale']} | {row['frames']} | "
+                             f"{interval(row['base'], row['base_ci95'])} | "
+                             f"{interval(row['residual'], row['residual_ci95'])} | "
+                             f"{interval(row['improvement'], row['improvement_ci95'], signed=True)} | {versus} | "
+                             f"{row['wall_min']:.0f} | {row['selected_frames']} |")
+        lines += ["", "Disturbed test trials (seeds 100000+), the same seeds for every learner; 95 % bootstrap "
+                  "intervals over trials, paired where two columns are compared (one training seed each). \"vs the "
+                  "first learner\" is this learner's base + residual minus the first row's, trial by trial."]
+    else:
+        lines.append("None yet.")
+    frames = sorted({point["frames"] for block in comparison["tasks"] for run in block["validation"]
+                     for point in run["curve"]})
+    lines += ["", "## Validation seeds, at equal frames", "",
+              "| task | learner | base | " + " | ".join(f"{f // 1000} k" for f in frames) + " | wall (min) |",
+              "|---|---|---|" + "---|" * len(frames) + "---|"]
     for block in comparison["tasks"]:
-        for row in block["rows"]:
-            versus = interval(row["minus_first"], row["minus_first_ci95"], signed=True) if "minus_first" in row \
-                else "–"
-            lines.append(f"| {block['task']} | {row['learner']} | {row['scale']} | {row['frames']} | "
-                         f"{interval(row['base'], row['base_ci95'])} | "
-                         f"{interval(row['residual'], row['residual_ci95'])} | "
-                         f"{interval(row['improvement'], row['improvement_ci95'], signed=True)} | {versus} | "
-                         f"{row['wall_min']:.0f} | {row['selected_frames']} |")
-    lines += ["", "Disturbed test trials (seeds 100000+), the same seeds for every learner; 95 % bootstrap intervals "
-              "over trials, paired where two columns are compared (one training seed each). \"vs the first learner\" "
-              "is this learner's base + residual minus the first row's, trial by trial."]
+        for run in block["validation"]:
+            scores = {point["frames"]: point["validation_score"] for point in run["curve"]}
+            cells = [f"{scores[f]:.3f}" if f in scores else "–" for f in frames]
+            wall = f"{run['curve'][-1]['wall_min']:.0f}" if run["curve"] else "–"
+            base = "–" if run["base_validation"] is None else f"{run['base_validation']:.3f}"
+            name = run["learner"] + ("" if run["finished"] else " (unfinished)")
+            lines.append(f"| {block['task']} | {name} | {base} | " + " | ".join(cells) + f" | {wall} |")
+    lines += ["", "Base + residual on the 20 disturbed validation seeds (200000+) at each evaluation; \"base\" is the "
+              "run's base alone on the same seeds. Wall: minutes of the run at its last evaluation."]
     return "\n".join(lines) + "\n"
 
 
@@ -324,7 +366,7 @@ def write_comparison(results_root: Path) -> dict[str, Any]:
     """``learners.{json,md}`` under ``results_root``: :func:`compare_learners` of every finished run there."""
     from vtwam_policy.model import _atomic_write
 
-    comparison = compare_learners(finished_results(results_root))
+    comparison = compare_learners(learner_results(results_root))
     _atomic_write(results_root / f"{LEARNERS_NAME}.json", lambda p: p.write_text(json.dumps(comparison, indent=2)))
     markdown = "# Residual RL: the learners compared at equal frames\n\n" + comparison_markdown(comparison)
     _atomic_write(results_root / f"{LEARNERS_NAME}.md", lambda p: p.write_text(markdown))
@@ -355,7 +397,7 @@ def run_sweep(tasks: list[str], overrides: dict[str, Any], table1_file: Path, ru
     while waiting:
         passed_over = []
         for task in waiting:
-            config = sweep_config(task, table1_file, overrides)
+            config = sweep_config(task, table1_file, overrides, require_weights=train)
             suffix, learner = algorithm_suffix(config), algorithm_label(config)
             try:
                 run_dir = run_task(config, runs_root) if train else runs_root / run_name(config)
@@ -363,10 +405,13 @@ def run_sweep(tasks: list[str], overrides: dict[str, Any], table1_file: Path, ru
                 print(f"[{task}] {error}; later", flush=True)
                 passed_over.append(task)
                 continue
+            copied = results_root / f"{task}{suffix}"
             if (run_dir / EVAL_FILE).is_file():
-                copy_results(run_dir, results_root, f"{task}{suffix}")
+                copy_results(run_dir, results_root, copied.name)
                 payloads[task] = json.loads((run_dir / EVAL_FILE).read_text())
                 write_all()
+            elif not train and (copied / EVAL_FILE).is_file():  # a fresh clone: the committed copy of a run
+                payloads[task] = json.loads((copied / EVAL_FILE).read_text())
         if passed_over:
             time.sleep(LOCK_POLL_S)
         waiting = passed_over
