@@ -1,8 +1,8 @@
 """Training throughput of the imitation job: windows/s and where a step's time goes, on a real dataset.
 
 Runs the training step of ``vtwam_policy.train`` (batch from the dataset, the model's joint loss, backward,
-gradient clipping, fused AdamW) in three ways, alternated in rounds in one process so that the shared machine's
-load falls on all alike:
+gradient clipping, fused AdamW) in three ways, alternated in rounds in one process (in reverse order every other
+round) so that the shared machine's load falls on all alike:
 
 - ``frames``: fp32, the window's frames gathered and encoded by the frozen VAEs inside every step (the job
   before the latent table);
@@ -170,8 +170,9 @@ def main(argv: list[str] | None = None) -> dict:
     for way_model, way_data, table, way_optimizer, precision in settings.values():  # warm-up
         timed_steps(way_model, way_data, way_optimizer, table, 5, args.batch_size, generator, precision)
     ways: dict[str, dict[str, list[float]]] = {way: {p: [] for p in PHASES} for way in settings}
-    for _ in range(args.rounds):
-        for way, (way_model, way_data, table, way_optimizer, precision) in settings.items():
+    for round_index in range(args.rounds):
+        order = list(settings.items())
+        for way, (way_model, way_data, table, way_optimizer, precision) in order[:: 1 - 2 * (round_index % 2)]:
             times = timed_steps(way_model, way_data, way_optimizer, table, args.steps, args.batch_size, generator,
                                 precision)
             for phase in PHASES:

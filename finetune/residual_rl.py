@@ -112,8 +112,9 @@ def resolve_config(args: argparse.Namespace) -> tuple[ResidualConfig, Path]:
     values.setdefault("base", f"runs/bc/{task}-vtwam{'-quick' if args.quick else ''}")
     config = ResidualConfig(**values, progress=not args.no_progress)
     config.validate()
-    name = f"{task}-{config.backend}" + (f"-{config.algo}" if config.backend == "sb3" else "")
-    return config, Path(args.out or f"runs/residual_rl/{name}{'-quick' if args.quick else ''}")
+    from vtwam_policy.residual_sweep import run_name
+
+    return config, Path(args.out or f"runs/residual_rl/{run_name(config)}{'-quick' if args.quick else ''}")
 
 
 def run_sweep_mode(args: argparse.Namespace) -> dict:

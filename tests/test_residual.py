@@ -150,6 +150,27 @@ def test_residual_reward_scale_is_sacs_twenty_ppos_one_and_old_runs_trained_unsc
         ResidualConfig(backend="sb3", algo="sac", reward_scale=-1.0).validate()
 
 
+def test_sb3_residual_env_scales_the_learners_reward_and_keeps_the_monitor_unscaled(base_model):
+    from vtwam_policy.residual import ResidualConfig, make_sb3_env
+    from vtwam_policy.sb3_training import ScaledReward
+
+    sac = ResidualConfig(task="WipeVase", backend="sb3", algo="sac", max_episode_steps=8)
+    scores, monitor, venv = make_sb3_env(sac, base_model)
+    assert isinstance(venv, ScaledReward) and venv.scale == sac.reward_scale == 20.0
+    venv.seed(3)
+    venv.reset()
+    seen, done = [], False
+    while not done:  # one episode (the untrained base may end it before its 8 steps)
+        _, reward, dones, _ = venv.step(np.zeros((1, 7), np.float32))
+        seen.append(float(reward[0]))
+        done = bool(dones[0])
+    assert monitor.get_episode_rewards() == [pytest.approx(sum(seen) / 20.0, rel=1e-5, abs=1e-7)]
+    assert len(scores.scores) == 1 and sum(seen) != 0  # the episode's score was recorded below the monitor
+    venv.close()
+    ppo = ResidualConfig(task="WipeVase", backend="sb3", algo="ppo", max_episode_steps=8)
+    assert not isinstance(make_sb3_env(ppo, base_model)[2], ScaledReward)
+
+
 def test_wrapper_passes_sb3_and_gymnasium_env_checkers():
     from gymnasium.utils.env_checker import check_env as gym_check_env
     from stable_baselines3.common.env_checker import check_env as sb3_check_env

@@ -56,7 +56,7 @@ def _finished_run(runs: Path, config: ResidualConfig, payload: dict) -> Path:
     run.mkdir(parents=True)
     (run / "config.json").write_text(json.dumps(config.to_dict()))
     (run / "eval.json").write_text(json.dumps(payload))
-    (run / "curve.jsonl").write_text(json.dumps(payload["curve"][0]) + "\n")
+    (run / "curve.jsonl").write_text(json.dumps(payload["curve"][0] | {"wall_s": 600.0}) + "\n")
     return run
 
 
@@ -227,8 +227,10 @@ def test_each_learner_keeps_its_results_and_the_learners_are_compared_per_task_o
     other = _payload([0.0] * 10, [1.0] * 10)
     other["residual"]["seeds"] = [200_000 + i for i in range(10)]
     (results / "PeelCucumber-sb3-sac" / "eval.json").write_text(json.dumps(other))
-    with pytest.raises(ValueError, match="different seeds"):
-        write_comparison(results)
+    (block,) = write_comparison(results)["tasks"]  # never raises: the sweep that writes it must go on
+    assert [row["learner"] for row in block["test"]] == ["torchrl PPO"]
+    assert block["tested_on_other_seeds"] == ["SB3 SAC"]
+    assert "SB3 SAC left out, tested on other seeds" in (results / f"{LEARNERS_NAME}.md").read_text()
 
 
 def test_summarising_needs_no_weights_but_training_does(tmp_path):
@@ -241,5 +243,27 @@ def test_summarising_needs_no_weights_but_training_does(tmp_path):
     shutil.rmtree(runs)  # nor the run folders: the results hold a copy of each finished run
     again = run_sweep(["PeelCucumber"], {}, table1, runs, results, train=False)
     assert again["rows"] == summary["rows"] and "| PeelCucumber |" in (results / "summary.md").read_text()
+    with pytest.raises(ValueError, match="other settings"):  # the committed copy is checked as a run folder is
+        run_sweep(["PeelCucumber"], {"total_frames": 60_000}, table1, runs, results, train=False)
+    assert run_sweep([], {"backend": "sb3", "algo": "sac"}, table1, runs, results, train=False)["rows"] == []
+    assert (results / "summary-sb3-sac.md").is_file()  # the learner's name, even before any of its runs
     with pytest.raises(ValueError, match="--rebuild-weights"):
         run_sweep(["PeelCucumber"], {}, table1, runs, results)
+
+
+def test_summarising_copies_a_started_run_for_its_curve_and_leaves_finished_copies_alone(tmp_path):
+    from vtwam_policy.residual_sweep import LEARNERS_NAME
+
+    table1 = _table1(tmp_path, ["PeelCucumber"])
+    runs, results = tmp_path / "residual_runs", tmp_path / "results"
+    _finished_run(runs, sweep_config("PeelCucumber", table1, {}), _payload([0.0] * 4, [0.5] * 4))
+    sac = sweep_config("PeelCucumber", table1, {"backend": "sb3", "algo": "sac"})
+    started = runs / "PeelCucumber-sb3-sac"
+    started.mkdir()
+    (started / "config.json").write_text(json.dumps(sac.to_dict()))
+    (started / "curve.jsonl").write_text(json.dumps({"frames": 20_000, "wall_s": 60.0, "validation_score": 0.1}))
+    run_sweep(["PeelCucumber"], {"backend": "sb3", "algo": "sac"}, table1, runs, results, train=False)
+    assert (results / "PeelCucumber-sb3-sac" / "curve.jsonl").is_file()
+    assert not (results / "PeelCucumber-sb3-sac" / "eval.json").exists()
+    run_sweep(["PeelCucumber"], {}, table1, runs, results, train=False)  # the PPO run's copy, for the comparison
+    assert "SB3 SAC (unfinished)" in (results / f"{LEARNERS_NAME}.md").read_text()

@@ -6,6 +6,7 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 import pytest
+import torch
 from stable_baselines3 import PPO, SAC
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv
@@ -45,6 +46,7 @@ def test_sac_checkpoint_restores_the_replay_buffer_frames_and_wall_time(tmp_path
     _, fresh_env = _pendulum(1.0)
     resumed, frames, wall_s = sb3_training.load_checkpoint(SAC, tmp_path, fresh_env, seed=0)
     assert (frames, wall_s) == (40, 3.5)
+    assert fresh_env._seeds == [40]  # reseeded with seed + frames, not the saved seed: no replayed episodes
     assert resumed.replay_buffer.size() == model.replay_buffer.size() == 40
     np.testing.assert_array_equal(resumed.replay_buffer.observations[:40], model.replay_buffer.observations[:40])
     (tmp_path / sb3_training.REPLAY_FILE).unlink()
@@ -55,7 +57,10 @@ def test_sac_checkpoint_restores_the_replay_buffer_frames_and_wall_time(tmp_path
 def test_ppo_checkpoint_has_no_replay_buffer(tmp_path):
     _, venv = _pendulum(1.0)
     model = PPO("MlpPolicy", venv, n_steps=16, batch_size=8, n_epochs=1, seed=0, device="cpu")
-    sb3_training.write_checkpoint(model, tmp_path, frames=0, wall_s=0.0, config={})
+    model.learn(total_timesteps=16)
+    sb3_training.write_checkpoint(model, tmp_path, frames=16, wall_s=1.0, config={})
     assert not (tmp_path / sb3_training.REPLAY_FILE).exists()
-    _, frames, _ = sb3_training.load_checkpoint(PPO, tmp_path, venv, seed=0)
-    assert frames == 0
+    resumed, frames, _ = sb3_training.load_checkpoint(PPO, tmp_path, venv, seed=0)
+    assert frames == 16
+    for trained, loaded in zip(model.policy.parameters(), resumed.policy.parameters(), strict=True):
+        assert torch.equal(trained, loaded)

@@ -59,6 +59,8 @@ LEARNERS_NAME = "learners"  # the comparison of learners (PPO, SAC) on the tasks
 LOCK_POLL_S = 60.0  # how often a sweep looks again at the runs another sweep holds
 #: the sweep's settings beside ResidualConfig's defaults: within the issue's 200 k frames and 1 h per task
 SWEEP_DEFAULTS: dict[str, Any] = {"total_frames": 120_000}
+#: settings that change how a run ran, not what it computed: a finished run is read whatever they are
+FREE_SETTINGS = ("progress", "workers", "eval_every")
 
 
 def table1_base(task: str, table1_file: Path, seed: int = 0, require_weights: bool = True) -> str:
@@ -113,7 +115,7 @@ def run_task(config: ResidualConfig, runs_root: Path) -> Path:
     run_dir = runs_root / run_name(config)
     if (run_dir / EVAL_FILE).is_file():
         # A finished run's test evaluation is part of its result, so only how it ran may differ.
-        changed = changed_settings(read_run_config(run_dir), config, free=("progress", "workers", "eval_every"))
+        changed = changed_settings(read_run_config(run_dir), config, free=FREE_SETTINGS)
         if changed:
             raise ValueError(f"{run_dir} finished with other settings (saved, given): {changed}; choose another "
                              "--runs folder or move it away")
@@ -126,9 +128,9 @@ def copy_results(run_dir: Path, results_root: Path, name: str) -> Path:
     """Copy the run's result files (not its weights) to ``results_root/<name>/``."""
     target = results_root / name
     target.mkdir(parents=True, exist_ok=True)
-    for name in RESULT_FILES:
-        if (run_dir / name).is_file():
-            shutil.copy2(run_dir / name, target / name)
+    for file_name in RESULT_FILES:
+        if (run_dir / file_name).is_file():
+            shutil.copy2(run_dir / file_name, target / file_name)
     return target
 
 
@@ -290,6 +292,8 @@ def compare_learners(results: list[dict[str, Any]]) -> dict[str, Any]:
 
     - ``test``: each finished learner's base and base + residual on the test seeds (95 % bootstrap intervals),
       frames, wall time, and its residual minus the first finished learner's, paired over the shared test seeds.
+      A learner tested on other seeds than the first is left out of it (named in ``tested_on_other_seeds``):
+      a comparison never stops the sweep that writes it.
       The bases of two runs may differ in their last bits (weights rebuilt by ``reproduce.py
       --rebuild-weights``), so each row keeps its own base.
     - ``validation``: every learner's validation curve (finished or not), so that unfinished runs are compared
@@ -303,17 +307,18 @@ def compare_learners(results: list[dict[str, Any]]) -> dict[str, Any]:
         if len({algorithm_label(run["config"]) for run in runs}) < 2:
             continue
         finished = [run for run in runs if run["eval"] is not None]
-        if any(run["eval"]["residual"]["seeds"] != finished[0]["eval"]["residual"]["seeds"] for run in finished):
-            raise ValueError(f"{task}: the learners' residuals were tested on different seeds")
+        first_seeds = finished[0]["eval"]["residual"]["seeds"] if finished else None
+        shared = [run for run in finished if run["eval"]["residual"]["seeds"] == first_seeds]
         test = []
-        for run in finished:
-            reference = np.asarray(finished[0]["eval"]["residual"]["scores"], float) if test else None
+        for run in shared:
+            reference = np.asarray(shared[0]["eval"]["residual"]["scores"], float) if test else None
             test.append(_test_row(run["config"], run["eval"], reference))
         validation = [{"learner": algorithm_label(run["config"]), "finished": run["eval"] is not None,
-                       "base_validation": run["base_validation"],
+                       "trials": run["config"].eval_trials, "base_validation": run["base_validation"],
                        "curve": [{"frames": row["frames"], "validation_score": row["validation_score"],
                                   "wall_min": row["wall_s"] / 60} for row in run["curve"]]} for run in runs]
-        tasks.append({"task": task, "test": test, "validation": validation})
+        left_out = [algorithm_label(run["config"]) for run in finished if run not in shared]
+        tasks.append({"task": task, "test": test, "validation": validation, "tested_on_other_seeds": left_out})
     return {"tasks": tasks}
 
 
@@ -339,6 +344,10 @@ def comparison_markdown(comparison: dict[str, Any]) -> str:
                              f"{interval(row['residual'], row['residual_ci95'])} | "
                              f"{interval(row['improvement'], row['improvement_ci95'], signed=True)} | {versus} | "
                              f"{row['wall_min']:.0f} | {row['selected_frames']} |")
+        for block in comparison["tasks"]:
+            if block["tested_on_other_seeds"]:
+                lines.append(f"\n{block['task']}: {', '.join(block['tested_on_other_seeds'])} left out, tested on "
+                             "other seeds than the first learner.")
         lines += ["", "Disturbed test trials (seeds 100000+), the same seeds for every learner; 95 % bootstrap "
                   "intervals over trials, paired where two columns are compared (one training seed each). \"vs the "
                   "first learner\" is this learner's base + residual minus the first row's, trial by trial."]
@@ -357,13 +366,15 @@ def comparison_markdown(comparison: dict[str, Any]) -> str:
             base = "–" if run["base_validation"] is None else f"{run['base_validation']:.3f}"
             name = run["learner"] + ("" if run["finished"] else " (unfinished)")
             lines.append(f"| {block['task']} | {name} | {base} | " + " | ".join(cells) + f" | {wall} |")
-    lines += ["", "Base + residual on the 20 disturbed validation seeds (200000+) at each evaluation; \"base\" is the "
-              "run's base alone on the same seeds. Wall: minutes of the run at its last evaluation."]
+    trials = sorted({run["trials"] for block in comparison["tasks"] for run in block["validation"]})
+    lines += ["", f"Base + residual on the {' or '.join(map(str, trials))} disturbed validation seeds (200000+) at "
+              "each evaluation; \"base\" is the run's base alone on the same seeds. Wall: minutes of the run at its "
+              "last evaluation."]
     return "\n".join(lines) + "\n"
 
 
 def write_comparison(results_root: Path) -> dict[str, Any]:
-    """``learners.{json,md}`` under ``results_root``: :func:`compare_learners` of every finished run there."""
+    """``learners.{json,md}`` under ``results_root``: :func:`compare_learners` of every run copied there."""
     from vtwam_policy.model import _atomic_write
 
     comparison = compare_learners(learner_results(results_root))
@@ -383,7 +394,8 @@ def run_sweep(tasks: list[str], overrides: dict[str, Any], table1_file: Path, ru
     from vtwam_policy.data import LockedError
 
     payloads: dict[str, dict[str, Any]] = {}
-    suffix = learner = None
+    learner_config = ResidualConfig(**{key: overrides[key] for key in ("backend", "algo") if key in overrides})
+    suffix, learner = algorithm_suffix(learner_config), algorithm_label(learner_config)
 
     def finished_in_order() -> dict[str, dict[str, Any]]:
         return {task: payloads[task] for task in tasks if task in payloads}
@@ -398,7 +410,6 @@ def run_sweep(tasks: list[str], overrides: dict[str, Any], table1_file: Path, ru
         passed_over = []
         for task in waiting:
             config = sweep_config(task, table1_file, overrides, require_weights=train)
-            suffix, learner = algorithm_suffix(config), algorithm_label(config)
             try:
                 run_dir = run_task(config, runs_root) if train else runs_root / run_name(config)
             except LockedError as error:  # another sweep trains it: come back once the others are done
@@ -411,7 +422,12 @@ def run_sweep(tasks: list[str], overrides: dict[str, Any], table1_file: Path, ru
                 payloads[task] = json.loads((run_dir / EVAL_FILE).read_text())
                 write_all()
             elif not train and (copied / EVAL_FILE).is_file():  # a fresh clone: the committed copy of a run
+                changed = changed_settings(read_run_config(copied), config, free=FREE_SETTINGS)
+                if changed:
+                    raise ValueError(f"{copied} finished with other settings (saved, given): {changed}")
                 payloads[task] = json.loads((copied / EVAL_FILE).read_text())
+            elif not train and (run_dir / CONFIG_FILE).is_file():  # started, unfinished: its curve so far
+                copy_results(run_dir, results_root, copied.name)
         if passed_over:
             time.sleep(LOCK_POLL_S)
         waiting = passed_over

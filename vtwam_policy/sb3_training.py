@@ -66,7 +66,9 @@ def load_checkpoint(algo_class, folder: Path, env, seed: int):
     """The model of :func:`write_checkpoint` on ``env`` with its replay buffer; returns ``(model, frames, wall_s)``.
 
     SB3's ``load`` reseeds with the saved seed, which would replay the first episodes and exploration noise, so
-    the resumed run is reseeded with ``seed + frames`` (this also seeds ``env``)."""
+    the resumed run is reseeded with ``seed + frames`` (this also seeds ``env``). An off-policy checkpoint without
+    its replay buffer (residual SAC runs written before the buffer was saved) is refused: resuming it with an
+    empty buffer would be another run."""
     model = algo_class.load(folder / MODEL_FILE, env=env, device="cpu")
     if hasattr(model, "replay_buffer"):
         if not (folder / REPLAY_FILE).is_file():
