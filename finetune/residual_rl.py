@@ -54,7 +54,7 @@ QUICK = {
 }
 FLAGS = ("task", "base", "backend", "algo", "scale", "gripper_scale", "total_frames", "frames_per_batch", "workers",
          "eval_every", "eval_trials", "test_trials", "max_episode_steps", "seed", "lr", "minibatch_size", "ppo_epochs",
-         "reward_scale")
+         "reward_scale", "sac_initial_std")
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -84,6 +84,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--seed", type=int, default=None, help="seed (default 0)")
     parser.add_argument("--reward-scale", type=float, default=None,
                         help="multiplier of the reward the sb3 learner sees (default: SAC 20, PPO 1)")
+    parser.add_argument("--sac-initial-std", type=float, default=None,
+                        help="SAC's initial pre-tanh std of the residual (default: SB3's, near 1)")
     parser.add_argument("--out", default=None, help="run folder (default runs/residual_rl/<task>-<backend>...)")
     parser.add_argument("--resume", default=None, metavar="RUN", help="continue the run in RUN")
     parser.add_argument("--tasks", nargs="+", default=None, metavar="TASK",

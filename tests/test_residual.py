@@ -367,3 +367,21 @@ def test_vtwam_actor_drives_a_torchrl_rollout_on_its_own(base_model):
     assert rollout["action"].shape == (steps, 7) and torch.all(rollout["action"].abs() <= 1.0)
     assert actor.executor.replans == -(-steps // 4)  # one chunk per 4 steps, starting at the reset
     env.close()
+
+
+def test_sac_initial_std_sets_the_actors_starting_spread_and_keeps_the_base_as_its_mean(base_model, tmp_path):
+    from vtwam_policy.residual import ResidualConfig, make_sb3_env, make_sb3_model
+
+    config = ResidualConfig(task="WipeVase", backend="sb3", algo="sac", sac_initial_std=0.5, max_episode_steps=8)
+    _, _, venv = make_sb3_env(config, base_model)
+    model = make_sb3_model(config, venv, tmp_path / "tensorboard")
+    observation = venv.reset()
+    mean, log_std, _ = model.actor.get_action_dist_params(model.policy.obs_to_tensor(observation)[0])
+    assert torch.all(mean == 0)  # the residual starts at exactly zero: the base
+    assert torch.allclose(log_std.exp(), torch.full_like(log_std, 0.5))
+    venv.close()
+    with pytest.raises(ValueError, match="sac_initial_std"):
+        ResidualConfig(backend="sb3", algo="ppo", sac_initial_std=0.5).validate()
+    old = ResidualConfig(backend="sb3", algo="sac").to_dict()
+    old.pop("sac_initial_std")
+    assert ResidualConfig.from_dict(old).sac_initial_std is None  # SB3's own initialisation, as those runs had

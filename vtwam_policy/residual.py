@@ -121,6 +121,9 @@ class ResidualConfig:
     #: multiplier of the task's reward that the learner sees (SB3 only; None = the algorithm's default: SAC ×20,
     #: see vtwam_policy.sb3_training.SAC_REWARD_SCALE; PPO ×1, its advantages are normalised per batch)
     reward_scale: float | None = None
+    #: SAC only: the actor's initial pre-tanh standard deviation (its log-std layer zeroed, bias log(value)), like
+    #: PPO's ``initial_std``; None = SB3's own initialisation (a standard deviation near 1)
+    sac_initial_std: float | None = None
     progress: bool = True
 
     def __post_init__(self) -> None:
@@ -162,6 +165,11 @@ class ResidualConfig:
         if not (isinstance(self.reward_scale, (int, float)) and math.isfinite(self.reward_scale)
                 and self.reward_scale > 0):
             raise ValueError(f"reward_scale must be a positive finite number, got {self.reward_scale!r}")
+        if self.sac_initial_std is not None and not (
+            isinstance(self.sac_initial_std, (int, float)) and math.isfinite(self.sac_initial_std)
+            and self.sac_initial_std > 0 and self.algo == "sac"
+        ):
+            raise ValueError(f"sac_initial_std must be a positive number, for SAC only, got {self.sac_initial_std!r}")
         if self.backend == "torchrl" and self.reward_scale != 1.0:
             raise ValueError(f"reward_scale {self.reward_scale} is for the sb3 backend; torchrl's PPO trains on the "
                              "task's reward (its advantages are normalised per batch)")
@@ -743,6 +751,10 @@ def make_sb3_model(config: ResidualConfig, env, tensorboard_dir: Path):
                     buffer_size=max(10_000, config.total_frames), policy_kwargs=dict(net_arch=list(DEFAULT_HIDDEN)),
                     **common)
         head = model.actor.mu
+        if config.sac_initial_std is not None:
+            with torch.no_grad():
+                model.actor.log_std.weight.zero_()
+                model.actor.log_std.bias.fill_(math.log(config.sac_initial_std))
     with torch.no_grad():
         head.weight.zero_()
         head.bias.zero_()
