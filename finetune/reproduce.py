@@ -367,12 +367,7 @@ def summarise_table1(cells: list[dict], results: Path) -> dict:
             mean = float(np.mean([entries[better][t]["mean"] - entries[worse][t]["mean"] for t in shared]))
             differences[f"{better}-{worse}"] = {
                 "tasks": shared,
-                "mean": mean,
-                "ci95": percentile_interval(delta),
-                "share_of_draws_above_zero": float(np.mean(delta > 0)),
-                "ci95_with_training": _interval_with_training(
-                    mean, delta, spread["training_sd"], entries, better, worse, shared
-                ),
+                **_difference(mean, delta, spread["training_sd"], entries, better, worse, shared),
             }
     summary = {"entries": entries, "averages": averages, "differences": differences, "cells": cells,
                "training_seeds": spread}
@@ -409,6 +404,20 @@ def training_seed_spread(cells: list[dict]) -> dict:
         })
     training_sd = float(max(0.0, float(np.mean(excess))) ** 0.5) if excess else None
     return {"groups": rows, "training_sd": training_sd}
+
+
+def _difference(
+    mean: float, delta_draws: np.ndarray, training_sd: float | None, entries: dict, better: str, worse: str,
+    tasks: list[str],
+) -> dict:
+    """One of the paper's orderings as a difference of ``better`` − ``worse`` over ``tasks``: its mean, the
+    trials-only bootstrap interval and share of draws above 0, and the interval with the training spread."""
+    return {
+        "mean": mean,
+        "ci95": percentile_interval(delta_draws),
+        "share_of_draws_above_zero": float(np.mean(delta_draws > 0)),
+        "ci95_with_training": _interval_with_training(mean, delta_draws, training_sd, entries, better, worse, tasks),
+    }
 
 
 def _interval_with_training(
@@ -601,13 +610,8 @@ def summarise_table2(cells: list[dict], results: Path) -> dict:
                 delta = draws[task][better] - draws[task][worse]
                 mean = float(runs[task][better].mean() - runs[task][worse].mean())
                 orderings.setdefault(task, {})[f"{better}>{worse}"] = {
-                    "mean": mean,
-                    "ci95": percentile_interval(delta),
-                    "share_of_draws_above_zero": float(np.mean(delta > 0)),
+                    **_difference(mean, delta, spread["training_sd"], entries, better, worse, [task]),
                     "paper": PAPER_TABLE2[better][task] - PAPER_TABLE2[worse][task],
-                    "ci95_with_training": _interval_with_training(
-                        mean, delta, spread["training_sd"], entries, better, worse, [task]
-                    ),
                 }
     summary = {"entries": entries, "orderings": orderings, "cells": chosen, "training_seeds": spread}
     results.mkdir(parents=True, exist_ok=True)

@@ -156,20 +156,13 @@ class ResidualConfig:
             raise ValueError(f"gripper_scale must be a number in [0, 2], got {self.gripper_scale!r}")
         if self.max_episode_steps is not None and self.max_episode_steps <= 0:
             raise ValueError(f"max_episode_steps must be positive or None, got {self.max_episode_steps!r}")
-        for name in ("scale", "lr", "clip_epsilon", "max_grad_norm", "initial_std"):
-            value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-                raise ValueError(f"{name} must be a positive finite number, got {value!r}")
+        check_positive_numbers(self, ("scale", "lr", "clip_epsilon", "max_grad_norm", "initial_std", "reward_scale"))
         if not (0 < self.gamma <= 1 and 0 <= self.gae_lambda <= 1):
             raise ValueError(f"gamma must be in (0, 1] and gae_lambda in [0, 1], got {self.gamma}, {self.gae_lambda}")
-        if not (isinstance(self.reward_scale, (int, float)) and math.isfinite(self.reward_scale)
-                and self.reward_scale > 0):
-            raise ValueError(f"reward_scale must be a positive finite number, got {self.reward_scale!r}")
-        if self.sac_initial_std is not None and not (
-            isinstance(self.sac_initial_std, (int, float)) and math.isfinite(self.sac_initial_std)
-            and self.sac_initial_std > 0 and self.algo == "sac"
-        ):
-            raise ValueError(f"sac_initial_std must be a positive number, for SAC only, got {self.sac_initial_std!r}")
+        if self.sac_initial_std is not None:
+            if self.algo != "sac":
+                raise ValueError(f"sac_initial_std is for SAC only, got {self.sac_initial_std!r} with {self.algo}")
+            check_positive_numbers(self, ("sac_initial_std",))
         if self.backend == "torchrl" and self.reward_scale != 1.0:
             raise ValueError(f"reward_scale {self.reward_scale} is for the sb3 backend; torchrl's PPO trains on the "
                              "task's reward (its advantages are normalised per batch)")
@@ -419,6 +412,14 @@ def read_run_config(run_dir: str | os.PathLike, config_class=None):
     except (OSError, json.JSONDecodeError) as error:
         raise ValueError(f"cannot read {config_class.__name__} run config {path}: {error}") from error
     return config_class.from_dict(values)
+
+
+def check_positive_numbers(config, names: tuple[str, ...]) -> None:
+    """ValueError naming the first of ``config``'s fields ``names`` that is not a positive finite number."""
+    for name in names:
+        value = getattr(config, name)
+        if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+            raise ValueError(f"{name} must be a positive finite number, got {value!r}")
 
 
 def check_positive_ints(config, names: tuple[str, ...]) -> None:

@@ -84,8 +84,8 @@ def table1_base(task: str, table1_file: Path, seed: int = 0, require_weights: bo
 
 
 def run_name(config: ResidualConfig) -> str:
-    """``<task>-<backend>`` (torchrl) or ``<task>-sb3-<algo>``: the run folder's name."""
-    return f"{config.task}-{config.backend}" + (f"-{config.algo}" if config.backend == "sb3" else "")
+    """``<task>-torchrl`` or ``<task>-sb3-<algo>``: the run folder's name."""
+    return f"{config.task}{algorithm_suffix(config) or '-torchrl'}"
 
 
 def algorithm_suffix(config: ResidualConfig) -> str:
@@ -114,14 +114,19 @@ def run_task(config: ResidualConfig, runs_root: Path) -> Path:
     """Finish ``config``'s run folder under ``runs_root`` (read a finished one, resume a started one); returns it."""
     run_dir = runs_root / run_name(config)
     if (run_dir / EVAL_FILE).is_file():
-        # A finished run's test evaluation is part of its result, so only how it ran may differ.
-        changed = changed_settings(read_run_config(run_dir), config, free=FREE_SETTINGS)
-        if changed:
-            raise ValueError(f"{run_dir} finished with other settings (saved, given): {changed}; choose another "
-                             "--runs folder or move it away")
+        check_finished_settings(run_dir, config)
         return run_dir
     train_residual(config, run_dir, resume=(run_dir / CONFIG_FILE).is_file())
     return run_dir
+
+
+def check_finished_settings(folder: Path, config: ResidualConfig) -> None:
+    """ValueError unless the finished run in ``folder`` (a run folder or its copy under results/) ran ``config``:
+    its test evaluation is part of its result, so only how it ran (:data:`FREE_SETTINGS`) may differ."""
+    changed = changed_settings(read_run_config(folder), config, free=FREE_SETTINGS)
+    if changed:
+        raise ValueError(f"{folder} finished with other settings (saved, given): {changed}; choose another "
+                         "--runs folder or move it away")
 
 
 def copy_results(run_dir: Path, results_root: Path, name: str) -> Path:
@@ -147,20 +152,9 @@ def summarise(payloads: dict[str, dict[str, Any]]) -> dict[str, Any]:
     draws = paired_task_draws(task_runs)
     rows = []
     for task, payload in payloads.items():
-        base, residual = draws[task]["base"], draws[task]["residual"]
         rows.append({
             "task": task,
-            "trials": payload["base"]["trials"],
-            "base": payload["base"]["mean_score"],
-            "base_ci95": percentile_interval(base),
-            "residual": payload["residual"]["mean_score"],
-            "residual_ci95": percentile_interval(residual),
-            "improvement": payload["improvement"],
-            "improvement_ci95": percentile_interval(residual - base),
-            "scale": payload["residual"].get("residual_scale"),
-            "frames": payload["frames"],
-            "wall_min": payload["wall_s"] / 60,
-            "selected_frames": payload["selected_frames"],
+            **result_row(payload, draws[task]["base"], draws[task]["residual"]),
             "selected_validation_score": payload["selected_validation_score"],
             "base_validation_score": (payload["curve"][0]["base_validation_score"] if payload["curve"] else None),
             "curve": [{"frames": r["frames"], "validation_score": r["validation_score"]} for r in payload["curve"]],
@@ -179,27 +173,49 @@ def summarise(payloads: dict[str, dict[str, Any]]) -> dict[str, Any]:
     return summary
 
 
+def result_row(payload: dict[str, Any], base_draws: np.ndarray, residual_draws: np.ndarray) -> dict[str, Any]:
+    """One finished run (its eval.json ``payload``) on the test seeds: base and base + residual with 95 % intervals
+    from their paired bootstrap draws (the same resampled trials on both), the difference, scale, frames, wall
+    time and the selected frames."""
+    from vtwam_policy.stats import percentile_interval
+
+    return {
+        "trials": payload["base"]["trials"],
+        "base": payload["base"]["mean_score"],
+        "base_ci95": percentile_interval(base_draws),
+        "residual": payload["residual"]["mean_score"],
+        "residual_ci95": percentile_interval(residual_draws),
+        "improvement": payload["improvement"],
+        "improvement_ci95": percentile_interval(residual_draws - base_draws),
+        "scale": payload["residual"].get("residual_scale"),
+        "frames": payload["frames"],
+        "wall_min": payload["wall_s"] / 60,
+        "selected_frames": payload["selected_frames"],
+    }
+
+
+def interval_text(value: float, ci: list | tuple, signed: bool = False) -> str:
+    """``0.690 [0.615, 0.765]`` (``signed``: ``+0.385 [+0.300, +0.465]``)."""
+    form = "{:+.3f}" if signed else "{:.3f}"
+    return f"{form.format(value)} [{form.format(ci[0])}, {form.format(ci[1])}]"
+
+
 def summary_markdown(summary: dict[str, Any]) -> str:
     """The summary as Markdown: one row per task, then the mean over the tasks."""
     if not summary["rows"]:
         return "No residual run has finished yet.\n"
     lines = ["| task | scale | base | base + residual | difference | frames | wall (min) | selected at (validation) |",
              "|---|---|---|---|---|---|---|---|"]
-
-    def interval(value: float, ci: list | tuple, signed: bool = False) -> str:
-        form = "{:+.3f}" if signed else "{:.3f}"
-        return f"{form.format(value)} [{form.format(ci[0])}, {form.format(ci[1])}]"
-
     for row in summary["rows"]:
         lines.append(
-            f"| {row['task']} | {row['scale']} | {interval(row['base'], row['base_ci95'])} | "
-            f"{interval(row['residual'], row['residual_ci95'])} | "
-            f"{interval(row['improvement'], row['improvement_ci95'], signed=True)} | {row['frames']} | "
+            f"| {row['task']} | {row['scale']} | {interval_text(row['base'], row['base_ci95'])} | "
+            f"{interval_text(row['residual'], row['residual_ci95'])} | "
+            f"{interval_text(row['improvement'], row['improvement_ci95'], signed=True)} | {row['frames']} | "
             f"{row['wall_min']:.0f} | {row['selected_frames']} ({row['selected_validation_score']:.3f}, base "
             f"{row['base_validation_score']}) |")
     if "mean" in summary:
         mean = summary["mean"]
-        difference = interval(mean["residual"] - mean["base"], mean["improvement_ci95"], signed=True)
+        difference = interval_text(mean["residual"] - mean["base"], mean["improvement_ci95"], signed=True)
         lines += ["", f"Mean over {len(mean['tasks'])} tasks: base {mean['base']:.3f}, base + residual "
                   f"{mean['residual']:.3f}, difference {difference}."]
     trials = sorted({row["trials"] for row in summary["rows"]})
@@ -270,18 +286,15 @@ def learner_results(results_root: Path) -> list[dict[str, Any]]:
 
 
 def _test_row(config: ResidualConfig, payload: dict[str, Any], reference: np.ndarray | None) -> dict[str, Any]:
-    """One finished learner on the test seeds, and its residual minus ``reference`` (the first learner's)."""
-    from vtwam_policy.stats import bootstrap_mean_interval
+    """One finished learner on the test seeds (:func:`result_row`), and its residual minus ``reference`` (the first
+    learner's), paired trial by trial."""
+    from vtwam_policy.stats import bootstrap_mean_interval, paired_task_draws
 
-    base, residual = (np.asarray(payload[side]["scores"], float) for side in ("base", "residual"))
-    row = {"learner": algorithm_label(config), "scale": config.scale, "frames": payload["frames"],
-           "wall_min": payload["wall_s"] / 60, "trials": len(residual),
-           "base": float(base.mean()), "base_ci95": bootstrap_mean_interval(base),
-           "residual": float(residual.mean()), "residual_ci95": bootstrap_mean_interval(residual),
-           "improvement": float(residual.mean() - base.mean()),
-           "improvement_ci95": bootstrap_mean_interval(residual - base),
-           "selected_frames": payload["selected_frames"]}
+    runs = {side: np.asarray([payload[side]["scores"]], float) for side in ("base", "residual")}
+    draws = paired_task_draws({config.task: runs})[config.task]
+    row = {"learner": algorithm_label(config), **result_row(payload, draws["base"], draws["residual"])}
     if reference is not None:
+        residual = runs["residual"][0]
         row["minus_first"] = float(residual.mean() - reference.mean())
         row["minus_first_ci95"] = bootstrap_mean_interval(residual - reference)
     return row
@@ -326,23 +339,18 @@ def comparison_markdown(comparison: dict[str, Any]) -> str:
     """The learners side by side: the finished runs on the test seeds, then every run's validation curve."""
     if not comparison["tasks"]:
         return "No task has runs of two learners yet.\n"
-
-    def interval(value: float, ci: list | tuple, signed: bool = False) -> str:
-        form = "{:+.3f}" if signed else "{:.3f}"
-        return f"{form.format(value)} [{form.format(ci[0])}, {form.format(ci[1])}]"
-
     lines = ["## Test seeds (finished runs)", ""]
     if any(block["test"] for block in comparison["tasks"]):
         lines += ["| task | learner | scale | frames | base | base + residual | difference | vs the first learner | "
                   "wall (min) | selected at |", "|---|---|---|---|---|---|---|---|---|---|"]
         for block in comparison["tasks"]:
             for row in block["test"]:
-                versus = (interval(row["minus_first"], row["minus_first_ci95"], signed=True)
+                versus = (interval_text(row["minus_first"], row["minus_first_ci95"], signed=True)
                           if "minus_first" in row else "–")
                 lines.append(f"| {block['task']} | {row['learner']} | {row['scale']} | {row['frames']} | "
-                             f"{interval(row['base'], row['base_ci95'])} | "
-                             f"{interval(row['residual'], row['residual_ci95'])} | "
-                             f"{interval(row['improvement'], row['improvement_ci95'], signed=True)} | {versus} | "
+                             f"{interval_text(row['base'], row['base_ci95'])} | "
+                             f"{interval_text(row['residual'], row['residual_ci95'])} | "
+                             f"{interval_text(row['improvement'], row['improvement_ci95'], signed=True)} | {versus} | "
                              f"{row['wall_min']:.0f} | {row['selected_frames']} |")
         for block in comparison["tasks"]:
             if block["tested_on_other_seeds"]:
@@ -422,9 +430,7 @@ def run_sweep(tasks: list[str], overrides: dict[str, Any], table1_file: Path, ru
                 payloads[task] = json.loads((run_dir / EVAL_FILE).read_text())
                 write_all()
             elif not train and (copied / EVAL_FILE).is_file():  # a fresh clone: the committed copy of a run
-                changed = changed_settings(read_run_config(copied), config, free=FREE_SETTINGS)
-                if changed:
-                    raise ValueError(f"{copied} finished with other settings (saved, given): {changed}")
+                check_finished_settings(copied, config)
                 payloads[task] = json.loads((copied / EVAL_FILE).read_text())
             elif not train and (run_dir / CONFIG_FILE).is_file():  # started, unfinished: its curve so far
                 copy_results(run_dir, results_root, copied.name)

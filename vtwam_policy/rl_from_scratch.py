@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import os
 import time
 from dataclasses import dataclass
@@ -53,6 +52,7 @@ from vtwam_policy.residual import (
     BestOnValidation,
     RunLog,
     check_positive_ints,
+    check_positive_numbers,
     prepare_run,
     read_jsonl,
     save_state,
@@ -115,9 +115,7 @@ class ScratchConfig:
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and 0.0 < value <= 1.0):
                 raise ValueError(f"{name} must be a number in (0, 1], got {value!r}")
-        if not (isinstance(self.reward_scale, (int, float)) and math.isfinite(self.reward_scale)
-                and self.reward_scale > 0):
-            raise ValueError(f"reward_scale must be a positive number, got {self.reward_scale!r}")
+        check_positive_numbers(self, ("reward_scale",))
         if not self.hidden or any(not isinstance(width, int) or width <= 0 for width in self.hidden):
             raise ValueError(f"hidden must be positive layer widths, got {self.hidden!r}")
         if self.max_episode_steps is not None and (not isinstance(self.max_episode_steps, int)
