@@ -37,6 +37,7 @@ from vtwam_policy.rl_from_scratch import (  # noqa: E402
     ALGOS,
     ScratchConfig,
     plot_summary,
+    read_scratch_payload,
     read_scratch_result,
     summarise_scratch,
     summary_markdown,
@@ -99,11 +100,22 @@ def publish(run_dir: Path, result: dict, results: Path) -> None:
         shutil.copyfile(run_dir / PLOT_FILE, results / f"{run_dir.name}.png")
 
 
+def finished_runs(args: argparse.Namespace) -> list[dict]:
+    """Every finished run: from its folder in ``--runs-root``, or, where that folder is not here (a fresh clone has
+    no runs), from the copy :func:`publish` left in ``--results``."""
+    found = {folder.name: result for folder in sorted(Path(args.runs_root).glob("*"))
+             if folder.name.endswith("-quick") == args.quick and (result := read_scratch_result(folder))}
+    for path in sorted(Path(args.results).glob("*.json")):
+        name = path.stem
+        if name not in found and name != "summary" and name.endswith("-quick") == args.quick:
+            found[name] = read_scratch_payload(path)
+    return [found[name] for name in sorted(found)]
+
+
 def write_summary(args: argparse.Namespace) -> dict:
-    """summary.{json,md} from every finished run in ``--runs-root`` (all tasks, so a partial sweep keeps the rest)."""
+    """summary.{json,md} from every finished run (all tasks, so a partial sweep keeps the rest)."""
     results = Path(args.results)
-    finished = [result for folder in sorted(Path(args.runs_root).glob("*"))
-                if folder.name.endswith("-quick") == args.quick and (result := read_scratch_result(folder))]
+    finished = finished_runs(args)
     summary = summarise_scratch(finished, list(vtwam_gym.TASK_NAMES), Path(args.expert_scores), Path(args.table1),
                                 Path(args.residual_root))
     summary["command"] = "MUJOCO_GL=egl python finetune/rl_from_scratch.py " + " ".join(sys.argv[1:])

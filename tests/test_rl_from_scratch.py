@@ -200,6 +200,13 @@ def test_cli_quick_sweep_publishes_runs_and_summary(tmp_path):
     row = next(r for r in summary["rows"] if r["task"] == "InsertPlug")
     assert row["cells"]["ppo"]["frames"] == 256 and "imitation" in row["cells"]
     assert vtwam_gym.TASK_NAMES == tuple(r["task"] for r in summary["rows"])
+    import shutil
+
+    shutil.rmtree(tmp_path / "runs")  # a fresh clone: no run folders, only the published results
+    again = subprocess.run([*args, "--summarise"], capture_output=True, text=True, timeout=300, cwd=repo)
+    assert again.returncode == 0, again.stderr[-3000:]
+    resummarised = json.loads((tmp_path / "results" / "summary.json").read_text())
+    assert next(r for r in resummarised["rows"] if r["task"] == "InsertPlug")["cells"]["ppo"]["frames"] == 256
 
 
 def test_summary_plot_draws_the_cells_that_exist(tmp_path):

@@ -309,7 +309,13 @@ def finish_scratch_run(run_dir: Path, test: dict[str, Any], frames: int, wall_s:
 
 def read_scratch_result(run_dir: str | os.PathLike) -> dict[str, Any] | None:
     """A finished run's eval.json, or None when the run has not finished (ValueError when it is corrupt)."""
-    path = Path(run_dir) / EVAL_FILE
+    return read_scratch_payload(Path(run_dir) / EVAL_FILE)
+
+
+def read_scratch_payload(path: str | os.PathLike) -> dict[str, Any] | None:
+    """A finished run's result file (its eval.json, or the copy published beside the summary), or None when there
+    is none (ValueError when it is corrupt)."""
+    path = Path(path)
     if not path.is_file():
         return None
     try:
