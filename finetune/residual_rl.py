@@ -10,7 +10,8 @@ metrics.jsonl, curve.jsonl, tensorboard/, checkpoint/, best/). The residual move
 
     MUJOCO_GL=egl python finetune/residual_rl.py [--task WipeVase] [--base RUN_OR_CKPT] [--scale 0.1]
         [--gripper-scale 0] [--backend torchrl|sb3] [--algo ppo|sac] [--total-frames N] [--frames-per-batch N]
-        [--workers 2] [--eval-every N] [--eval-trials 20] [--test-trials 100] [--out RUN] [--quick]
+        [--workers 2] [--eval-every N] [--eval-trials 20] [--test-trials 100] [--visual-target]
+        [--seat-servo-gain G] [--out RUN] [--quick]
     MUJOCO_GL=egl python finetune/residual_rl.py --resume RUN   # continue a killed run from its checkpoint
 
 Sweep mode (vtwam_policy/residual_sweep.py): every task on its Table I VT-WAM base (results/paper/table1.json)
@@ -54,7 +55,7 @@ QUICK = {
 }
 FLAGS = ("task", "base", "backend", "algo", "scale", "gripper_scale", "total_frames", "frames_per_batch", "workers",
          "eval_every", "eval_trials", "test_trials", "max_episode_steps", "seed", "lr", "minibatch_size", "ppo_epochs",
-         "reward_scale", "sac_initial_std")
+         "reward_scale", "sac_initial_std", "visual_target", "seat_servo_gain")
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -86,6 +87,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         help="multiplier of the reward the sb3 learner sees (default: SAC 20, PPO 1)")
     parser.add_argument("--sac-initial-std", type=float, default=None,
                         help="SAC's initial pre-tanh std of the residual (default: SB3's, near 1)")
+    parser.add_argument("--visual-target", action="store_const", const=True, default=None,
+                        help="insertion tasks: the residual also reads where the insertion seats, from the base's "
+                        "visual tokens (a probe fitted on the base's demonstrations; vtwam_policy/visual_target.py)")
+    parser.add_argument("--seat-servo-gain", type=float, default=None,
+                        help="with --visual-target (torchrl): the residual starts as a servo toward the visual "
+                        "target, this share of the offset a step (e.g. 0.5; default: no servo)")
     parser.add_argument("--out", default=None, help="run folder (default runs/residual_rl/<task>-<backend>...)")
     parser.add_argument("--resume", default=None, metavar="RUN", help="continue the run in RUN")
     parser.add_argument("--tasks", nargs="+", default=None, metavar="TASK",
@@ -168,7 +175,8 @@ def main(argv: list[str] | None = None) -> dict:
               f"{residual['mean_score']:.3f} | {result['improvement']:+.3f} | {result['wall_s'] / 60:.1f} |")
         print(f"test scores: base {base['scores']}  residual {residual['scores']}")
         print(f"selected residual: frames {result['selected_frames']} (validation score "
-              f"{result['selected_validation_score']:.3f}; 0 frames = the base itself)")
+              f"{result['selected_validation_score']:.3f}; 0 frames = the starting residual: the base itself, or "
+              "with a seat servo the servo alone)")
     print(f"run folder: {run_dir} (this call: {(time.perf_counter() - started) / 60:.1f} min)")
     return result
 

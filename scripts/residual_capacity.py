@@ -13,6 +13,15 @@ run. Each scale is evaluated on the same disturbed validation seeds (200000+), t
 
     MUJOCO_GL=egl python scripts/residual_capacity.py --task PeelCucumber --scales 0.1 0.25 0.5 --trials 20 \\
         --out results/residual_rl/capacity/PeelCucumber.json
+
+``--rule seat`` (the insertion tasks, whose bases descend beside the socket): the residual steers the tool
+toward where the visual-target probe says the insertion seats (:mod:`vtwam_policy.visual_target`; fitted on the
+base's demonstrations into ``--probe-dir`` once), on x and y only, the prior a ``--seat-servo-gain`` residual run
+starts from (:class:`vtwam_policy.actor.SeatServo`)::
+
+    residual_xy = tanh(gain * visual_target_mm / (scale * 5 mm))   (gain 0.5: half the offset a step)
+
+It reads only the camera (through the base's own tokenizer), so it too is a residual a deployed policy could run.
 """
 
 from __future__ import annotations
@@ -51,6 +60,25 @@ def force_rule(env, target: float, gain: float):
     return residual
 
 
+def seat_rule(env, gain: float, scale: float):
+    """``obs -> residual``: the seat servo a residual run starts from (:class:`vtwam_policy.actor.SeatServo`,
+    through the actor's tanh), on ``env``'s action shape."""
+    import torch
+
+    from vtwam_policy.actor import SeatServo
+    from vtwam_policy.residual import ResidualConfig, seat_servo
+    from vtwam_policy.visual_target import OBS_KEY
+
+    config = ResidualConfig(task=env.unwrapped.task_name, scale=scale, visual_target=True, seat_servo_gain=gain)
+    servo = SeatServo(*seat_servo(config), input_index=0)
+
+    def residual(observation) -> np.ndarray:
+        target = torch.as_tensor(np.asarray(observation[OBS_KEY]), dtype=torch.float32)
+        return torch.tanh(servo([target])).numpy()[: env.action_space.shape[0]]
+
+    return residual
+
+
 def expert_target(env) -> float:
     """The force [N] the task's scripted expert regulates while in contact."""
     expert = env.unwrapped.make_expert()
@@ -74,22 +102,42 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--scales", type=float, nargs="+", default=[0.1, 0.25, 0.5])
     parser.add_argument("--trials", type=int, default=20, help="disturbed validation trials per scale")
     parser.add_argument("--target", type=float, default=None, help="force target [N] (default: the expert's)")
-    parser.add_argument("--gain", type=float, default=0.15, help="residual per N of force error (default 0.15)")
+    parser.add_argument("--rule", choices=["force", "seat"], default="force",
+                        help="force: the expert's force loop (touch); seat: steer to the visual target (camera)")
+    parser.add_argument("--gain", type=float, default=None,
+                        help="force: residual per N of force error (default 0.15); seat: share of the visual "
+                        "target's offset corrected a step (default 0.5)")
+    parser.add_argument("--probe-dir", default=None,
+                        help="seat: folder of the visual-target probe (default runs/residual_rl/capacity-<task>)")
     parser.add_argument("--out", default=None, help="JSON file to write")
     args = parser.parse_args(argv)
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", 1)))
     base_dir = args.base or table1_base(args.task, Path(args.table1))
     base = load_base(base_dir)
-    results: dict = {"task": args.task, "base": base_dir, "gain": args.gain, "trials": args.trials, "scales": {}}
+    gain = args.gain if args.gain is not None else {"force": 0.15, "seat": 0.5}[args.rule]
+    results: dict = {"task": args.task, "base": base_dir, "rule": args.rule, "gain": gain, "trials": args.trials,
+                     "scales": {}}
+    probe = None
+    if args.rule == "seat":
+        from vtwam_policy.visual_target import REPORT_FILE, prepare_probe
+
+        probe_dir = Path(args.probe_dir or f"runs/residual_rl/capacity-{args.task}")
+        probe = prepare_probe(base, base_dir, probe_dir)
+        results["probe"] = json.loads((probe_dir / REPORT_FILE).read_text())
     for scale in [None, *args.scales]:
-        env = make_residual_gym_env(args.task, base, scale or 0.1, gripper_scale=0.0)
-        target = args.target if args.target is not None else expert_target(env)
-        results["target_n"] = target
-        rule = None if scale is None else force_rule(env, target, args.gain)
+        env = make_residual_gym_env(args.task, base, scale or 0.1, gripper_scale=0.0, visual_probe=probe)
+        if args.rule == "force":
+            target = args.target if args.target is not None else expert_target(env)
+            results["target_n"] = target
+            rule = None if scale is None else force_rule(env, target, gain)
+        else:
+            rule = None if scale is None else seat_rule(env, gain, scale)
         label = "base" if scale is None else f"scale {scale}"
         result = evaluate_residual(env, rule, args.trials, label, base_dir, seed_base=VALIDATION_SEED_BASE)
         results["scales"][label] = {"mean_score": result["mean_score"], "scores": result["scores"],
-                                    "coverage": [trial.get("coverage") for trial in result["per_trial"]]}
+                                    **{key: [trial.get(key) for trial in result["per_trial"]]
+                                       for key in ("coverage", "closest_lateral_error", "deepest_insertion")
+                                       if any(key in trial for trial in result["per_trial"])}}
         print(f"{args.task} {label}: {result['mean_score']:.3f} {result['scores']}", flush=True)
         env.close()
     if args.out:

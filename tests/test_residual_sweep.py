@@ -17,9 +17,11 @@ from vtwam_policy.residual import ResidualConfig
 from vtwam_policy.residual_sweep import (
     SWEEP_DEFAULTS,
     TASK_SCALES,
+    TASK_SEAT_SERVO_GAIN,
     run_sweep,
     run_task,
     summarise,
+    summary_markdown,
     sweep_config,
     table1_base,
 )
@@ -75,6 +77,18 @@ def test_sweep_config_takes_the_task_scale_and_explicit_flags_win(tmp_path):
     assert config.scale == TASK_SCALES["PeelCucumber"] and config.total_frames == SWEEP_DEFAULTS["total_frames"]
     assert config.gripper_scale == 0.0 and config.test_trials == 100
     assert sweep_config("PeelCucumber", table1, {"scale": 0.5}).scale == 0.5
+    assert not config.visual_target and config.seat_servo_gain is None  # touch only off the insertion tasks
+
+
+def test_the_insertion_tasks_read_the_visual_target_and_start_as_a_seat_servo(tmp_path):
+    table1 = _table1(tmp_path, ["InsertPlug"])
+    config = sweep_config("InsertPlug", table1, {})
+    assert config.visual_target and config.seat_servo_gain == TASK_SEAT_SERVO_GAIN["InsertPlug"]
+    sac = sweep_config("InsertPlug", table1, {"backend": "sb3", "algo": "sac"})
+    assert sac.visual_target and sac.seat_servo_gain is None  # the servo lives in torchrl's actor
+    payload = _payload([0.0] * 4, [0.5] * 4) | {"residual_settings": {"visual_target": True, "seat_servo_gain": 0.5}}
+    assert summary_markdown(summarise({"InsertPlug": payload})).count("| touch + visual target, servo 0.5 |") == 1
+    assert summarise({"InsertPlug": _payload([0.0] * 4, [0.5] * 4)})["rows"][0]["inputs"] == "touch"  # older runs
 
 
 def test_summary_pairs_base_and_residual_on_the_same_seeds():
@@ -101,7 +115,7 @@ def test_sweep_collects_finished_runs_copies_results_and_refuses_changed_setting
     assert [row["task"] for row in summary["rows"]] == ["PeelCucumber"]  # WipeBoard has no finished run
     assert (results / "PeelCucumber" / "eval.json").is_file() and (results / "PeelCucumber" / "curve.jsonl").is_file()
     markdown = (results / "summary.md").read_text()
-    assert "| PeelCucumber | 0.25 | 0.000 [0.000, 0.000] | 1.000 [1.000, 1.000] | +1.000" in markdown
+    assert "| PeelCucumber | 0.25 | touch | 0.000 [0.000, 0.000] | 1.000 [1.000, 1.000] | +1.000" in markdown
     assert json.loads((results / "summary.json").read_text())["rows"][0]["frames"] == 120_000
     assert (results / "summary.png").stat().st_size > 1000
     assert run_task(config, runs) == runs / "PeelCucumber-torchrl"  # finished: read, not trained again

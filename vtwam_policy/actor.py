@@ -13,14 +13,17 @@
   - ``proprio`` (17,): TCP position [m], 6-D rotation, gripper opening [m], joint positions [rad];
   - ``tactile_features`` (14,): per pad normal load, signed shear (x, y), contact area, centre of pressure
     (x, y) and peak indentation (:func:`vtwam_gym.wrappers.tactile_features`, the one place they are computed);
-  - ``base_action`` (7,): what the frozen VT-WAM does now.
+  - ``base_action`` (7,): what the frozen VT-WAM does now;
+  - and, where the observation has it, ``visual_target`` (2,) [mm]: where the insertion seats, read from the
+    base's visual tokens (:mod:`vtwam_policy.visual_target`, ``ResidualConfig.visual_target``).
+    :func:`residual_input_keys` says which keys an observation gives.
 
   It is a Gaussian squashed by tanh into [-1, 1] (``TanhNormal``) whose mean comes from an MLP with a
   zero-initialised last layer and whose spread is a state-independent learnt log-std; the wrapper applies
   ``clip(base + scale · residual, -1, 1)``. At initial weights the deterministic residual is exactly 0, so
   training starts at the base policy.
 
-* The critic additionally sees ``privileged`` (:data:`CRITIC_OBS_KEYS`): the simulator's privileged state
+* The critic additionally sees ``privileged`` (:func:`critic_input_keys`): the simulator's privileged state
   (tool and TCP pose, tool-object contact force [N], the task's hidden geometry and progress, and the
   episode's elapsed fraction). Only the critic reads it, and only during training; the deployed policy is
   base + residual actor.
@@ -46,7 +49,8 @@ from vtwam_policy.model import VTWAM
 from vtwam_policy.rollout import DEFAULT_EXECUTE_STEPS, ChunkExecutor
 
 RESIDUAL_OBS_KEYS: tuple[str, ...] = ("proprio", "tactile_features", "base_action")
-CRITIC_OBS_KEYS: tuple[str, ...] = RESIDUAL_OBS_KEYS + ("privileged",)
+#: inputs the residual reads when its environment provides them
+OPTIONAL_RESIDUAL_OBS_KEYS: tuple[str, ...] = ("visual_target",)
 ACTION_DIM = 7
 DEFAULT_HIDDEN = (256, 256)
 INITIAL_RESIDUAL_STD = 0.5  # pre-tanh std: residual exploration of ~0.05 action units at scale 0.1
@@ -149,23 +153,61 @@ class ConcatMLP(nn.Module):
         return self.head(self.body(symlog(torch.cat(inputs, dim=-1))))
 
 
+class SeatServo(nn.Module):
+    """A fixed prior of the residual's mean: steer x and y toward the visual target (where the insertion seats).
+
+    ``visual_target`` (…, 2) [mm] -> pre-tanh mean (…, 7): ``gain · visual_target / step_mm`` on x and y, 0 on
+    every other axis, where ``step_mm`` is the largest correction the residual makes a step (5 mm × its scale).
+    After the tanh the correction is ``step_mm · tanh(gain · offset / step_mm)``: ``gain`` of the offset a step
+    while the offset is small, the full step while it is large. No parameters: the learnt mean adds to it.
+    """
+
+    def __init__(self, gain: float, step_mm: float, input_index: int):
+        super().__init__()
+        if not (gain > 0 and step_mm > 0):
+            raise ValueError(f"SeatServo needs a positive gain and step, got {gain!r}, {step_mm!r}")
+        self.gain, self.step_mm, self.input_index = float(gain), float(step_mm), int(input_index)
+
+    def forward(self, inputs: Sequence[torch.Tensor]) -> torch.Tensor:
+        target = inputs[self.input_index]
+        steer = self.gain * target / self.step_mm
+        return torch.cat([steer, torch.zeros(*target.shape[:-1], ACTION_DIM - 2, dtype=target.dtype,
+                                             device=target.device)], dim=-1)
+
+
 class ResidualGaussian(nn.Module):
     """Residual policy head: inputs -> (loc, scale) of a (7,) pre-tanh Gaussian.
 
-    ``loc`` comes from a :class:`ConcatMLP` with a zero-initialised last layer; ``scale`` from a learnt,
-    state-independent log-std starting at ``log(initial_std)``.
+    ``loc`` comes from a :class:`ConcatMLP` with a zero-initialised last layer, plus ``prior(inputs)`` where one
+    is given (a fixed :class:`SeatServo`); ``scale`` from a learnt, state-independent log-std starting at
+    ``log(initial_std)``.
     """
 
-    def __init__(self, in_dim: int, hidden: Sequence[int] = DEFAULT_HIDDEN, initial_std: float = INITIAL_RESIDUAL_STD):
+    def __init__(self, in_dim: int, hidden: Sequence[int] = DEFAULT_HIDDEN, initial_std: float = INITIAL_RESIDUAL_STD,
+                 prior: nn.Module | None = None):
         super().__init__()
         if not initial_std > 0:
             raise ValueError(f"initial_std must be positive, got {initial_std!r}")
         self.mean = ConcatMLP(in_dim, ACTION_DIM, hidden, zero_last=True)
         self.log_std = nn.Parameter(torch.full((ACTION_DIM,), math.log(initial_std)))
+        self.prior = prior
 
     def forward(self, *inputs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         loc = self.mean(*inputs)
+        if self.prior is not None:
+            loc = loc + self.prior(inputs)
         return loc, self.log_std.exp().expand_as(loc)
+
+
+def residual_input_keys(obs_dims: Mapping[str, int]) -> tuple[str, ...]:
+    """The residual policy's inputs for observations of these keys: :data:`RESIDUAL_OBS_KEYS`, then those of
+    :data:`OPTIONAL_RESIDUAL_OBS_KEYS` that ``obs_dims`` has."""
+    return RESIDUAL_OBS_KEYS + tuple(key for key in OPTIONAL_RESIDUAL_OBS_KEYS if key in obs_dims)
+
+
+def critic_input_keys(obs_dims: Mapping[str, int]) -> tuple[str, ...]:
+    """The critic's inputs: the residual's (:func:`residual_input_keys`) and ``privileged``."""
+    return residual_input_keys(obs_dims) + ("privileged",)
 
 
 def _input_dim(obs_dims: Mapping[str, int], keys: Sequence[str]) -> int:
@@ -180,16 +222,24 @@ def make_residual_actor(
     hidden: Sequence[int] = DEFAULT_HIDDEN,
     initial_std: float = INITIAL_RESIDUAL_STD,
     action_key: str = "action",
+    seat_servo: tuple[float, float] | None = None,
 ) -> ProbabilisticActor:
-    """The residual policy as a torchrl ``ProbabilisticActor`` reading :data:`RESIDUAL_OBS_KEYS` and writing
+    """The residual policy as a torchrl ``ProbabilisticActor`` reading :func:`residual_input_keys` and writing
     ``action_key`` (the residual, (7,) in [-1, 1]) and its ``action_log_prob``.
 
     ``obs_dims``: feature size of each observation key (e.g. ``{"proprio": 17, "tactile_features": 14,
     "base_action": 7}``). The deterministic action (``ExplorationType.DETERMINISTIC``) is ``tanh(loc)``:
-    exactly 0 at initial weights.
+    exactly 0 at initial weights, unless ``seat_servo`` = ``(gain, step_mm)`` adds a :class:`SeatServo` prior
+    (which needs ``visual_target`` among the inputs): then training starts at base + servo.
     """
-    net = ResidualGaussian(_input_dim(obs_dims, RESIDUAL_OBS_KEYS), hidden, initial_std)
-    module = TensorDictModule(net, in_keys=list(RESIDUAL_OBS_KEYS), out_keys=["loc", "scale"])
+    keys = residual_input_keys(obs_dims)
+    prior = None
+    if seat_servo is not None:
+        if "visual_target" not in keys:
+            raise ValueError("the seat servo steers toward visual_target, which the observation lacks")
+        prior = SeatServo(*seat_servo, input_index=keys.index("visual_target"))
+    net = ResidualGaussian(_input_dim(obs_dims, keys), hidden, initial_std, prior)
+    module = TensorDictModule(net, in_keys=list(keys), out_keys=["loc", "scale"])
     return ProbabilisticActor(
         module,
         in_keys=["loc", "scale"],
@@ -202,10 +252,11 @@ def make_residual_actor(
 
 
 def make_critic(obs_dims: Mapping[str, int], hidden: Sequence[int] = DEFAULT_HIDDEN) -> ValueOperator:
-    """The value function as a torchrl ``ValueOperator`` reading :data:`CRITIC_OBS_KEYS` (privileged state
+    """The value function as a torchrl ``ValueOperator`` reading :func:`critic_input_keys` (privileged state
     included) and writing ``state_value`` (1,)."""
-    net = ConcatMLP(_input_dim(obs_dims, CRITIC_OBS_KEYS), 1, hidden)
-    return ValueOperator(net, in_keys=list(CRITIC_OBS_KEYS))
+    keys = critic_input_keys(obs_dims)
+    net = ConcatMLP(_input_dim(obs_dims, keys), 1, hidden)
+    return ValueOperator(net, in_keys=list(keys))
 
 
 def deterministic_residual(
@@ -217,7 +268,7 @@ def deterministic_residual(
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
     inputs = TensorDict(
-        {key: torch.as_tensor(np.asarray(observation[key]), dtype=torch.float32) for key in RESIDUAL_OBS_KEYS},
+        {key: torch.as_tensor(np.asarray(observation[key]), dtype=torch.float32) for key in actor.in_keys},
         batch_size=[],
     )
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):

@@ -124,6 +124,12 @@ class ResidualConfig:
     #: SAC only: the actor's initial pre-tanh standard deviation (its log-std layer zeroed, bias log(value)), like
     #: PPO's ``initial_std``; None = SB3's own initialisation (a standard deviation near 1)
     sac_initial_std: float | None = None
+    #: insertion tasks: the residual also reads where the insertion seats, from the base's visual tokens
+    #: (:mod:`vtwam_policy.visual_target`; the probe is fitted on the base's demonstrations into the run folder)
+    visual_target: bool = False
+    #: torchrl, with visual_target: the residual's mean starts at a servo toward the visual target, this share of
+    #: the offset a step (:class:`~vtwam_policy.actor.SeatServo`; the learnt mean adds to it); None = no servo
+    seat_servo_gain: float | None = None
     progress: bool = True
 
     def __post_init__(self) -> None:
@@ -163,6 +169,19 @@ class ResidualConfig:
             if self.algo != "sac":
                 raise ValueError(f"sac_initial_std is for SAC only, got {self.sac_initial_std!r} with {self.algo}")
             check_positive_numbers(self, ("sac_initial_std",))
+        if not isinstance(self.visual_target, bool):
+            raise ValueError(f"visual_target must be true or false, got {self.visual_target!r}")
+        if self.visual_target:
+            from vtwam_policy.visual_target import SEAT_TASKS
+
+            if vtwam_gym.task_name(vtwam_gym.task_id(self.task)) not in SEAT_TASKS:
+                raise ValueError(f"visual_target is for the tasks that end at a seat {SEAT_TASKS}, not {self.task}: "
+                                 "its label is where the demonstration ends")
+        if self.seat_servo_gain is not None:
+            if not (self.visual_target and self.backend == "torchrl"):
+                raise ValueError("seat_servo_gain steers toward the visual target in torchrl's actor: it needs "
+                                 "visual_target and the torchrl backend")
+            check_positive_numbers(self, ("seat_servo_gain",))
         if self.backend == "torchrl" and self.reward_scale != 1.0:
             raise ValueError(f"reward_scale {self.reward_scale} is for the sb3 backend; torchrl's PPO trains on the "
                              "task's reward (its advantages are normalised per batch)")
@@ -203,9 +222,13 @@ def make_residual_gym_env(
     max_episode_steps: int | None = None,
     execute_steps: int = DEFAULT_EXECUTE_STEPS,
     gripper_scale: float | None = None,
+    visual_probe=None,
 ):
     """``ResidualActionWrapper(gym.make(task, disturbance=...), ChunkExecutor(base), scale)``: the residual
-    environment (``base`` a loaded model or a checkpoint / run folder, loaded here)."""
+    environment (``base`` a loaded model or a checkpoint / run folder, loaded here). With ``visual_probe`` (a
+    :class:`~vtwam_policy.visual_target.VisualTargetProbe`), the task env is first wrapped in
+    :class:`~vtwam_policy.visual_target.VisualTargetObservation`, so the observation also holds
+    ``visual_target``."""
     import gymnasium as gym
 
     import vtwam_gym
@@ -214,26 +237,42 @@ def make_residual_gym_env(
     model = base if isinstance(base, VTWAM) else load_base(base)
     kwargs = {"max_episode_steps": max_episode_steps} if max_episode_steps is not None else {}
     env = gym.make(vtwam_gym.task_id(task), disturbance=disturbance, **kwargs)
-    executor = ChunkExecutor(model, execute_steps=execute_steps, instruction=env.unwrapped.instruction)
+    instruction = env.unwrapped.instruction
+    if visual_probe is not None:
+        from vtwam_policy.visual_target import VisualTargetObservation
+
+        env = VisualTargetObservation(env, model, visual_probe)
+    executor = ChunkExecutor(model, execute_steps=execute_steps, instruction=instruction)
     return ResidualActionWrapper(env, executor, scale=scale, privileged=privileged, gripper_scale=gripper_scale)
 
 
-def config_env(config: ResidualConfig, base: str | os.PathLike | VTWAM, privileged: bool = False):
+def config_env(config: ResidualConfig, base: str | os.PathLike | VTWAM, privileged: bool = False,
+               run_dir: str | os.PathLike | None = None):
     """The residual gym env of a run: :func:`make_residual_gym_env` with the config's task, scales, episode
-    length and chunk execution."""
-    return make_residual_gym_env(config.task, base, config.scale, privileged=privileged,
+    length and chunk execution; with ``config.visual_target``, the visual-target probe saved in ``run_dir``
+    (:func:`~vtwam_policy.visual_target.prepare_probe` writes it)."""
+    model = base if isinstance(base, VTWAM) else load_base(base)
+    probe = None
+    if config.visual_target:
+        from vtwam_policy import visual_target
+
+        if run_dir is None:
+            raise ValueError("a visual_target run's env needs its run folder (the probe is saved there)")
+        probe = visual_target.VisualTargetProbe.load(Path(run_dir) / visual_target.PROBE_FILE,
+                                                     visual_target.probe_feature_dim(model))
+    return make_residual_gym_env(config.task, model, config.scale, privileged=privileged,
                                  max_episode_steps=config.max_episode_steps, execute_steps=config.execute_steps,
-                                 gripper_scale=config.gripper_scale)
+                                 gripper_scale=config.gripper_scale, visual_probe=probe)
 
 
-def make_torchrl_env(config: ResidualConfig):
+def make_torchrl_env(config: ResidualConfig, run_dir: str | os.PathLike | None = None):
     """One training environment for a collector worker: the residual gym env (privileged state on) in
     torchrl's ``GymWrapper``, reading ``info["score"]``, without the image and raw tactile field (the residual
     and critic do not read them; leaving them out keeps inter-process batches small), with episode returns."""
     from torchrl.envs import Compose, ExcludeTransform, GymWrapper, RewardSum, TransformedEnv
 
     torch.set_num_threads(1)  # one core per worker; the machine's cores are the workers
-    gym_env = config_env(config, config.base, privileged=True)
+    gym_env = config_env(config, config.base, privileged=True, run_dir=run_dir)
     env = GymWrapper(gym_env, device="cpu")
     env.set_info_dict_reader(_score_reader())
     return TransformedEnv(env, Compose(ExcludeTransform("wrist_rgb", "tactile"), RewardSum()))
@@ -448,8 +487,9 @@ def base_evaluation(env, config: ResidualConfig, run_dir: Path, validation: bool
 class BestOnValidation:
     """The residual with the best validation score so far, kept in ``run_dir/best/`` (survives ``--resume``).
 
-    The zero residual (the base itself, frames 0) is the first candidate with the base's validation score; a
-    later residual replaces it only by scoring strictly higher.
+    The residual at frames 0 is the first candidate: the zero residual (the base itself) with the base's
+    validation score, or a non-zero starting residual (a seat servo) with its own (:class:`Validator`); a later
+    residual replaces it only by scoring strictly higher.
     """
 
     def __init__(self, run_dir: Path, base_validation_score: float, write_initial) -> None:
@@ -479,9 +519,9 @@ class BestOnValidation:
 
 
 def finish_run(run_dir: Path, base_eval: dict, residual_eval: dict, frames: int, wall_s: float,
-               selection: BestOnValidation) -> dict[str, Any]:
-    """Write eval.json (base and the selected residual on the test seeds) and the learning-curve plot; returns
-    the eval.json payload."""
+               selection: BestOnValidation, config: ResidualConfig) -> dict[str, Any]:
+    """Write eval.json (base and the selected residual on the test seeds, and what the residual read:
+    ``residual_settings``) and the learning-curve plot; returns the eval.json payload."""
     missing = [k for k in EVAL_KEYS for e in (base_eval, residual_eval) if k not in e]
     if missing:
         raise ValueError(f"evaluation results lack {sorted(set(missing))}")
@@ -495,6 +535,7 @@ def finish_run(run_dir: Path, base_eval: dict, residual_eval: dict, frames: int,
         "selected_validation_score": selection.score,
         "curve": read_jsonl(run_dir / CURVE_FILE),
     }
+    payload["residual_settings"] = {"visual_target": config.visual_target, "seat_servo_gain": config.seat_servo_gain}
     _atomic_write(run_dir / EVAL_FILE, lambda p: p.write_text(json.dumps(payload, indent=2)))
     plot_learning_curve(run_dir, payload)
     return payload
@@ -566,9 +607,9 @@ def train_torchrl(config: ResidualConfig, run_dir: Path, resume: bool = False) -
     from vtwam_policy.actor import deterministic_residual, make_critic, make_residual_actor
 
     torch.manual_seed(config.seed)
-    eval_env = config_env(config, config.base, privileged=True)
+    eval_env = config_env(config, config.base, privileged=True, run_dir=run_dir)
     dims = observation_dims(eval_env)
-    actor = make_residual_actor(dims, initial_std=config.initial_std)
+    actor = make_residual_actor(dims, initial_std=config.initial_std, seat_servo=seat_servo(config))
     critic = make_critic(dims)
     loss_module = ClipPPOLoss(actor, critic, clip_epsilon=config.clip_epsilon, entropy_coeff=config.entropy_coeff,
                               critic_coeff=config.critic_coeff, normalize_advantage=True)
@@ -596,7 +637,10 @@ def train_torchrl(config: ResidualConfig, run_dir: Path, resume: bool = False) -
     def write_actor(folder: Path) -> None:
         torch.save(actor.state_dict(), folder / "actor.pt")
 
-    validator = Validator(eval_env, config, run_dir, log, write_actor) if config.eval_trials else None
+    # A servo prior means training does not start at the base: the starting residual is then measured as the
+    # selection's first candidate instead of being credited with the base's score.
+    start = residual_fn if config.seat_servo_gain is not None else None
+    validator = Validator(eval_env, config, run_dir, log, write_actor, start) if config.eval_trials else None
 
     def evaluate_now() -> dict | None:
         if validator is None:
@@ -613,7 +657,7 @@ def train_torchrl(config: ResidualConfig, run_dir: Path, resume: bool = False) -
 
     remaining = config.total_frames - frames
     if remaining > 0:
-        env_fn = functools.partial(make_torchrl_env, config)
+        env_fn = functools.partial(make_torchrl_env, config, run_dir)
         per_worker = config.frames_per_batch
         if config.workers == 1:
             collector = Collector(env_fn, actor, frames_per_batch=per_worker, total_frames=remaining)
@@ -645,23 +689,45 @@ def train_torchrl(config: ResidualConfig, run_dir: Path, resume: bool = False) -
         eval_env.close()
 
 
+def seat_servo(config: ResidualConfig) -> tuple[float, float] | None:
+    """``(gain, step_mm)`` of the run's :class:`~vtwam_policy.actor.SeatServo` (None without one): ``step_mm`` is
+    the residual's largest correction a step, the controller's 5 mm times the run's scale."""
+    if config.seat_servo_gain is None:
+        return None
+    from vtwam_gym.control import ControllerLimits
+
+    return config.seat_servo_gain, 1000.0 * ControllerLimits().max_delta_pos * config.scale
+
+
 class Validator:
     """Periodic validation-seed evaluations of a run with :class:`BestOnValidation` selection, and the final
     test-seed evaluation of the selected residual (shared by both backends).
 
     ``write_residual(folder)`` saves the current residual into ``folder`` (what the selection keeps).
+    ``starting_residual_fn``: where the residual at its initial weights is not zero (a
+    :class:`~vtwam_policy.actor.SeatServo` prior), that residual; it is evaluated at frames 0 (a curve row) and is
+    the selection's first candidate with its own score. Otherwise the first candidate is the base's score.
     """
 
-    def __init__(self, eval_env, config: ResidualConfig, run_dir: Path, log: RunLog, write_residual) -> None:
+    def __init__(self, eval_env, config: ResidualConfig, run_dir: Path, log: RunLog, write_residual,
+                 starting_residual_fn=None) -> None:
         self.env, self.config, self.run_dir, self.log = eval_env, config, run_dir, log
         self.base_validation = base_evaluation(eval_env, config, run_dir, validation=True)
-        self.selection = BestOnValidation(run_dir, self.base_validation["mean_score"], write_residual)
+        first_score = self.base_validation["mean_score"]
+        if starting_residual_fn is not None and not (run_dir / BEST_DIR / "state.json").is_file():
+            first_score = self._evaluate(starting_residual_fn, "starting residual (validation)")["mean_score"]
+            self.log.curve({"frames": 0, "wall_s": 0.0, "validation_score": first_score,
+                            "base_validation_score": self.base_validation["mean_score"], "selected": True})
+        self.selection = BestOnValidation(run_dir, first_score, write_residual)
         self.write_residual = write_residual
+
+    def _evaluate(self, residual_fn, label: str) -> dict[str, Any]:
+        return evaluate_residual(self.env, residual_fn, self.config.eval_trials, label, None,
+                                 progress=self.config.progress, seed_base=VALIDATION_SEED_BASE)
 
     def evaluate(self, residual_fn, frames: int, wall_s: float, checkpoint: str) -> dict[str, Any]:
         """Evaluate the current residual on the validation seeds, log it, offer it to the selection."""
-        result = evaluate_residual(self.env, residual_fn, self.config.eval_trials, "base+residual (validation)",
-                                   checkpoint, progress=self.config.progress, seed_base=VALIDATION_SEED_BASE)
+        result = self._evaluate(residual_fn, "base+residual (validation)") | {"checkpoint": checkpoint}
         selected = self.selection.offer(frames, result["mean_score"], self.write_residual)
         self.log.curve({"frames": frames, "wall_s": wall_s, "validation_score": result["mean_score"],
                         "base_validation_score": self.base_validation["mean_score"], "selected": selected})
@@ -672,7 +738,7 @@ class Validator:
         base = base_evaluation(self.env, self.config, self.run_dir)
         test = evaluate_residual(self.env, selected_residual_fn, self.config.test_trials, "selected residual",
                                  str(self.selection.folder), progress=self.config.progress)
-        return finish_run(self.run_dir, base, test, frames, wall_s, self.selection)
+        return finish_run(self.run_dir, base, test, frames, wall_s, self.selection, self.config)
 
 
 def ppo_update(batch, advantage, loss_module, optimizer, config: ResidualConfig) -> dict[str, float]:
@@ -702,7 +768,7 @@ def ppo_update(batch, advantage, loss_module, optimizer, config: ResidualConfig)
 # ----------------------------------------------------------------------------- stable-baselines3
 
 
-def make_sb3_env(config: ResidualConfig, base: VTWAM):
+def make_sb3_env(config: ResidualConfig, base: VTWAM, run_dir: str | os.PathLike | None = None):
     """The residual env with its observation filtered to the residual policy's inputs, in SB3's Monitor, as the
     one-env VecEnv SB3 trains on (its reward scaled by ``config.reward_scale``; the Monitor's returns are not).
     Returns ``(scores, monitor, venv)``: the score recorder, the Monitor and the VecEnv."""
@@ -710,11 +776,11 @@ def make_sb3_env(config: ResidualConfig, base: VTWAM):
     from stable_baselines3.common.monitor import Monitor
     from stable_baselines3.common.vec_env import DummyVecEnv
 
-    from vtwam_policy.actor import RESIDUAL_OBS_KEYS
+    from vtwam_policy.actor import residual_input_keys
     from vtwam_policy.sb3_training import with_reward_scale
 
-    scores = EpisodeScores(config_env(config, base))
-    monitor = Monitor(FilterObservation(scores, list(RESIDUAL_OBS_KEYS)))
+    scores = EpisodeScores(config_env(config, base, run_dir=run_dir))
+    monitor = Monitor(FilterObservation(scores, list(residual_input_keys(observation_dims(scores)))))
     return scores, monitor, with_reward_scale(DummyVecEnv([lambda: monitor]), config.reward_scale)
 
 
@@ -764,10 +830,10 @@ def make_sb3_model(config: ResidualConfig, env, tensorboard_dir: Path):
 
 def sb3_residual_fn(model):
     """``obs -> residual`` for evaluation: SB3's deterministic action on the policy's observation keys."""
-    from vtwam_policy.actor import RESIDUAL_OBS_KEYS
+    keys = list(model.observation_space.spaces)
 
     def residual(observation):
-        action, _ = model.predict({k: observation[k] for k in RESIDUAL_OBS_KEYS}, deterministic=True)
+        action, _ = model.predict({k: observation[k] for k in keys}, deterministic=True)
         return action
 
     return residual
@@ -782,8 +848,8 @@ def train_sb3(config: ResidualConfig, run_dir: Path, resume: bool = False) -> di
     from vtwam_policy import sb3_training
 
     base = load_base(config.base)
-    eval_env = config_env(config, base)
-    recorder, monitor, train_env = make_sb3_env(config, base)
+    eval_env = config_env(config, base, run_dir=run_dir)
+    recorder, monitor, train_env = make_sb3_env(config, base, run_dir)
     algo = {"ppo": PPO, "sac": SAC}[config.algo]
     folder = run_dir / CHECKPOINT_DIR
     frames, wall_before = 0, 0.0
@@ -839,5 +905,9 @@ def train_residual(config: ResidualConfig, run_dir: str | os.PathLike, resume: b
     run_dir.parent.mkdir(parents=True, exist_ok=True)
     with process_lock(run_dir.parent / f"{run_dir.name}.lock", f"the residual run {run_dir}"):
         prepare_run(config, run_dir, resume)
+        if config.visual_target:
+            from vtwam_policy.visual_target import prepare_probe
+
+            prepare_probe(load_base(config.base), config.base, run_dir)
         trainer = train_torchrl if config.backend == "torchrl" else train_sb3
         return trainer(config, run_dir, resume)

@@ -34,6 +34,7 @@ from vtwam_policy.residual import (
     read_run_config,
     train_residual,
 )
+from vtwam_policy.visual_target import REPORT_FILE as PROBE_REPORT_FILE
 
 #: residual scale of the arm axes per task (action units; 1 = the command's full step). The surface tasks fail
 #: by pressing too hard (results/paper/README.md), and a force correction must outweigh the base's push there.
@@ -48,12 +49,21 @@ TASK_SCALES: dict[str, float] = {
     "WipeBoard": 0.25,
     "WipeVase": 0.1,
     "PeelCucumber": 0.25,
-    "InsertPlug": 0.1,
+    "InsertPlug": 0.25,
     "SwipeCard": 0.25,
-    "InsertTube": 0.1,
+    "InsertTube": 0.25,
 }
+#: the insertion tasks' residual also reads where the insertion seats (the visual-target probe of the base's own
+#: tokens, vtwam_policy/visual_target.py) and, with torchrl, starts as a servo toward it. Their bases descend
+#: beside the socket (closest approach median ~22-30 mm), where the reward's lateral term (saturated beyond
+#: 5 mm) gives PPO nothing to follow; the servo alone brings every one of 20 InsertPlug validation trials within
+#: 1 mm of the hole axis (scripts/residual_capacity.py --rule seat, results/residual_rl/capacity/), and the
+#: learnt residual has to add the last 0.4 mm and the push. Scale 0.25: 1.25 mm a step, enough to cross ~25 mm
+#: before the base reaches the face (0.5 measured no better).
+TASK_SEAT_SERVO_GAIN: dict[str, float] = {"InsertPlug": 0.5, "InsertTube": 0.5}
 #: files of a run folder that are results (copied to results/residual_rl/<task>/); weights stay in runs/
-RESULT_FILES = (CONFIG_FILE, METRICS_FILE, CURVE_FILE, BASE_EVAL_FILE, BASE_VALIDATION_FILE, EVAL_FILE, PLOT_FILE)
+RESULT_FILES = (CONFIG_FILE, METRICS_FILE, CURVE_FILE, BASE_EVAL_FILE, BASE_VALIDATION_FILE, EVAL_FILE, PLOT_FILE,
+                PROBE_REPORT_FILE)
 SUMMARY_NAME = "summary"
 LEARNERS_NAME = "learners"  # the comparison of learners (PPO, SAC) on the tasks both ran
 LOCK_POLL_S = 60.0  # how often a sweep looks again at the runs another sweep holds
@@ -104,6 +114,10 @@ def sweep_config(task: str, table1_file: Path, overrides: dict[str, Any],
     """The task's run: its Table I base and scale, then ``overrides`` (explicit command-line settings)."""
     base = table1_base(task, table1_file, require_weights=require_weights)
     values = {"task": task, "base": base, "scale": TASK_SCALES[task]} | SWEEP_DEFAULTS
+    if task in TASK_SEAT_SERVO_GAIN:
+        values["visual_target"] = True
+        if overrides.get("backend", ResidualConfig.backend) == "torchrl":  # the servo lives in torchrl's actor
+            values["seat_servo_gain"] = TASK_SEAT_SERVO_GAIN[task]
     values |= overrides
     config = ResidualConfig(**values)
     config.validate()
@@ -188,10 +202,20 @@ def result_row(payload: dict[str, Any], base_draws: np.ndarray, residual_draws: 
         "improvement": payload["improvement"],
         "improvement_ci95": percentile_interval(residual_draws - base_draws),
         "scale": payload["residual"].get("residual_scale"),
+        "inputs": inputs_label(payload),
         "frames": payload["frames"],
         "wall_min": payload["wall_s"] / 60,
         "selected_frames": payload["selected_frames"],
     }
+
+
+def inputs_label(payload: dict[str, Any]) -> str:
+    """What the residual read beyond proprio, touch and the base action: ``touch`` or ``touch + visual target``
+    (``, servo 0.5`` where it started as a seat servo); runs from before these settings read ``touch``."""
+    settings = payload.get("residual_settings", {})
+    label = "touch + visual target" if settings.get("visual_target") else "touch"
+    gain = settings.get("seat_servo_gain")
+    return label + (f", servo {gain:g}" if gain is not None else "")
 
 
 def interval_text(value: float, ci: list | tuple, signed: bool = False) -> str:
@@ -204,11 +228,12 @@ def summary_markdown(summary: dict[str, Any]) -> str:
     """The summary as Markdown: one row per task, then the mean over the tasks."""
     if not summary["rows"]:
         return "No residual run has finished yet.\n"
-    lines = ["| task | scale | base | base + residual | difference | frames | wall (min) | selected at (validation) |",
-             "|---|---|---|---|---|---|---|---|"]
+    lines = ["| task | scale | residual reads | base | base + residual | difference | frames | wall (min) | "
+             "selected at (validation) |", "|---|---|---|---|---|---|---|---|---|"]
     for row in summary["rows"]:
         lines.append(
-            f"| {row['task']} | {row['scale']} | {interval_text(row['base'], row['base_ci95'])} | "
+            f"| {row['task']} | {row['scale']} | {row.get('inputs', 'touch')} | "
+            f"{interval_text(row['base'], row['base_ci95'])} | "
             f"{interval_text(row['residual'], row['residual_ci95'])} | "
             f"{interval_text(row['improvement'], row['improvement_ci95'], signed=True)} | {row['frames']} | "
             f"{row['wall_min']:.0f} | {row['selected_frames']} ({row['selected_validation_score']:.3f}, base "
@@ -221,7 +246,8 @@ def summary_markdown(summary: dict[str, Any]) -> str:
     trials = sorted({row["trials"] for row in summary["rows"]})
     lines += ["", f"Disturbed test trials ({', '.join(map(str, trials))} per task, seeds 100000+), the same seeds for "
               "base and base + residual; 95 % paired-bootstrap intervals over trials (one training seed each). The "
-              "residual is selected on 20 disturbed validation seeds (200000+) every evaluation; frames 0 = the base."]
+              "residual is selected on 20 disturbed validation seeds (200000+) every evaluation; frames 0 = the base "
+              "(with a seat servo: the servo alone, before any training)."]
     return "\n".join(lines) + "\n"
 
 
