@@ -534,8 +534,8 @@ def finish_run(run_dir: Path, base_eval: dict, residual_eval: dict, frames: int,
         "selected_frames": selection.frames,
         "selected_validation_score": selection.score,
         "curve": read_jsonl(run_dir / CURVE_FILE),
+        "residual_settings": {"visual_target": config.visual_target, "seat_servo_gain": config.seat_servo_gain},
     }
-    payload["residual_settings"] = {"visual_target": config.visual_target, "seat_servo_gain": config.seat_servo_gain}
     _atomic_write(run_dir / EVAL_FILE, lambda p: p.write_text(json.dumps(payload, indent=2)))
     plot_learning_curve(run_dir, payload)
     return payload
