@@ -55,11 +55,12 @@ TASK_SCALES: dict[str, float] = {
 }
 #: the insertion tasks' residual also reads where the insertion seats (the visual-target probe of the base's own
 #: tokens, vtwam_policy/visual_target.py) and, with torchrl, starts as a servo toward it. Their bases descend
-#: beside the socket (closest approach median ~22-30 mm), where the reward's lateral term (saturated beyond
-#: 5 mm) gives PPO nothing to follow; the servo alone brings every one of 20 InsertPlug validation trials within
-#: 1 mm of the hole axis (scripts/residual_capacity.py --rule seat, results/residual_rl/capacity/), and the
-#: learnt residual has to add the last 0.4 mm and the push. Scale 0.25: 1.25 mm a step, enough to cross ~25 mm
-#: before the base reaches the face (0.5 measured no better).
+#: beside the socket (closest approach median 29 mm on InsertPlug's validation seeds), where the reward's lateral
+#: term (saturated beyond 5 mm) gives PPO nothing to follow. The servo alone (scripts/residual_capacity.py --rule
+#: seat, results/residual_rl/capacity/InsertPlug-seat.json, 20 disturbed validation seeds) brings every trial
+#: within 1 mm of the hole axis (median 0.2 mm) and lifts InsertPlug from 0.000 to 0.150 at scale 0.25 and at 0.5;
+#: what is left is the last millimetre under the plug, which hides the hole from the camera, and the push.
+#: Scale 0.25: 1.25 mm a step, enough to cross ~30 mm before the base reaches the face.
 TASK_SEAT_SERVO_GAIN: dict[str, float] = {"InsertPlug": 0.5, "InsertTube": 0.5}
 #: files of a run folder that are results (copied to results/residual_rl/<task>/); weights stay in runs/
 RESULT_FILES = (CONFIG_FILE, METRICS_FILE, CURVE_FILE, BASE_EVAL_FILE, BASE_VALIDATION_FILE, EVAL_FILE, PLOT_FILE,
