@@ -169,3 +169,30 @@ def test_the_seat_servo_steers_toward_the_target_and_the_learnt_mean_adds_to_it(
         ResidualConfig(task="InsertPlug", seat_servo_gain=0.5).validate()  # without visual_target
     with pytest.raises(ValueError, match="seat_servo_gain"):
         ResidualConfig(task="InsertPlug", visual_target=True, seat_servo_gain=0.5, backend="sb3").validate()
+
+
+def test_a_run_that_starts_as_a_servo_is_selected_against_its_own_start_not_the_base(tmp_path, monkeypatch):
+    """The servo is not the base: its validation score is measured at frames 0 and is the candidate to beat."""
+    from vtwam_policy import residual
+    from vtwam_policy.evaluation import EVAL_KEYS
+
+    scores = {"base (validation)": 0.0, "starting residual (validation)": 0.3, "base+residual (validation)": 0.2}
+
+    def fake_evaluation(env, residual_fn, trials, label, checkpoint, progress=False, seed_base=0):
+        mean = scores[label]
+        return {key: None for key in EVAL_KEYS} | {"trials": trials, "seeds": list(range(trials)),
+                                                    "scores": [mean] * trials, "mean_score": mean}
+
+    monkeypatch.setattr(residual, "evaluate_residual", fake_evaluation)
+    config = ResidualConfig(task="InsertPlug", visual_target=True, seat_servo_gain=0.5, eval_trials=4)
+    log = residual.RunLog(tmp_path, 0, 10, progress=False)
+    written = []
+    validator = residual.Validator(None, config, tmp_path, log, written.append, starting_residual_fn=lambda o: o)
+    assert validator.selection.score == 0.3 and validator.selection.frames == 0 and len(written) == 1
+    assert residual.read_jsonl(tmp_path / residual.CURVE_FILE)[0] == {
+        "frames": 0, "wall_s": 0.0, "validation_score": 0.3, "base_validation_score": 0.0, "selected": True}
+    validator.evaluate(lambda o: o, 2_000, 60.0, "checkpoint")  # 0.2 < the servo's 0.3: the servo stays selected
+    assert validator.selection.frames == 0 and len(written) == 1
+    resumed = residual.Validator(None, config, tmp_path, log, written.append, starting_residual_fn=lambda o: o)
+    assert resumed.selection.score == 0.3 and len(residual.read_jsonl(tmp_path / residual.CURVE_FILE)) == 2
+    log.close()
