@@ -155,13 +155,16 @@ def test_the_seat_servo_steers_toward_the_target_and_the_learnt_mean_adds_to_it(
     observation[OBS_KEY] = torch.tensor([1.25, -40.0])  # one step's worth in x, far off in -y
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         residual = actor(observation.clone())["action"]
-    assert residual[0] == pytest.approx(np.tanh(0.5), abs=1e-5)  # half the offset
-    assert residual[1] == pytest.approx(-1.0, abs=1e-4)  # the full step toward a far target
+    assert residual[0] == pytest.approx(np.tanh(1.5 * np.tanh(0.5 / 1.5)), abs=1e-5)  # about half the offset
+    assert residual[1] == pytest.approx(-np.tanh(1.5), abs=1e-4)  # toward a far target, saturated before tanh does
+    loc = actor.module[0](observation.clone())["loc"].detach()
+    assert loc[1] == pytest.approx(-1.5, abs=1e-4)  # the pre-tanh mean stays where log-probabilities mean something
     assert torch.all(residual[2:] == 0)
     with torch.no_grad():
         actor.module[0].module.mean.head.bias[2] = 0.3  # the learnt part moves z on top of the servo
         residual = actor(observation.clone())["action"]
-    assert residual[2] == pytest.approx(np.tanh(0.3), abs=1e-5) and residual[0] == pytest.approx(np.tanh(0.5), abs=1e-5)
+    assert residual[2] == pytest.approx(np.tanh(0.3), abs=1e-5)
+    assert residual[0] == pytest.approx(np.tanh(1.5 * np.tanh(0.5 / 1.5)), abs=1e-5)
     assert make_residual_actor(dims)(observation.clone())["loc"].abs().max() == 0  # no servo: starts at 0
     with pytest.raises(ValueError, match="visual_target"):
         make_residual_actor({k: v for k, v in dims.items() if k != OBS_KEY}, seat_servo=(gain, step_mm))

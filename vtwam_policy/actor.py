@@ -156,21 +156,25 @@ class ConcatMLP(nn.Module):
 class SeatServo(nn.Module):
     """A fixed prior of the residual's mean: steer x and y toward the visual target (where the insertion seats).
 
-    ``visual_target`` (…, 2) [mm] -> pre-tanh mean (…, 7): ``gain · visual_target / step_mm`` on x and y, 0 on
-    every other axis, where ``step_mm`` is the largest correction the residual makes a step (5 mm × its scale).
-    After the tanh the correction is ``step_mm · tanh(gain · offset / step_mm)``: ``gain`` of the offset a step
-    while the offset is small, the full step while it is large. No parameters: the learnt mean adds to it.
+    ``visual_target`` (…, 2) [mm] -> pre-tanh mean (…, 7): ``limit · tanh(gain · visual_target / (step_mm ·
+    limit))`` on x and y, 0 on every other axis, where ``step_mm`` is the largest correction the residual makes a
+    step (5 mm × its scale). While the offset is small that is ``gain`` of it a step; far off the correction
+    saturates at ``tanh(limit)`` of the step (0.905 for the default 1.5). The pre-tanh bound matters: a mean deep
+    in tanh saturation (``gain · 40 mm / 1.25 mm`` = 16 unbounded) makes the TanhNormal's log-probabilities, and
+    with them PPO's ratios, meaningless (measured: approximate KL in the hundreds, entropy estimate −36).
+    No parameters: the learnt mean adds to it.
     """
 
-    def __init__(self, gain: float, step_mm: float, input_index: int):
+    def __init__(self, gain: float, step_mm: float, input_index: int, limit: float = 1.5):
         super().__init__()
-        if not (gain > 0 and step_mm > 0):
-            raise ValueError(f"SeatServo needs a positive gain and step, got {gain!r}, {step_mm!r}")
-        self.gain, self.step_mm, self.input_index = float(gain), float(step_mm), int(input_index)
+        if not (gain > 0 and step_mm > 0 and limit > 0):
+            raise ValueError(f"SeatServo needs a positive gain, step and limit, got {gain!r}, {step_mm!r}, {limit!r}")
+        self.gain, self.step_mm, self.limit = float(gain), float(step_mm), float(limit)
+        self.input_index = int(input_index)
 
     def forward(self, inputs: Sequence[torch.Tensor]) -> torch.Tensor:
         target = inputs[self.input_index]
-        steer = self.gain * target / self.step_mm
+        steer = self.limit * torch.tanh(self.gain * target / (self.step_mm * self.limit))
         return torch.cat([steer, torch.zeros(*target.shape[:-1], ACTION_DIM - 2, dtype=target.dtype,
                                              device=target.device)], dim=-1)
 
