@@ -7,6 +7,8 @@ actor actually reads the new input.
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -199,3 +201,22 @@ def test_a_run_that_starts_as_a_servo_is_selected_against_its_own_start_not_the_
     resumed = residual.Validator(None, config, tmp_path, log, written.append, starting_residual_fn=lambda o: o)
     assert resumed.selection.score == 0.3 and len(residual.read_jsonl(tmp_path / residual.CURVE_FILE)) == 2
     log.close()
+
+
+def test_the_probe_is_fitted_on_the_data_the_base_was_trained_on_given_its_run_or_a_checkpoint(tmp_path):
+    from vtwam_policy.train import RUN_FORMAT_VERSION, TrainConfig
+    from vtwam_policy.visual_target import base_training_data
+
+    data = tmp_path / "demos"
+    data.mkdir()
+    run = tmp_path / "run"
+    (run / "checkpoints" / "step_0000010").mkdir(parents=True)
+    (run / "checkpoints" / "step_0000010" / "config.json").write_text("{}")  # a checkpoint's own model config
+    payload = {"format_version": RUN_FORMAT_VERSION, "train": TrainConfig(data=str(data)).to_dict(),
+               "model": VTWAMConfig.tiny().to_dict()}
+    (run / "config.json").write_text(json.dumps(payload))
+    assert base_training_data(run) == data
+    assert base_training_data(run / "checkpoints" / "step_0000010") == data
+    data.rmdir()
+    with pytest.raises(ValueError, match="not here"):
+        base_training_data(run)

@@ -180,10 +180,10 @@ def probe_report(predicted: np.ndarray, targets: np.ndarray, episodes: int, fold
 def base_training_data(base: str | os.PathLike) -> Path:
     """The demonstration folder a base VT-WAM was trained on (its run's ``config.json``; ``base`` a run folder
     or one of its checkpoints)."""
-    from vtwam_policy.train import read_run_config
+    from vtwam_policy.train import CHECKPOINTS_DIR, read_run_config
 
     base = Path(base)
-    run_dir = base if (base / "config.json").is_file() else base.parent.parent  # <run>/checkpoints/step_N
+    run_dir = base if (base / CHECKPOINTS_DIR).is_dir() else base.parent.parent  # <run>/checkpoints/step_N
     train_config, _, _ = read_run_config(run_dir)
     data = Path(train_config.data)
     if not data.is_dir():
