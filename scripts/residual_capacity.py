@@ -19,7 +19,7 @@ toward where the visual-target probe says the insertion seats (:mod:`vtwam_polic
 base's demonstrations into ``--probe-dir`` once), on x and y only, the prior a ``--seat-servo-gain`` residual run
 starts from (:class:`vtwam_policy.actor.SeatServo`)::
 
-    residual_xy = tanh(gain * visual_target_mm / (scale * 5 mm))   (gain 0.5: half the offset a step)
+    residual_xy = tanh(1.5 tanh(gain * visual_target_mm / (scale * 5 mm * 1.5)))   (gain 0.5: ~half the offset a step)
 
 It reads only the camera (through the base's own tokenizer), so it too is a residual a deployed policy could run.
 """
@@ -61,22 +61,14 @@ def force_rule(env, target: float, gain: float):
 
 
 def seat_rule(env, gain: float, scale: float):
-    """``obs -> residual``: the seat servo a residual run starts from (:class:`vtwam_policy.actor.SeatServo`,
-    through the actor's tanh), on ``env``'s action shape."""
-    import torch
-
-    from vtwam_policy.actor import SeatServo
-    from vtwam_policy.residual import ResidualConfig, seat_servo
-    from vtwam_policy.visual_target import OBS_KEY
+    """``obs -> residual``: exactly the residual a ``--seat-servo-gain`` run starts from, the torchrl residual actor
+    at its initial weights (learnt mean 0) with its :class:`vtwam_policy.actor.SeatServo` prior."""
+    from vtwam_policy.actor import deterministic_residual, make_residual_actor
+    from vtwam_policy.residual import ResidualConfig, observation_dims, seat_servo
 
     config = ResidualConfig(task=env.unwrapped.task_name, scale=scale, visual_target=True, seat_servo_gain=gain)
-    servo = SeatServo(*seat_servo(config), input_index=0)
-
-    def residual(observation) -> np.ndarray:
-        target = torch.as_tensor(np.asarray(observation[OBS_KEY]), dtype=torch.float32)
-        return torch.tanh(servo([target])).numpy()[: env.action_space.shape[0]]
-
-    return residual
+    actor = make_residual_actor(observation_dims(env), seat_servo=seat_servo(config))
+    return lambda observation: deterministic_residual(actor, observation)
 
 
 def expert_target(env) -> float:

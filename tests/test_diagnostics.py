@@ -7,6 +7,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from column_encoder import ColumnEncoder  # tests/column_encoder.py
 
 import vtwam_gym
 from vtwam_policy import VTWAM, VTWAMConfig
@@ -99,18 +100,6 @@ def test_first_chunk_localisation_tells_a_policy_that_reads_the_image():
     assert report["median_error_mm"] < 10
 
 
-class _BlurredColumnEncoder:
-    """A stand-in tokenizer: the image's column profile, blurred over ~8 px (so a linear map can interpolate)."""
-
-    config = VTWAMConfig.tiny()
-
-    def encode_visual(self, frames: torch.Tensor) -> torch.Tensor:
-        profile = frames.float().mean(dim=(-1, -3)).flatten(0, 1)  # (N, 128) column brightness
-        kernel = torch.exp(-0.5 * (torch.arange(-12, 13.0) / 4) ** 2)
-        blurred = torch.nn.functional.conv1d(profile[:, None], kernel[None, None], padding=12)
-        return blurred.reshape(frames.shape[0], -1, 16)
-
-
 class _NoisyYDataset(_ImageDataset):
     """As :class:`_ImageDataset`, but y moves by a per-episode amount the image says nothing about."""
 
@@ -121,7 +110,7 @@ class _NoisyYDataset(_ImageDataset):
 
 
 def test_anchor_linear_probe_reads_what_the_image_holds_and_not_what_it_does_not():
-    report = anchor_linear_probe(_BlurredColumnEncoder(), _NoisyYDataset(), steps=(0,))
+    report = anchor_linear_probe(ColumnEncoder(sigma_px=4), _NoisyYDataset(), steps=(0,))
     assert report["frames"] == 20
     assert report["x"]["r2"] > 0.9 and report["x"]["r2_first_frames"] == report["x"]["r2"]  # one frame each
     assert report["y"]["target_std_mm"] > 5 and report["y"]["r2"] < 0.3  # held-out episodes: nothing to read

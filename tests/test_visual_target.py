@@ -12,6 +12,7 @@ import json
 import numpy as np
 import pytest
 import torch
+from column_encoder import ColumnEncoder  # tests/column_encoder.py
 
 from vtwam_policy.actor import make_residual_actor, residual_input_keys
 from vtwam_policy.config import VTWAMConfig
@@ -41,19 +42,6 @@ def test_seat_offsets_are_the_move_to_where_the_demonstration_ends_in_mm():
         seat_offsets_mm(np.zeros(17))
 
 
-class _ColumnEncoder:
-    """A stand-in tokenizer: the image's column brightness profile, blurred over ~16 px (a linear map can read a
-    column's position from it)."""
-
-    config = VTWAMConfig.tiny()
-
-    def encode_visual(self, frames: torch.Tensor) -> torch.Tensor:
-        profile = frames.float().mean(dim=(-1, -3)).flatten(0, 1)  # (N, 128)
-        kernel = torch.exp(-0.5 * (torch.arange(-24, 25.0) / 8) ** 2)
-        return torch.nn.functional.conv1d(profile[:, None], kernel[None, None], padding=24).reshape(len(profile),
-                                                                                                     -1, 16)
-
-
 class _SeatDataset:
     """Twenty episodes of 12 frames moving toward a seat: the image shows a bright column at ``64 + 2 · x-offset``
     (the seat's x is in the image), while the seat's y is a per-episode amount the image says nothing about."""
@@ -75,13 +63,13 @@ class _SeatDataset:
 
 
 def test_the_probe_reads_the_seat_the_image_shows_and_not_the_one_it_hides():
-    probe, report = fit_probe(_ColumnEncoder(), _SeatDataset(), ridge=1e-3, folds=5, frame_stride=1)
+    probe, report = fit_probe(ColumnEncoder(sigma_px=8), _SeatDataset(), ridge=1e-3, folds=5, frame_stride=1)
     assert report["frames"] == 240 and report["episodes"] == 20
     assert report["x"]["r2"] > 0.9 and report["x"]["mae_mm"] < 2  # held-out episodes
     assert report["y"]["target_std_mm"] > 3 and report["y"]["r2"] < 0.3  # nothing in the image to read
     assert sum(entry["frames"] for entry in report["error_by_distance_mm"]) == 240
     episode = _SeatDataset().episode(3)
-    predicted = probe.predict(visual_features(_ColumnEncoder(), episode["wrist_rgb"]))
+    predicted = probe.predict(visual_features(ColumnEncoder(sigma_px=8), episode["wrist_rgb"]))
     np.testing.assert_allclose(predicted[:, 0], seat_offsets_mm(episode["proprio"].numpy())[:, 0], atol=2.0)
 
 

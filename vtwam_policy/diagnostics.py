@@ -278,7 +278,8 @@ def anchor_linear_probe(
     Returns per axis (x, y) the held-out R² over all those frames and over the first frames only, plus the
     spread of the targets. A high R² beside a policy whose first chunk does not follow the image
     (:func:`first_chunk_localisation`) says the tokenizer keeps the information and the policy fails to read it."""
-    import torch
+    from vtwam_policy.stats import r_squared
+    from vtwam_policy.visual_target import held_out_predictions, visual_features
 
     horizon = model.config.action_horizon
     features, targets, groups, first = [], [], [], []
@@ -288,35 +289,21 @@ def anchor_linear_probe(
         picked = [step for step in steps if step + horizon <= actions.shape[0]]
         if not picked:
             continue
-        with torch.no_grad():
-            tokens = model.encode_visual(episode["wrist_rgb"][picked][:, None])
-        features.append(tokens.flatten(1).numpy())
+        features.append(visual_features(model, episode["wrist_rgb"][picked]))
         targets += [chunk_xy_displacement_mm(actions[step : step + horizon]) for step in picked]
         groups += [index % folds] * len(picked)
         first += [step == picked[0] for step in picked]
-    x, y = np.concatenate(features).astype(np.float64), np.array(targets, dtype=np.float64)
-    groups, first = np.array(groups), np.array(first)
-    predicted = np.zeros_like(y)
-    for fold in range(folds):
-        held_out = groups == fold
-        mean = x[~held_out].mean(0)
-        train, test = x[~held_out] - mean, x[held_out] - mean
-        offset = y[~held_out].mean(0)
-        penalty = ridge * len(train) * train.var(0).mean()
-        weights = np.linalg.solve(train.T @ train + penalty * np.eye(x.shape[1]), train.T @ (y[~held_out] - offset))
-        predicted[held_out] = test @ weights + offset
+    x, y = np.concatenate(features), np.array(targets, dtype=np.float64)
+    first = np.array(first)
+    predicted = held_out_predictions(x, y, np.array(groups), ridge)
     report = {"frames": int(len(y)), "episodes": int(dataset.num_episodes), "steps": list(steps), "ridge": ridge}
     for axis, name in enumerate("xy"):
         report[name] = {
             "target_std_mm": float(y[:, axis].std()),
-            "r2": _r_squared(predicted[:, axis], y[:, axis]),
-            "r2_first_frames": _r_squared(predicted[first, axis], y[first, axis]),
+            "r2": r_squared(predicted[:, axis], y[:, axis]),
+            "r2_first_frames": r_squared(predicted[first, axis], y[first, axis]),
         }
     return report
-
-
-def _r_squared(predicted: np.ndarray, target: np.ndarray) -> float:
-    return float(1.0 - ((predicted - target) ** 2).sum() / max(((target - target.mean()) ** 2).sum(), 1e-12))
 
 
 def _correlation(a: np.ndarray, b: np.ndarray) -> float | None:

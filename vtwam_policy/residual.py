@@ -237,12 +237,11 @@ def make_residual_gym_env(
     model = base if isinstance(base, VTWAM) else load_base(base)
     kwargs = {"max_episode_steps": max_episode_steps} if max_episode_steps is not None else {}
     env = gym.make(vtwam_gym.task_id(task), disturbance=disturbance, **kwargs)
-    instruction = env.unwrapped.instruction
     if visual_probe is not None:
         from vtwam_policy.visual_target import VisualTargetObservation
 
-        env = VisualTargetObservation(env, model, visual_probe)
-    executor = ChunkExecutor(model, execute_steps=execute_steps, instruction=instruction)
+        env = VisualTargetObservation(env, model, visual_probe)  # checks the probe against the model's tokens
+    executor = ChunkExecutor(model, execute_steps=execute_steps, instruction=env.unwrapped.instruction)
     return ResidualActionWrapper(env, executor, scale=scale, privileged=privileged, gripper_scale=gripper_scale)
 
 
@@ -258,8 +257,7 @@ def config_env(config: ResidualConfig, base: str | os.PathLike | VTWAM, privileg
 
         if run_dir is None:
             raise ValueError("a visual_target run's env needs its run folder (the probe is saved there)")
-        probe = visual_target.VisualTargetProbe.load(Path(run_dir) / visual_target.PROBE_FILE,
-                                                     visual_target.probe_feature_dim(model))
+        probe = visual_target.VisualTargetProbe.load(Path(run_dir) / visual_target.PROBE_FILE)
     return make_residual_gym_env(config.task, model, config.scale, privileged=privileged,
                                  max_episode_steps=config.max_episode_steps, execute_steps=config.execute_steps,
                                  gripper_scale=config.gripper_scale, visual_probe=probe)

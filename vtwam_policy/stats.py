@@ -22,6 +22,11 @@ RESAMPLES = 10_000
 LEVEL = 0.95
 
 
+def r_squared(predicted: np.ndarray, target: np.ndarray) -> float:
+    """Coefficient of determination of ``predicted`` against ``target`` (1-D): 1 − SSE / total sum of squares."""
+    return float(1.0 - ((predicted - target) ** 2).sum() / max(((target - target.mean()) ** 2).sum(), 1e-12))
+
+
 def wilson_interval(successes: int, trials: int, level: float = LEVEL) -> tuple[float, float]:
     """Wilson score interval of a binomial proportion ``successes / trials``."""
     if trials <= 0 or not 0 <= successes <= trials:

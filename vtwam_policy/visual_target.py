@@ -127,6 +127,16 @@ def ridge_fit(features: np.ndarray, targets: np.ndarray, ridge: float) -> Visual
     return VisualTargetProbe(mean, np.linalg.solve(gram, centred.T @ (targets - offset)), offset)
 
 
+def held_out_predictions(features: np.ndarray, targets: np.ndarray, groups: np.ndarray, ridge: float) -> np.ndarray:
+    """Cross-validated :func:`ridge_fit` predictions: each group's rows predicted by a fit on all other groups
+    (``groups`` (N,), e.g. whole episodes, so that no episode is on both sides of a fold); (N, 2)."""
+    predicted = np.zeros_like(targets, dtype=np.float64)
+    for group in np.unique(groups):
+        held_out = groups == group
+        predicted[held_out] = ridge_fit(features[~held_out], targets[~held_out], ridge).predict(features[held_out])
+    return predicted
+
+
 def demonstration_features(model: VTWAM, dataset, frame_stride: int = DEFAULT_FRAME_STRIDE):
     """``(features (N, D), seat offsets (N, 2) [mm], episode index (N,))`` over every ``frame_stride``-th frame
     of every demonstration of ``dataset`` (a :class:`~vtwam_policy.data.DemoDataset`)."""
@@ -152,22 +162,19 @@ def fit_probe(model: VTWAM, dataset, ridge: float = DEFAULT_RIDGE, folds: int = 
     folds = min(folds, dataset.num_episodes)
     if folds < 2:
         raise ValueError(f"the visual-target probe needs at least 2 demonstrations, got {dataset.num_episodes}")
-    predicted = np.zeros_like(targets)
-    for fold in range(folds):
-        held_out = episodes % folds == fold
-        predicted[held_out] = ridge_fit(features[~held_out], targets[~held_out], ridge).predict(features[held_out])
+    predicted = held_out_predictions(features, targets, episodes % folds, ridge)
     return ridge_fit(features, targets, ridge), probe_report(predicted, targets, dataset.num_episodes, folds, ridge)
 
 
 def probe_report(predicted: np.ndarray, targets: np.ndarray, episodes: int, folds: int, ridge: float) -> dict:
     """Held-out quality of seat-offset predictions (N, 2) [mm] against their targets (N, 2)."""
+    from vtwam_policy.stats import r_squared
+
     report: dict[str, Any] = {"frames": int(len(targets)), "episodes": int(episodes), "folds": folds, "ridge": ridge}
     for axis, name in enumerate("xy"):
-        residual = predicted[:, axis] - targets[:, axis]
-        spread = ((targets[:, axis] - targets[:, axis].mean()) ** 2).sum()
         report[name] = {"target_std_mm": float(targets[:, axis].std()),
-                        "r2": float(1.0 - (residual**2).sum() / max(spread, 1e-12)),
-                        "mae_mm": float(np.abs(residual).mean())}
+                        "r2": r_squared(predicted[:, axis], targets[:, axis]),
+                        "mae_mm": float(np.abs(predicted[:, axis] - targets[:, axis]).mean())}
     distance, error = np.linalg.norm(targets, axis=1), np.linalg.norm(predicted - targets, axis=1)
     report["error_by_distance_mm"] = [
         {"distance_mm": [low, high], "frames": int(inside.sum()), "median_error_mm": float(np.median(error[inside]))}
@@ -223,9 +230,9 @@ class VisualTargetObservation(gym.ObservationWrapper):
         inner = env.observation_space
         if not isinstance(inner, spaces.Dict) or "wrist_rgb" not in inner.spaces:
             raise ValueError("VisualTargetObservation needs a Dict observation with 'wrist_rgb' (camera on)")
-        if probe.feature_dim != probe_feature_dim(model):
-            raise ValueError(f"the probe reads {probe.feature_dim} features, the model's tokens have "
-                             f"{probe_feature_dim(model)}")
+        tokens = probe_feature_dim(model)
+        if probe.feature_dim != tokens:
+            raise ValueError(f"the probe reads {probe.feature_dim} features, the model's tokens have {tokens}")
         self.model, self.probe = model, probe
         self.observation_space = spaces.Dict(
             {**inner.spaces, OBS_KEY: spaces.Box(-np.inf, np.inf, (2,), np.float32)})
